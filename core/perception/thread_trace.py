@@ -11,7 +11,10 @@ the sequence off the mask's skeleton:
 3. walk from the end point nearest the click, and at every junction leave along the unused
    branch whose direction continues the incoming one best (a crossing is passed straight
    through, so the sequence visits it twice); at a dead end, jump a gap of up to ``max_gap_px``
-   to a branch end that continues the direction (a segmentation that broke the thread);
+   to a branch end that continues the direction (a segmentation that broke the thread) or, when
+   no end does, into a branch, split there (a crossing where both strands broke on one side and
+   joined on the other: of that bend's two arms, the walk takes the one the better pairing of the
+   two loose ends with the two arms gives it);
 4. resample the walked polyline at ``step_px`` (1 px) arc length, smooth it along the sequence
    (Gaussian, ``smooth_px``), move every point across the thread to the centroid of the
    (bilinearly sampled) mask for a sub-pixel centre line (away from junctions), and extend both
@@ -234,6 +237,7 @@ def _walk(branches: list[_Branch], start_node: int, cfg: TraceConfig) -> tuple[l
     −cos between outgoing directions); a walk entering by one arm leaves by its partner. At odd
     junctions the unused arm that best continues the incoming direction is taken.
     """
+    branches = list(branches)
     incident: dict[int, list[tuple[_Branch, bool]]] = {}
     for br in branches:
         incident.setdefault(br.a, []).append((br, False))
@@ -258,7 +262,7 @@ def _walk(branches: list[_Branch], start_node: int, cfg: TraceConfig) -> tuple[l
     if len(first) != 1:
         raise ValueError("the clicked end point is not the end of a single thread branch")
     br, rev = first[0]
-    pieces, junction_pieces, gaps = [], [], 0
+    pieces, junction_pieces, gaps, retired = [], [], 0, []
     while True:
         br.used = True
         pts = br.pts[::-1] if rev else br.pts
@@ -281,30 +285,108 @@ def _walk(branches: list[_Branch], start_node: int, cfg: TraceConfig) -> tuple[l
             junction_pieces.append(len(pieces))
             br, rev = best
             continue
-        # a dead end: bridge a short gap to a branch end that continues the direction
-        tail = pts[-1].astype(float)
+        # a dead end: bridge a short gap to a branch that continues the direction — at one of its
+        # ends, or inside it (a crossing where this strand broke and the other did not: the
+        # landing pixel then splits that branch into two arms of a new node)
+        landing = _gap_landing(branches, pts[-1].astype(float), incoming, cfg)
+        if landing is None:
+            return pieces, junction_pieces, gaps
+        b, k, r = landing
+        if 0 < k < len(b.pts) - 1:
+            r = _resolve_broken_crossing(b, k, r, incoming, pts[-1], incident, cfg)
+            head, rest = _split(b, k, max(incident) + 1, incident, out_dir, partner, cfg)
+            branches.remove(b)
+            branches += [head, rest]
+            retired.append(b)          # its id() stays taken: out_dir / partner are keyed by id
+            b, r = (head, True) if r else (rest, False)
+        gaps += 1
+        junction_pieces.append(len(pieces))
+        br, rev = b, r
+
+
+def _gap_landing(branches: list[_Branch], tail: np.ndarray, incoming: np.ndarray,
+                 cfg: TraceConfig) -> tuple[_Branch, int, bool] | None:
+    """Where a walk that dead-ends at ``tail`` (row, col) going ``incoming`` goes on: pixel ``k``
+    of an unused branch within ``max_gap_px``, whose gap and onward direction (forward along the
+    branch, or backward when the flag is set) both lie within ``max_gap_turn`` of ``incoming``,
+    nearest and straightest first (score d / (cos_gap·cos_dir)²). Branch ends are tried first;
+    only when none qualifies, pixels inside branches. None when nothing qualifies."""
+    c_min = np.cos(cfg.max_gap_turn)
+    for interior in (False, True):
         best, best_score = None, np.inf
         for b in branches:
             if b.used:
                 continue
-            for r in (False, True):
-                p = b.pts[::-1] if r else b.pts
-                gap = p[0] - tail
-                d = float(np.hypot(*gap))
-                if d < 1.0 or d > cfg.max_gap_px:
+            d_all = np.hypot(*(b.pts - tail).T)
+            ok = (d_all >= 1.0) & (d_all <= cfg.max_gap_px)
+            ends = np.zeros(len(ok), bool)
+            ends[[0, -1]] = True
+            for k in np.flatnonzero(ok & (~ends if interior else ends)):
+                c_gap = float(incoming @ (b.pts[k] - tail)) / d_all[k]
+                if c_gap < c_min:
                     continue
-                c_gap = float(incoming @ (gap / d))
-                c_dir = float(incoming @ _direction(p, cfg.dir_px))
-                if min(c_gap, c_dir) < np.cos(cfg.max_gap_turn):
-                    continue
-                score = d / (c_gap * c_dir)                 # near and straight ahead
-                if score < best_score:
-                    best, best_score = (b, r), score
-        if best is None:
-            return pieces, junction_pieces, gaps
-        gaps += 1
-        junction_pieces.append(len(pieces))
-        br, rev = best
+                for r in (False, True):
+                    onward = b.pts[k::-1] if r else b.pts[k:]
+                    if len(onward) < 2:
+                        continue
+                    c_dir = float(incoming @ _direction(onward, cfg.dir_px))
+                    if c_dir < c_min:
+                        continue
+                    score = d_all[k] / (c_gap * c_dir) ** 2
+                    if score < best_score:
+                        best, best_score = (b, int(k), r), score
+        if best is not None:
+            return best
+    return None
+
+
+def _resolve_broken_crossing(b: _Branch, k: int, r: bool, incoming: np.ndarray, tail: np.ndarray,
+                             incident: dict, cfg: TraceConfig) -> bool:
+    """Landing inside branch ``b`` at pixel ``k`` is a crossing whose two strands each broke on
+    one side and joined on the other (a bend): one more loose end lies near the landing. Take the
+    arm (forward ``False`` / backward ``True``) of the better pairing — our end with one arm, the
+    other loose end with the other — by the summed cosines of the continuations."""
+    arm = {False: _direction(b.pts[k:], cfg.dir_px), True: _direction(b.pts[k::-1], cfg.dir_px)}
+    if float(incoming @ arm[not r]) < np.cos(cfg.max_gap_turn):
+        return r
+    for node, arms in incident.items():
+        if len(arms) != 1 or arms[0][0].used:
+            continue
+        x, rev = arms[0]
+        end_pts = x.pts[::-1] if rev else x.pts          # from the loose end into its branch
+        q = end_pts[0].astype(float)
+        if np.hypot(*(q - tail)) < 1.0 or np.hypot(*(q - b.pts[k])) > cfg.max_gap_px:
+            continue
+        arriving = -_direction(end_pts, cfg.dir_px)     # the other strand's direction at its end
+        keep = float(incoming @ arm[r]) + float(arriving @ arm[not r])
+        swap = float(incoming @ arm[not r]) + float(arriving @ arm[r])
+        if swap > keep:
+            return not r
+    return r
+
+
+def _split(b: _Branch, k: int, new: int, incident: dict, out_dir: dict, partner: dict,
+           cfg: TraceConfig) -> tuple[_Branch, _Branch]:
+    """Cut branch ``b`` at pixel ``k`` into ``head`` (b.a → new) and ``rest`` (new → b.b), and
+    re-key the walk's tables (arms, their directions, crossing partners) from ``b`` to the parts."""
+    head = _Branch(a=b.a, b=new, pts=b.pts[:k + 1])
+    rest = _Branch(a=new, b=b.b, pts=b.pts[k:])
+    swap = {(id(b), False): (head, False), (id(b), True): (rest, True)}
+    for node in (b.a, b.b):
+        incident[node] = [swap.get((id(x), r), (x, r)) for x, r in incident[node]]
+    incident[new] = [(head, True), (rest, False)]
+    out_dir[id(head), False] = out_dir[id(b), False]
+    out_dir[id(rest), True] = out_dir[id(b), True]
+    out_dir[id(head), True] = _direction(head.pts[::-1], cfg.dir_px)
+    out_dir[id(rest), False] = _direction(rest.pts, cfg.dir_px)
+    for key in list(partner):
+        x, r = partner[key]
+        if (id(x), r) in swap:
+            partner[key] = swap[id(x), r]
+    for key, (x, r) in swap.items():
+        if key in partner:
+            partner[id(x), r] = partner.pop(key)
+    return head, rest
 
 
 def _resample(poly: np.ndarray, step: float) -> np.ndarray:

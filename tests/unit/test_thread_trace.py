@@ -122,3 +122,27 @@ def test_a_stray_blob_on_the_tip_row_of_the_right_image_is_not_taken_for_the_thr
     left, right = trace_stereo(ml, stray.astype(bool), tip_l, camera=CAMERA)
     assert np.linalg.norm(right.pixels[0] - tip_r) < 2.0
     assert abs(right.S - left.S) < 20
+
+
+def test_a_crossing_broken_on_both_strands_is_walked_through_the_loop():
+    """Where both strands lose their pixels just before the crossing, what is left there is a
+    bend joining the first strand's far side to the second's: the walk has to land inside that
+    bend and take the arm that continues it (into the loop), not the nearer one that skips it."""
+    P, thick, _ = synth_curve(0, "one_crossing", 0.11)
+    truth = CAMERA.project(P)
+    far = np.abs(np.arange(len(P))[:, None] - np.arange(len(P))[None]) > 100
+    d = np.where(far, np.linalg.norm(truth[:, None] - truth[None], axis=2), np.inf)
+    i, j = sorted(np.unravel_index(np.argmin(d), d.shape))          # the crossing, first and second pass
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(truth, axis=0), axis=1))])
+    mask = draw_mask(P, thick)
+    yy, xx = np.mgrid[0:mask.shape[0], 0:mask.shape[1]]
+    for k in (i, j):                                                # 5 px holes, 5 px before the crossing
+        c = truth[int(np.searchsorted(arc, arc[k] - 5.0))]
+        mask[(xx - c[0]) ** 2 + (yy - c[1]) ** 2 <= 2.5**2] = False
+    trace = trace_thread(mask, truth[0] + 5.0)
+    true_len = arc[-1]
+    idx, dist = _follow(trace.pixels, truth)
+    assert trace.n_gaps == 2
+    assert abs(trace.length_px - true_len) < 0.02 * true_len
+    assert idx[-1] >= len(truth) - 40 and np.median(dist) < 0.6
+    assert np.diff(arc[np.unique(idx)]).max() < 10.0                # no stretch skipped: the loop is in it
