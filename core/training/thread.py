@@ -10,13 +10,19 @@ generated labelled set.
 CPU budget: the networks see 128×128 crops (by default), 70 % of the labelled crops centred on a
 random thread pixel, the rest (and all unlabelled crops) uniformly random; flips, 90° turns and a
 colour jitter augment them; the perturbations sζ, tζ of eq. (1) are independent brightness /
-contrast / Gaussian-noise draws on the same crop. The shipped network is the teacher (the EMA
-weights), in every run, so an ablation without unlabelled images differs only by its data.
+contrast / Gaussian-noise draws on the same crop; with ``--student-shuffle P`` sζ also permutes the
+student's colour channels (probability P) while the teacher sees the original colours — the
+teacher's mask is the target whatever the hue, which is what the low-contrast failures (a thread of
+nearly the tissue's colour) lack; with ``--ridge-crops F`` a fraction F of the unlabelled crops is
+centred on a ridge pixel (:func:`ridge_centres`, label-free) rather than anywhere, so the
+consistency term sees thread-like lines instead of mostly empty tissue. The shipped network is
+the teacher (the EMA weights), in every run, so an ablation without unlabelled images differs only
+by its data.
 Evaluation is at full resolution (the U-Net is fully convolutional).
 
 ``--bn-labelled-only`` (the default; ``--no-bn-labelled-only`` turns it off): the student's and
-the teacher's forward passes on the perturbed unlabelled crops still normalise by that batch's statistics but leave BatchNorm's running statistics alone
-(momentum 0 for those passes). Without it the teacher — the shipped network — keeps updating its
+the teacher's forward passes on the perturbed unlabelled crops still normalise by that batch's
+statistics but leave BatchNorm's running statistics alone (momentum 0 for those passes). Without it the teacher — the shipped network — keeps updating its
 own running statistics from perturbed, mostly background unlabelled crops every step (the EMA mixes
 in only 1 − α of the student's), so the statistics it uses at inference do not match those its
 weights were fitted under. With it the running statistics come from the labelled crops only
@@ -57,7 +63,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--depth", type=int, default=4, help="U-Net levels")
     parser.add_argument("--lr", type=float, default=3e-3)
     parser.add_argument("--lambda-cont", type=float, default=0.1, help="λ1 after ramp-up")
-    parser.add_argument("--lambda-cons", type=float, default=30.0, help="λ2 after ramp-up")
+    parser.add_argument("--lambda-cons", type=float, default=100.0, help="λ2 after ramp-up (default 100)")
     parser.add_argument("--rampup", type=float, default=0.4, help="ramp-up length, fraction of the steps")
     parser.add_argument("--ema", type=float, default=0.97, help="the teacher's EMA decay α_max")
     parser.add_argument("--seed", type=int, default=0)
@@ -72,6 +78,12 @@ def add_arguments(parser) -> None:
                              "size and the linking distance are chosen after training (0: keep 0.5 and no filter)")
     parser.add_argument("--channel-shuffle", type=float, default=0.0,
                         help="probability of permuting a crop's colour channels (default 0)")
+    parser.add_argument("--student-shuffle", type=float, default=1.0,
+                        help="probability that sζ also permutes the colour channels of the student's unlabelled crop "
+                             "(the teacher's tζ never does; default 1)")
+    parser.add_argument("--ridge-crops", type=float, default=0.9,
+                        help="fraction of the unlabelled crops centred on a ridge pixel of the image (Hessian, "
+                             "label-free) instead of anywhere (default 0.9)")
     parser.add_argument("--init", default=None, help="start from these weights (fine-tuning) instead of random ones")
     parser.add_argument("--save-student", action="store_true", help="also save the student as OUT.student.pt")
 
@@ -110,6 +122,31 @@ def _crop(rng: np.random.Generator, image: np.ndarray, mask: np.ndarray | None, 
         y0, x0 = int(rng.integers(0, H - size + 1)), int(rng.integers(0, W - size + 1))
     img = image[y0:y0 + size, x0:x0 + size]
     return img, (mask[y0:y0 + size, x0:x0 + size] if mask is not None else None)
+
+
+def ridge_centres(image: np.ndarray, keep: float = 0.01, sigmas=(1.0,)) -> np.ndarray:
+    """(N, 2) row/column pixels whose ridge strength — the largest |Hessian eigenvalue| of the grey
+    image, σ²-normalised, maximised over ``sigmas`` (px) — is among the top ``keep`` of the image.
+    Label-free: thin dark or light lines (threads, and vessels, edges, glints as hard negatives)."""
+    grey = image.astype(np.float32).mean(axis=2) / 255.0
+    strength = np.zeros_like(grey)
+    for s in sigmas:
+        g = cv2.GaussianBlur(grey, (0, 0), s)
+        dxx, dyy = cv2.Sobel(g, -1, 2, 0, ksize=3), cv2.Sobel(g, -1, 0, 2, ksize=3)
+        dxy = cv2.Sobel(g, -1, 1, 1, ksize=3)
+        root = np.sqrt(0.25 * (dxx - dyy) ** 2 + dxy**2)
+        lam = np.maximum(np.abs(0.5 * (dxx + dyy) + root), np.abs(0.5 * (dxx + dyy) - root))
+        strength = np.maximum(strength, s * s * lam)
+    cut = np.quantile(strength, 1.0 - keep)
+    return np.argwhere(strength >= cut)
+
+
+def _crop_at(rng: np.random.Generator, image: np.ndarray, centres: np.ndarray, size: int) -> np.ndarray:
+    H, W = image.shape[:2]
+    y, x = centres[int(rng.integers(0, len(centres)))]
+    y0 = int(np.clip(y - size // 2 + rng.integers(-size // 4, size // 4 + 1), 0, H - size))
+    x0 = int(np.clip(x - size // 2 + rng.integers(-size // 4, size // 4 + 1), 0, W - size))
+    return image[y0:y0 + size, x0:x0 + size]
 
 
 def _geometric(rng, *arrays):
@@ -163,13 +200,18 @@ def _running_stats_frozen(model: torch.nn.Module, frozen: bool = True):
 def train(labelled: list[tuple[np.ndarray, np.ndarray]], unlabelled: list[np.ndarray], *, steps: int, batch: int,
           crop: int, base: int, depth: int, lr: float, lambda_cont: float, lambda_cons: float, rampup: float,
           ema: float, seed: int, bn_labelled_only: bool = True, channel_shuffle: float = 0.0,
-          init: UNet | None = None, progress: bool = True) -> tuple[UNet, UNet, dict]:
+          student_shuffle: float = 1.0, ridge_crops: float = 0.9, init: UNet | None = None,
+          progress: bool = True) -> tuple[UNet, UNet, dict]:
     """Train a student/teacher pair (from ``init``'s weights when given); returns the teacher and
     the student (eval mode) and a log."""
     if not labelled:
         raise ValueError("at least one labelled image is needed")
     if crop % (2**depth):
         raise ValueError(f"crop {crop} must be a multiple of 2**depth = {2**depth}")
+    for name, p in (("channel_shuffle", channel_shuffle), ("student_shuffle", student_shuffle),
+                    ("ridge_crops", ridge_crops)):
+        if not 0.0 <= p <= 1.0:
+            raise ValueError(f"--{name.replace('_', '-')} is a probability in [0, 1], got {p}")
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     gen = torch.Generator().manual_seed(seed)
@@ -186,6 +228,7 @@ def train(labelled: list[tuple[np.ndarray, np.ndarray]], unlabelled: list[np.nda
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda k: min((k + 1) / warm, 1.0) * (
         0.02 + 0.98 * 0.5 * (1 + np.cos(np.pi * min(k / max(steps - 1, 1), 1.0)))))
     ramp = int(rampup * steps)
+    ridges = [ridge_centres(u) for u in unlabelled] if ridge_crops > 0 else []
     log = {"loss": [], "L_S": [], "L_cont": [], "L_cons": []}
     from tqdm import tqdm
 
@@ -212,14 +255,23 @@ def train(labelled: list[tuple[np.ndarray, np.ndarray]], unlabelled: list[np.nda
         if unlabelled:
             us = []
             for _ in range(batch):
-                c, _ = _crop(rng, unlabelled[int(rng.integers(0, len(unlabelled)))], None, crop, centred=False)
+                k = int(rng.integers(0, len(unlabelled)))
+                if ridge_crops > 0 and rng.random() < ridge_crops:
+                    c = _crop_at(rng, unlabelled[k], ridges[k], crop)
+                else:
+                    c, _ = _crop(rng, unlabelled[k], None, crop, centred=False)
                 (c,) = _geometric(rng, c)
                 us.append(_colour(rng, c.astype(np.float32) / 255.0, channel_shuffle))
             u = to_tensor(np.stack(us))
             with torch.no_grad(), _running_stats_frozen(teacher, bn_labelled_only):
                 t_logits = teacher(_perturb(u, gen))
+            u_s = u
+            if student_shuffle > 0:  # sζ may also permute colours: the teacher's mask must not depend on hue
+                perm = [torch.randperm(3, generator=gen) if torch.rand((), generator=gen) < student_shuffle
+                        else torch.arange(3) for _ in range(len(u))]
+                u_s = torch.stack([ui[p] for ui, p in zip(u, perm)])
             with _running_stats_frozen(student, bn_labelled_only):
-                s_logits = student(_perturb(u, gen))
+                s_logits = student(_perturb(u_s, gen))
             l_u = consistency_loss(s_logits, t_logits)
             loss = loss + sigmoid_rampup(step, ramp, lambda_cons) * l_u
         opt.zero_grad()
@@ -260,6 +312,7 @@ def run(args) -> int:
                                 base=args.base, depth=args.depth, lr=args.lr, lambda_cont=args.lambda_cont,
                                 lambda_cons=args.lambda_cons, rampup=args.rampup, ema=args.ema, seed=args.seed,
                                 bn_labelled_only=args.bn_labelled_only, channel_shuffle=args.channel_shuffle,
+                                student_shuffle=args.student_shuffle, ridge_crops=args.ridge_crops,
                                 init=load_unet(args.init)[0] if args.init else None)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -270,7 +323,8 @@ def run(args) -> int:
             "steps": args.steps, "batch": args.batch, "crop": args.crop, "lr": args.lr,
             "lambda_cont": args.lambda_cont, "lambda_cons": args.lambda_cons, "rampup": args.rampup, "ema": args.ema,
             "seed": args.seed, "bn_labelled_only": args.bn_labelled_only,
-            "channel_shuffle": args.channel_shuffle, "init": args.init, "weights": "EMA teacher", "threshold": 0.5, "train_seconds": round(log["seconds"], 1),
+            "channel_shuffle": args.channel_shuffle, "student_shuffle": args.student_shuffle,
+            "ridge_crops": args.ridge_crops, "init": args.init, "weights": "EMA teacher", "threshold": 0.5, "train_seconds": round(log["seconds"], 1),
             "command": command}
     if args.validation > 0:
         from core.training.thread_eval import select_postprocessing

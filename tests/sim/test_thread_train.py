@@ -4,10 +4,13 @@ from __future__ import annotations
 
 import json
 
+import cv2
+import numpy as np
 import pytest
 
 from core.perception.thread_seg import load_thread_segmenter
 from core.training import thread_eval
+from core.training.thread import ridge_centres
 from server.cli import main
 
 
@@ -15,11 +18,13 @@ def test_a_tiny_run_fits_its_labelled_crops_and_chooses_postprocessing_on_valida
     out = tmp_path / "t.pt"
     rc = main(["train", "thread", "--labelled", "2", "--unlabelled", "2", "--steps", "200", "--batch", "2",
                "--crop", "64", "--base", "8", "--depth", "3", "--lr", "0.01", "--validation", "2",
+               "--ridge-crops", "0.7", "--student-shuffle", "0.5",
                "--cache", str(tmp_path / "cache"), "--out", str(out)])
     assert rc == 0
     log = json.loads(out.with_suffix(".train.json").read_text())
     meta = log["metadata"]
     assert meta["bn_labelled_only"] is True and meta["n_unlabelled"] == 2
+    assert (meta["ridge_crops"], meta["student_shuffle"]) == (0.7, 0.5)
     assert meta["validation_seeds"] == "1500000…1500001"
     assert meta["threshold"] in thread_eval.THRESHOLDS and meta["min_component_px"] in thread_eval.MIN_COMPONENTS_PX
     assert meta["link_px"] in thread_eval.LINKS_PX
@@ -33,9 +38,30 @@ def test_a_tiny_run_fits_its_labelled_crops_and_chooses_postprocessing_on_valida
     (["--labelled", "0"], "--labelled must be ≥ 1"),
     (["--crop", "60", "--depth", "4"], "multiple of 2\\*\\*depth"),
     (["--unlabelled", "-1"], "≥ 0"),
+    (["--student-shuffle", "1.5"], "--student-shuffle is a probability"),
+    (["--ridge-crops", "-0.1"], "--ridge-crops is a probability"),
 ])
 def test_bad_arguments_are_refused_before_training(tmp_path, argv, message):
     with pytest.raises(ValueError, match=message):
         main(["train", "thread", "--steps", "1", "--labelled", "1", "--unlabelled", "0", "--validation", "0",
               "--cache", str(tmp_path / "cache"), "--out", str(tmp_path / "x.pt"), *argv])
     assert not (tmp_path / "x.pt").exists()
+
+
+def test_ridge_centres_find_a_thin_line_and_not_the_smooth_shading_around_it():
+    """The label-free crop centres of ``--ridge-crops``: on a shaded, noisy tissue with one 2-px dark
+    curve, almost every centre lies on the curve (a random pixel would ~1 % of the time)."""
+    rng = np.random.default_rng(3)
+    H, W = 240, 320
+    yy, xx = np.mgrid[0:H, 0:W]
+    tissue = 150 + 60 * np.sin(xx / 47.0) * np.cos(yy / 31.0) + rng.normal(0, 2, (H, W))
+    img = np.repeat(tissue[..., None], 3, axis=2) * np.array([1.0, 0.6, 0.5])
+    curve = np.zeros((H, W), np.uint8)
+    u = np.arange(20, 300)
+    v = (120 + 50 * np.sin(u / 40.0)).astype(np.int32)
+    cv2.polylines(curve, [np.stack([u, v], 1).astype(np.int32)], False, 1, thickness=2)
+    img[curve > 0] *= 0.5
+    centres = ridge_centres(np.clip(img, 0, 255).astype(np.uint8))
+    near = cv2.dilate(curve, np.ones((7, 7), np.uint8)) > 0
+    assert len(centres) >= 0.009 * H * W
+    assert near[centres[:, 0], centres[:, 1]].mean() > 0.9
