@@ -22,9 +22,10 @@ Evaluation is at full resolution (the U-Net is fully convolutional).
 
 ``--bn-labelled-only`` (the default; ``--no-bn-labelled-only`` turns it off): the student's and
 the teacher's forward passes on the perturbed unlabelled crops still normalise by that batch's
-statistics but leave BatchNorm's running statistics alone (momentum 0 for those passes). Without it the teacher — the shipped network — keeps updating its
-own running statistics from perturbed, mostly background unlabelled crops every step (the EMA mixes
-in only 1 − α of the student's), so the statistics it uses at inference do not match those its
+statistics but leave BatchNorm's running statistics alone (momentum 0 for those passes). Without
+it the teacher — the shipped network — keeps updating its own running statistics from perturbed,
+mostly background unlabelled crops every step (the EMA mixes in only 1 − α of the student's), so
+the statistics it uses at inference do not match those its
 weights were fitted under. With it the running statistics come from the labelled crops only
 (student), and reach the teacher only through the EMA.
 """
@@ -108,16 +109,22 @@ def _folder_pairs(folder: Path) -> list[tuple[np.ndarray, np.ndarray]]:
     return pairs
 
 
+def _window(rng: np.random.Generator, shape: tuple[int, ...], centre, size: int) -> tuple[int, int]:
+    """Top-left corner of a ``size`` window around ``centre`` (row, col), jittered by ±size/4."""
+    H, W = shape[:2]
+    y0 = int(np.clip(centre[0] - size // 2 + rng.integers(-size // 4, size // 4 + 1), 0, H - size))
+    x0 = int(np.clip(centre[1] - size // 2 + rng.integers(-size // 4, size // 4 + 1), 0, W - size))
+    return y0, x0
+
+
 def _crop(rng: np.random.Generator, image: np.ndarray, mask: np.ndarray | None, size: int,
           centred: bool) -> tuple[np.ndarray, np.ndarray | None]:
     H, W = image.shape[:2]
     if size > min(H, W):
         raise ValueError(f"crop {size} larger than the image {H}×{W}")
     if centred and mask is not None and mask.any():
-        ys, xs = np.nonzero(mask)
-        k = rng.integers(0, len(ys))
-        y0 = int(np.clip(ys[k] - size // 2 + rng.integers(-size // 4, size // 4 + 1), 0, H - size))
-        x0 = int(np.clip(xs[k] - size // 2 + rng.integers(-size // 4, size // 4 + 1), 0, W - size))
+        on = np.argwhere(mask)
+        y0, x0 = _window(rng, image.shape, on[rng.integers(0, len(on))], size)
     else:
         y0, x0 = int(rng.integers(0, H - size + 1)), int(rng.integers(0, W - size + 1))
     img = image[y0:y0 + size, x0:x0 + size]
@@ -139,14 +146,6 @@ def ridge_centres(image: np.ndarray, keep: float = 0.01, sigmas=(1.0,)) -> np.nd
         strength = np.maximum(strength, s * s * lam)
     cut = np.quantile(strength, 1.0 - keep)
     return np.argwhere(strength >= cut)
-
-
-def _crop_at(rng: np.random.Generator, image: np.ndarray, centres: np.ndarray, size: int) -> np.ndarray:
-    H, W = image.shape[:2]
-    y, x = centres[int(rng.integers(0, len(centres)))]
-    y0 = int(np.clip(y - size // 2 + rng.integers(-size // 4, size // 4 + 1), 0, H - size))
-    x0 = int(np.clip(x - size // 2 + rng.integers(-size // 4, size // 4 + 1), 0, W - size))
-    return image[y0:y0 + size, x0:x0 + size]
 
 
 def _geometric(rng, *arrays):
@@ -257,7 +256,8 @@ def train(labelled: list[tuple[np.ndarray, np.ndarray]], unlabelled: list[np.nda
             for _ in range(batch):
                 k = int(rng.integers(0, len(unlabelled)))
                 if ridge_crops > 0 and rng.random() < ridge_crops:
-                    c = _crop_at(rng, unlabelled[k], ridges[k], crop)
+                    y0, x0 = _window(rng, unlabelled[k].shape, ridges[k][rng.integers(0, len(ridges[k]))], crop)
+                    c = unlabelled[k][y0:y0 + crop, x0:x0 + crop]
                 else:
                     c, _ = _crop(rng, unlabelled[k], None, crop, centred=False)
                 (c,) = _geometric(rng, c)
@@ -324,8 +324,8 @@ def run(args) -> int:
             "lambda_cont": args.lambda_cont, "lambda_cons": args.lambda_cons, "rampup": args.rampup, "ema": args.ema,
             "seed": args.seed, "bn_labelled_only": args.bn_labelled_only,
             "channel_shuffle": args.channel_shuffle, "student_shuffle": args.student_shuffle,
-            "ridge_crops": args.ridge_crops, "init": args.init, "weights": "EMA teacher", "threshold": 0.5, "train_seconds": round(log["seconds"], 1),
-            "command": command}
+            "ridge_crops": args.ridge_crops, "init": args.init, "weights": "EMA teacher", "threshold": 0.5,
+            "train_seconds": round(log["seconds"], 1), "command": command}
     if args.validation > 0:
         from core.training.thread_eval import select_postprocessing
 
