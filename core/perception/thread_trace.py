@@ -349,7 +349,7 @@ def _resolve_broken_crossing(b: _Branch, k: int, r: bool, incoming: np.ndarray, 
     arm = {False: _direction(b.pts[k:], cfg.dir_px), True: _direction(b.pts[k::-1], cfg.dir_px)}
     if float(incoming @ arm[not r]) < np.cos(cfg.max_gap_turn):
         return r
-    for node, arms in incident.items():
+    for arms in incident.values():
         if len(arms) != 1 or arms[0][0].used:
             continue
         x, rev = arms[0]
