@@ -351,7 +351,15 @@ class _Texture:
         return rgb, wet
 
 
-def _random_texture(rng: np.random.Generator, x0: float, y0: float, x1: float, y1: float) -> _Texture:
+# thread colours (hue °, saturation, value): violet, blue, black, green, undyed, dark violet
+_THREAD_COLOURS = np.array([[270, 0.6, 0.45], [220, 0.8, 0.5], [0, 0.0, 0.08], [150, 0.6, 0.35], [45, 0.15, 0.9],
+                            [250, 0.5, 0.25]])
+
+
+def _random_texture(rng: np.random.Generator, x0: float, y0: float, x1: float, y1: float,
+                    near: tuple[float, float] | None = None) -> _Texture:
+    """A tissue albedo + wetness map; ``near`` = (hue °, saturation) forces a phantom of about that
+    colour (hue ± 20°, saturation ± 0.15), the draws from ``rng`` staying the same."""
     res = 0.0001
     W = int(np.ceil((x1 - x0) / res)) + 2
     H = int(np.ceil((y1 - y0) / res)) + 2
@@ -361,6 +369,9 @@ def _random_texture(rng: np.random.Generator, x0: float, y0: float, x1: float, y
            "phantom": rng.uniform(0, 360)}[kind] % 360
     sat = rng.uniform(0.25, 0.55) if kind == "fat" else rng.uniform(0.35, 0.8)
     val = rng.uniform(0.55, 0.9)
+    if near is not None:  # the same draws, then the base colour moved next to the thread's
+        hue = (near[0] + (hue % 40) - 20) % 360  # the drawn hue, folded, as a ±20° offset
+        sat = float(np.clip(near[1] + (sat - 0.575) * (0.15 / 0.225), 0.05, 0.9))
     base = _hsv_to_rgb(hue, sat, val)
     alt = _hsv_to_rgb((hue + rng.uniform(-25, 25)) % 360, np.clip(sat + rng.uniform(-0.25, 0.2), 0.1, 1),
                       np.clip(val + rng.uniform(-0.3, 0.1), 0.2, 1))
@@ -517,7 +528,7 @@ def _needle(rng, surface: _Surface, thread_xy: np.ndarray, view_xy: tuple[np.nda
 
 
 def render_thread_sample(seed: int, *, shape: str = "curved", length: float = 0.11,
-                         diameter: float | None = None, distractors: bool = True,
+                         diameter: float | None = None, distractors: bool = True, low_contrast: bool = False,
                          camera: StereoCameraModel = DEFAULT_CAMERA) -> ThreadSample:
     """Render one stereo thread scene, deterministic in (seed, shape, length, options).
 
@@ -527,6 +538,10 @@ def render_thread_sample(seed: int, *, shape: str = "curved", length: float = 0.
         length: thread length (m), 0.05–0.20 (the issue's 0.11 and 0.19).
         diameter: thread diameter (m), 0.1–0.5 mm; drawn from 0.2–0.4 mm when None.
         distractors: add the needle / tool shaft (vessels and specular spots always exist).
+        low_contrast: a training-data option: the tissue becomes a phantom of nearly the thread's
+            colour (hue within about 20°, saturation within 0.15) — the rare case the segmentation
+            misses; the thread's colour is drawn apart (seed only), every other draw (curve,
+            surface, vessels, light, distractors) is as without it, so the masks are the same.
     """
     if shape not in SHAPES:
         raise ValueError(f"shape must be one of {SHAPES}, got {shape!r}")
@@ -559,15 +574,17 @@ def render_thread_sample(seed: int, *, shape: str = "curved", length: float = 0.
         P = np.stack([ox + Z * xn, Z * yn, Z], axis=-1)
         views.append((P, n, np.array([ox, 0.0, 0.0])))
     allP = np.concatenate([views[0][0].reshape(-1, 3), views[1][0].reshape(-1, 3)])
+    thread_hsv = _THREAD_COLOURS[int(np.random.default_rng([int(seed), 11]).integers(len(_THREAD_COLOURS)))]
     tex = _random_texture(rng, allP[:, 0].min() - 0.002, allP[:, 1].min() - 0.002,
-                          allP[:, 0].max() + 0.002, allP[:, 1].max() + 0.002)
+                          allP[:, 0].max() + 0.002, allP[:, 1].max() + 0.002,
+                          near=(thread_hsv[0], thread_hsv[1]) if low_contrast else None)
     light = _Lighting(light=np.array([camera.baseline / 2 + rng.uniform(-0.004, 0.004), rng.uniform(-0.004, 0.004), 0.0]),
                       gain=rng.uniform(0.75, 1.25), ambient=rng.uniform(0.15, 0.4), shininess=rng.uniform(30, 150),
                       specular=rng.uniform(0.1, 0.5), tint=np.array([1.0, rng.uniform(0.92, 1.02), rng.uniform(0.85, 1.05)]),
                       vignette=rng.uniform(0.1, 0.45))
     z_ref = float(np.median(curve[:, 2]))
-    thread_rgb = _hsv_to_rgb(*rng.choice([[270, 0.6, 0.45], [220, 0.8, 0.5], [0, 0.0, 0.08], [150, 0.6, 0.35],
-                                          [45, 0.15, 0.9], [250, 0.5, 0.25]]))
+    drawn = rng.choice(_THREAD_COLOURS)
+    thread_rgb = _hsv_to_rgb(*(thread_hsv if low_contrast else drawn))
     thread_rgb = np.clip(thread_rgb * rng.uniform(0.8, 1.2), 0, 1)
     thread_spec = rng.uniform(0.05, 0.4)
 

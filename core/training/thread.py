@@ -85,6 +85,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--ridge-crops", type=float, default=0.9,
                         help="fraction of the unlabelled crops centred on a ridge pixel of the image (Hessian, "
                              "label-free) instead of anywhere (default 0.9)")
+    parser.add_argument("--low-contrast", type=float, default=0.0,
+                        help="fraction of the labelled seeds rendered on a tissue of nearly the thread's colour "
+                             "(the generator's low_contrast option; the same seeds, a harder scene; default 0)")
     parser.add_argument("--init", default=None, help="start from these weights (fine-tuning) instead of random ones")
     parser.add_argument("--save-student", action="store_true", help="also save the student as OUT.student.pt")
 
@@ -303,8 +306,10 @@ def run(args) -> int:
         if args.labelled < 1:
             raise ValueError("--labelled must be ≥ 1")
         lab_seeds = thread_data.seeds("labelled", args.labelled)
-        labelled = [thread_data.load_image(s, labelled=True, cache=cache) for s in lab_seeds]
-        lab_desc = f"generated seeds {lab_seeds[0]}…{lab_seeds[-1]}"
+        hard = [s for s in lab_seeds if thread_data.is_low_contrast(s, args.low_contrast)]
+        labelled = [thread_data.load_image(s, labelled=True, cache=cache, low_contrast=s in hard) for s in lab_seeds]
+        lab_desc = f"generated seeds {lab_seeds[0]}…{lab_seeds[-1]}" + (f", {len(hard)} of them low-contrast"
+                                                                         if hard else "")
     un_seeds = thread_data.seeds("unlabelled", args.unlabelled)
     unlabelled = [thread_data.load_image(s, labelled=False, cache=cache)[0] for s in un_seeds]
     print(f"labelled: {len(labelled)} ({lab_desc}); unlabelled: {len(unlabelled)}", file=sys.stderr)
@@ -324,7 +329,8 @@ def run(args) -> int:
             "lambda_cont": args.lambda_cont, "lambda_cons": args.lambda_cons, "rampup": args.rampup, "ema": args.ema,
             "seed": args.seed, "bn_labelled_only": args.bn_labelled_only,
             "channel_shuffle": args.channel_shuffle, "student_shuffle": args.student_shuffle,
-            "ridge_crops": args.ridge_crops, "init": args.init, "weights": "EMA teacher", "threshold": 0.5,
+            "ridge_crops": args.ridge_crops, "low_contrast": args.low_contrast, "init": args.init,
+            "weights": "EMA teacher", "threshold": 0.5,
             "train_seconds": round(log["seconds"], 1), "command": command}
     if args.validation > 0:
         from core.training.thread_eval import select_postprocessing

@@ -30,25 +30,37 @@ VALIDATION_END = 2 * HELD_OUT_SEED_START  # the model test's seeds start here
 DEFAULT_CACHE = Path(os.environ.get("ASSENT_DATASETS", "datasets")) / "thread"
 
 
-def load_image(seed: int, *, labelled: bool, cache: Path = DEFAULT_CACHE) -> tuple[np.ndarray, np.ndarray | None]:
-    """(H×W×3 uint8 left image, H×W bool mask or None for an unlabelled image), rendered once."""
+def load_image(seed: int, *, labelled: bool, cache: Path = DEFAULT_CACHE, low_contrast: bool = False
+               ) -> tuple[np.ndarray, np.ndarray | None]:
+    """(H×W×3 uint8 left image, H×W bool mask or None for an unlabelled image), rendered once.
+    ``low_contrast``: the seed's scene on a tissue of nearly the thread's colour (the generator's
+    training-data option), cached apart."""
     cache = Path(cache)
-    path = cache / f"{seed}.npz"
+    name = f"{seed}.lc" if low_contrast else f"{seed}"
+    path = cache / f"{name}.npz"
     if path.exists():
         with np.load(path) as z:
             image = z["left"]
             mask = z["mask"] if (labelled and "mask" in z.files) else None
         if not labelled or mask is not None:
             return image, mask
-    s = render_random_thread_sample(int(seed))
+    s = render_random_thread_sample(int(seed), low_contrast=low_contrast)
     cache.mkdir(parents=True, exist_ok=True)
-    tmp = cache / f".{seed}.{os.getpid()}.npz"
+    tmp = cache / f".{name}.{os.getpid()}.npz"
     if labelled:
         np.savez_compressed(tmp, left=s.left, mask=s.mask_left)
     else:
         np.savez_compressed(tmp, left=s.left)
     os.replace(tmp, path)
     return s.left, (s.mask_left if labelled else None)
+
+
+def is_low_contrast(seed: int, fraction: float) -> bool:
+    """Whether training seed ``seed`` is rendered low-contrast when a ``fraction`` of them are
+    (a fixed draw per seed, so the set grows with the fraction)."""
+    if not 0.0 <= fraction <= 1.0:
+        raise ValueError(f"the low-contrast fraction is a probability in [0, 1], got {fraction}")
+    return bool(np.random.default_rng([int(seed), 13]).random() < fraction)
 
 
 def seeds(kind: str, n: int) -> list[int]:

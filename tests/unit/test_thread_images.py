@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 
@@ -82,3 +83,42 @@ def test_bad_arguments_are_refused(kwargs, word):
     seed = args.pop("seed")
     with pytest.raises(ValueError, match=word):
         render_thread_sample(seed, **args)
+
+
+def _hue_gap(rgb_a: np.ndarray, rgb_b: np.ndarray) -> float:
+    """Hue difference (°, 0–180) of two RGB colours in [0, 1]."""
+    hsv = cv2.cvtColor(np.float32([[rgb_a, rgb_b]]), cv2.COLOR_RGB2HSV)[0]
+    d = abs(float(hsv[0, 0]) - float(hsv[1, 0])) % 360
+    return min(d, 360 - d)
+
+
+def test_low_contrast_option_moves_only_the_tissue_next_to_the_thread_colour():
+    """``low_contrast=True`` (the training-data option) keeps the scene's geometry, draws and mask,
+    and puts a tissue of nearly the thread's hue behind a chromatic thread: the median tissue hue
+    around the thread comes within 35° of the thread's own, where the default scene's is far."""
+    gaps = {False: [], True: []}
+    for seed in range(12):
+        a = render_random_thread_sample(seed)
+        b = render_random_thread_sample(seed, low_contrast=True)
+        assert np.array_equal(a.mask_left, b.mask_left) and np.array_equal(a.curve, b.curve)
+        assert not np.array_equal(a.left, b.left)
+        m = a.mask_left.astype(np.uint8)   # tissue: a ring 3–6 px from the thread
+        ring = (cv2.dilate(m, np.ones((13, 13), np.uint8)) > 0) & (cv2.dilate(m, np.ones((5, 5), np.uint8)) == 0)
+        for lc, s in ((False, a), (True, b)):
+            thread = np.median(s.left[s.mask_left].astype(np.float32) / 255, axis=0)
+            tissue = np.median(s.left[ring].astype(np.float32) / 255, axis=0)
+            sat = cv2.cvtColor(np.float32([[thread]]), cv2.COLOR_RGB2HSV)[0, 0, 1]
+            if sat > 0.35:                      # hue is only defined for a coloured thread
+                gaps[lc].append(_hue_gap(thread, tissue))
+    assert len(gaps[True]) >= 4
+    assert np.median(gaps[True]) < 35 and np.median(gaps[False]) > 60
+
+
+def test_low_contrast_seeds_are_a_fixed_growing_subset():
+    from core.training.thread_data import is_low_contrast
+
+    picked = {f: {s for s in range(200) if is_low_contrast(s, f)} for f in (0.0, 0.3, 0.6, 1.0)}
+    assert picked[0.0] == set() and picked[1.0] == set(range(200))
+    assert picked[0.3] <= picked[0.6] and 40 <= len(picked[0.3]) <= 80
+    with pytest.raises(ValueError, match="probability"):
+        is_low_contrast(1, 1.2)
