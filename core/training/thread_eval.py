@@ -96,7 +96,9 @@ def calibrate_frangi(cache: Path, n: int = 20) -> float:
 
 
 THRESHOLDS = (0.4, 0.45, 0.5, 0.55, 0.6, 0.65)
-MIN_COMPONENTS_PX = (0, 25, 50, 100, 200, 400, 800)
+# at most half the mask of the smallest thread the task has (110 mm, 0.2 mm thick, far: ~850 px at
+# 640×480): a larger minimum can delete a whole thread found in two pieces, whatever the mean IoU says
+MIN_COMPONENTS_PX = (0, 25, 50, 100, 200, 400)
 LINKS_PX = (0, 2, 4, 8, 16)
 
 

@@ -47,3 +47,20 @@ def test_fragments_of_one_thread_count_together_when_linked():
     linked = drop_small_components(m, 100, link_px=2)               # gaps of 4 px bridged (5×5 square)
     assert np.count_nonzero(linked) == 6 * 26 and not linked[5].any()
     assert not (linked & ~m).any()                                  # the mask is never grown
+
+
+
+def test_the_group_filter_can_never_delete_the_smallest_thread():
+    """The largest minimum group size validation may choose is at most half the mask of the
+    smallest thread of the task (110 mm, 0.2 mm thick, as far as the generator places it): such a
+    thread found whole always survives the filter, and so does the larger half of one found in two
+    pieces, gaps aside (800 px, once on the grid, could delete a thread found whole)."""
+    from core.sim.thread_images import render_thread_sample
+    from core.training.thread_eval import MIN_COMPONENTS_PX
+
+    masks = [render_thread_sample(2_000_300 + k, shape="curved", length=0.11, diameter=0.0002,
+                                  distractors=False).mask_left for k in range(8)]
+    smallest = min(int(m.sum()) for m in masks)
+    assert max(MIN_COMPONENTS_PX) <= smallest / 2, (max(MIN_COMPONENTS_PX), smallest)
+    for m in masks:
+        assert np.array_equal(drop_small_components(m, max(MIN_COMPONENTS_PX)), m)
