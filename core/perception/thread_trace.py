@@ -8,7 +8,9 @@ the sequence off the mask's skeleton:
 2. cut the graph into *branches* between end points and junctions; junction pixels closer than
    ``merge_px`` (the two Y-junctions a shallow crossing leaves) are one junction; short spurs
    are pruned;
-3. walk from the end point nearest the click, and at every junction leave along the unused
+3. walk from the end point nearest the click (if that walk covers under ``min_walk_px`` — a
+   fragment of a thread broken near its tip — from whichever end within ``max_click_px`` walks
+   farthest), and at every junction leave along the unused
    branch whose direction continues the incoming one best (a crossing is passed straight
    through, so the sequence visits it twice); at a dead end, jump a gap of up to ``max_gap_px``
    to a branch end that continues the direction (a segmentation that broke the thread) or, when
@@ -67,6 +69,7 @@ class TraceConfig:
     """Tracing parameters (pixels, radians)."""
 
     max_click_px: float = 15.0   #: skeleton end point must lie this close to the click
+    min_walk_px: int = 20        #: a shorter walk from the nearest end is a fragment: other ends near the click are tried
     spur_px: float = 6.0         #: end branches shorter than this (beyond 2× local width) are spurs
     merge_px: float = 12.0       #: junctions joined by a branch shorter than this are one crossing
     dir_px: int = 10             #: pixels used for a branch's direction at a junction
@@ -483,12 +486,25 @@ def trace_thread(mask: np.ndarray, start_uv, cfg: TraceConfig | None = None) -> 
     if len(end_px) == 0:
         raise ValueError("the thread skeleton has no free end (a closed loop?)")
     d = np.hypot(rc[end_px, 1] - start[0], rc[end_px, 0] - start[1])
-    k = int(np.argmin(d))
-    if d[k] > cfg.max_click_px:
+    near = [int(i) for i in np.argsort(d, kind="stable") if d[i] <= cfg.max_click_px]
+    if not near:
         raise ValueError(f"no thread end within {cfg.max_click_px:.0f} px of ({start[0] + c0:.0f}, {start[1] + r0:.0f}); "
-                         f"the nearest is {d[k]:.0f} px away")
+                         f"the nearest is {d.min():.0f} px away")
+    # walk from the end nearest the click; when that walk is a fragment (a thread found in pieces
+    # near its tip, the click nearer the fragment's inner end), from whichever end within reach
+    # walks farthest
+    best = None
+    for k in near:
+        for b in branches:
+            b.used = False
+        walk = _walk(branches, int(node_of[end_px[k]]), cfg)
+        covered = sum(len(p) for p in walk[0])
+        if best is None or covered > best[0]:
+            best = (covered, k, walk)
+        if covered >= cfg.min_walk_px:
+            break
+    _, k, (pieces, junction_pieces, gaps) = best
     tip_rc = rc[end_px[k]]
-    pieces, junction_pieces, gaps = _walk(branches, int(node_of[end_px[k]]), cfg)
 
     pts, junction_at = [], []
     for i, p in enumerate(pieces):

@@ -146,3 +146,24 @@ def test_a_crossing_broken_on_both_strands_is_walked_through_the_loop():
     assert abs(trace.length_px - true_len) < 0.02 * true_len
     assert idx[-1] >= len(truth) - 40 and np.median(dist) < 0.6
     assert np.diff(arc[np.unique(idx)]).max() < 10.0                # no stretch skipped: the loop is in it
+
+
+
+def test_a_tip_fragment_clicked_near_its_inner_end_still_starts_the_whole_thread():
+    """A segmentation that found the first ~10 px of the thread apart from the rest (as on a
+    low-contrast tip): the skeleton end nearest a click 9 px from the tip is the fragment's inner
+    end, whose walk runs out after a few pixels (the old trace: 8 px). The trace must start at the
+    fragment's outer end — the tip — and bridge the break into the rest of the thread."""
+    P, thick, _ = synth_curve(1, "curved", 0.11)
+    mask = draw_mask(P, thick)
+    truth = CAMERA.project(P)
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(truth, axis=0), axis=1))])
+    broken = mask.copy()
+    for u, v in np.round(truth[(arc > 12) & (arc < 24)]).astype(int):     # a ~16-px break
+        broken[v - 2:v + 3, u - 2:u + 3] = False
+    click = truth[np.searchsorted(arc, 9.0)]                              # at the fragment's inner end
+    assert np.linalg.norm(click - truth[0]) < 10.0
+    full = trace_thread(mask, truth[0])
+    t = trace_thread(broken, click)
+    assert np.linalg.norm(t.pixels[0] - truth[0]) < 2.0                  # tip first
+    assert t.n_gaps == 1 and abs(t.length_px - full.length_px) < 5.0     # the whole thread, once
