@@ -14,7 +14,7 @@ segment a stereo pair.
 For speed the network runs with its BatchNorms folded into the convolutions, channels-last (what
 oneDNN's CPU convolutions are fastest on) and, where the CPU computes bfloat16 natively (AMX /
 AVX-512 BF16, as the machine Assent is benchmarked on), in bfloat16: about half float32's time
-there (`assent bench thread`'s stage times), with held-out figures within 0.0004 of float32's
+there (`assent bench thread`'s stage times), with held-out figures within 0.0005 of float32's
 (see the card).
 ``precision="float32"`` (or ``ASSENT_THREAD_PRECISION=float32``) forces float32. The network is
 the EMA teacher trained by ``assent train thread`` (``models/thread_unet.pt``, card

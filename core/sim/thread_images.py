@@ -574,17 +574,19 @@ def render_thread_sample(seed: int, *, shape: str = "curved", length: float = 0.
         P = np.stack([ox + Z * xn, Z * yn, Z], axis=-1)
         views.append((P, n, np.array([ox, 0.0, 0.0])))
     allP = np.concatenate([views[0][0].reshape(-1, 3), views[1][0].reshape(-1, 3)])
-    thread_hsv = _THREAD_COLOURS[int(np.random.default_rng([int(seed), 11]).integers(len(_THREAD_COLOURS)))]
+    # low contrast: the thread's colour from a draw of its own, the tissue's next to it
+    thread_hsv = (_THREAD_COLOURS[int(np.random.default_rng([int(seed), 11]).integers(len(_THREAD_COLOURS)))]
+                  if low_contrast else None)
     tex = _random_texture(rng, allP[:, 0].min() - 0.002, allP[:, 1].min() - 0.002,
                           allP[:, 0].max() + 0.002, allP[:, 1].max() + 0.002,
-                          near=(thread_hsv[0], thread_hsv[1]) if low_contrast else None)
+                          near=None if thread_hsv is None else (thread_hsv[0], thread_hsv[1]))
     light = _Lighting(light=np.array([camera.baseline / 2 + rng.uniform(-0.004, 0.004), rng.uniform(-0.004, 0.004), 0.0]),
                       gain=rng.uniform(0.75, 1.25), ambient=rng.uniform(0.15, 0.4), shininess=rng.uniform(30, 150),
                       specular=rng.uniform(0.1, 0.5), tint=np.array([1.0, rng.uniform(0.92, 1.02), rng.uniform(0.85, 1.05)]),
                       vignette=rng.uniform(0.1, 0.45))
     z_ref = float(np.median(curve[:, 2]))
-    drawn = rng.choice(_THREAD_COLOURS)
-    thread_rgb = _hsv_to_rgb(*(thread_hsv if low_contrast else drawn))
+    drawn = rng.choice(_THREAD_COLOURS)              # drawn either way: the later draws stay the same
+    thread_rgb = _hsv_to_rgb(*(drawn if thread_hsv is None else thread_hsv))
     thread_rgb = np.clip(thread_rgb * rng.uniform(0.8, 1.2), 0, 1)
     thread_spec = rng.uniform(0.05, 0.4)
 

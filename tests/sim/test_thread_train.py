@@ -10,6 +10,7 @@ import pytest
 
 from core.perception.thread_seg import load_thread_segmenter
 from core.training import thread_eval
+from core.training.thread_data import is_low_contrast
 from core.training.thread import ridge_centres
 from server.cli import main
 
@@ -67,3 +68,11 @@ def test_ridge_centres_find_a_thin_line_and_not_the_smooth_shading_around_it():
     near = cv2.dilate(curve, np.ones((7, 7), np.uint8)) > 0
     assert len(centres) >= 0.009 * H * W
     assert near[centres[:, 0], centres[:, 1]].mean() > 0.9
+
+
+def test_low_contrast_seeds_are_a_fixed_growing_subset():
+    picked = {f: {s for s in range(200) if is_low_contrast(s, f)} for f in (0.0, 0.3, 0.6, 1.0)}
+    assert picked[0.0] == set() and picked[1.0] == set(range(200))
+    assert picked[0.3] <= picked[0.6] and 40 <= len(picked[0.3]) <= 80
+    with pytest.raises(ValueError, match="probability"):
+        is_low_contrast(1, 1.2)

@@ -112,13 +112,3 @@ def test_low_contrast_option_moves_only_the_tissue_next_to_the_thread_colour():
                 gaps[lc].append(_hue_gap(thread, tissue))
     assert len(gaps[True]) >= 4
     assert np.median(gaps[True]) < 35 and np.median(gaps[False]) > 60
-
-
-def test_low_contrast_seeds_are_a_fixed_growing_subset():
-    from core.training.thread_data import is_low_contrast
-
-    picked = {f: {s for s in range(200) if is_low_contrast(s, f)} for f in (0.0, 0.3, 0.6, 1.0)}
-    assert picked[0.0] == set() and picked[1.0] == set(range(200))
-    assert picked[0.3] <= picked[0.6] and 40 <= len(picked[0.3]) <= 80
-    with pytest.raises(ValueError, match="probability"):
-        is_low_contrast(1, 1.2)

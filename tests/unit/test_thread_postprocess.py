@@ -49,12 +49,10 @@ def test_fragments_of_one_thread_count_together_when_linked():
     assert not (linked & ~m).any()                                  # the mask is never grown
 
 
-
 def test_the_group_filter_can_never_delete_the_smallest_thread():
     """The largest minimum group size validation may choose is at most half the mask of the
-    smallest thread of the task (110 mm, 0.2 mm thick, as far as the generator places it): such a
-    thread found whole always survives the filter, and so does the larger half of one found in two
-    pieces, gaps aside (800 px, once on the grid, could delete a thread found whole)."""
+    smallest thread of the task (110 mm, 0.2 mm thick, as far as the generator places it), so
+    such a thread found whole always survives the filter (800 px, once on the grid, fails this)."""
     from core.sim.thread_images import render_thread_sample
     from core.training.thread_eval import MIN_COMPONENTS_PX
 

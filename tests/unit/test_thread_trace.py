@@ -148,7 +148,6 @@ def test_a_crossing_broken_on_both_strands_is_walked_through_the_loop():
     assert np.diff(arc[np.unique(idx)]).max() < 10.0                # no stretch skipped: the loop is in it
 
 
-
 def test_a_tip_fragment_clicked_near_its_inner_end_still_starts_the_whole_thread():
     """A segmentation that found the first ~10 px of the thread apart from the rest (as on a
     low-contrast tip): the skeleton end nearest a click 9 px from the tip is the fragment's inner
