@@ -8,7 +8,10 @@ the sequence off the mask's skeleton:
 2. cut the graph into *branches* between end points and junctions; junction pixels closer than
    ``merge_px`` (the two Y-junctions a shallow crossing leaves) are one junction; short spurs
    are pruned;
-3. walk from the end point nearest the click (if that walk covers under ``min_walk_px`` — a
+3. make crossings the mask broke beside their junction whole again (a three-arm junction and a
+   loose end heading for it within ``cross_gap_px``, or four loose ends about one point: one
+   junction of four arms), so a loop is not skipped;
+4. walk from the end point nearest the click (if that walk covers under ``min_walk_px`` — a
    fragment of a thread broken near its tip — from whichever end within ``max_click_px`` walks
    farthest), and at every junction leave along the unused
    branch whose direction continues the incoming one best (a crossing is passed straight
@@ -17,7 +20,7 @@ the sequence off the mask's skeleton:
    no end does, into a branch, split there (a crossing where both strands broke on one side and
    joined on the other: of that bend's two arms, the walk takes the one the better pairing of the
    two loose ends with the two arms gives it);
-4. resample the walked polyline at ``step_px`` (1 px) arc length, smooth it along the sequence
+5. resample the walked polyline at ``step_px`` (1 px) arc length, smooth it along the sequence
    (Gaussian, ``smooth_px``), move every point across the thread to the centroid of the
    (bilinearly sampled) mask for a sub-pixel centre line (away from junctions), and extend both
    ends to where the mask ends, less its half width (the skeleton stops short of the ends).
@@ -76,6 +79,7 @@ class TraceConfig:
     max_turn: float = np.deg2rad(70.0)   #: sharpest turn accepted at a junction
     max_gap_px: float = 40.0     #: largest break bridged at a dead end (px)
     max_gap_turn: float = np.deg2rad(55.0)
+    cross_gap_px: float = 20.0   #: a loose end this close to a three-arm junction, heading for it, is its broken fourth arm (11–19 px on U-Net masks)
     max_hole_px: int = 12        #: holes in the mask up to this area (px) are filled first
     step_px: float = 1.0         #: resampling step along the sequence
     smooth_px: float = 2.0       #: Gaussian σ of the smoothing along the sequence (in steps)
@@ -240,7 +244,7 @@ def _walk(branches: list[_Branch], start_node: int, cfg: TraceConfig) -> tuple[l
     −cos between outgoing directions); a walk entering by one arm leaves by its partner. At odd
     junctions the unused arm that best continues the incoming direction is taken.
     """
-    branches = list(branches)
+    branches = [_Branch(a=b.a, b=b.b, pts=b.pts) for b in branches]   # the joins below re-label copies
     incident: dict[int, list[tuple[_Branch, bool]]] = {}
     for br in branches:
         incident.setdefault(br.a, []).append((br, False))
@@ -249,6 +253,7 @@ def _walk(branches: list[_Branch], start_node: int, cfg: TraceConfig) -> tuple[l
     for arms in incident.values():
         for b, r in arms:
             out_dir[id(b), r] = _direction(b.pts[::-1] if r else b.pts, cfg.dir_px)
+    _join_broken_crossings(incident, out_dir, start_node, cfg)
     partner: dict[tuple[int, bool], tuple[_Branch, bool]] = {}
     for node, arms in incident.items():
         if len(arms) < 4 or len(arms) % 2 or len(arms) > 8:
@@ -305,6 +310,76 @@ def _walk(branches: list[_Branch], start_node: int, cfg: TraceConfig) -> tuple[l
         gaps += 1
         junction_pieces.append(len(pieces))
         br, rev = b, r
+
+
+def _join_broken_crossings(incident: dict, out_dir: dict, start_node: int, cfg: TraceConfig) -> None:
+    """Make crossings whose mask broke near them whole again, in place, so the crossing pairing
+    applies (walked as they are, the thread skips a strand: a loop lost).
+
+    Both strands broken: four loose ends within ``cross_gap_px`` of each other and of their
+    centroid, each heading for it, become the arms of one new junction. One strand broken: a
+    three-arm junction and, ``cross_gap_px`` away or less, a loose end whose strand heads for it;
+    that end (the nearest; never ``start_node``, the tip; never one of two ends that face each
+    other best, a plain break the walk bridges) becomes the junction's fourth arm. A branch is joined
+    by re-labelling its end node."""
+    c_min = np.cos(cfg.max_gap_turn)
+
+    def end_px(n: int) -> np.ndarray:
+        b, r = incident[n][0]
+        return (b.pts[-1] if r else b.pts[0]).astype(float)
+
+    def heads_for(n: int, centre) -> bool:
+        gap = centre - end_px(n)
+        d = float(np.hypot(*gap))
+        b, r = incident[n][0]
+        return d < 4.0 or float(-out_dir[id(b), r] @ gap) / d >= c_min   # within 4 px: already there
+
+    def attach(n: int, node: int) -> None:
+        b, r = incident.pop(n)[0]
+        if r:
+            b.b = node
+        else:
+            b.a = node
+        incident.setdefault(node, []).append((b, r))
+
+    def loose() -> list[int]:
+        return [n for n, arms in incident.items() if len(arms) == 1 and n != start_node]
+
+    # a crossing where all four arms broke: four loose ends about one point, each heading for it
+    for n in loose():
+        if n not in incident:
+            continue
+        group = [m for m in loose() if np.hypot(*(end_px(m) - end_px(n))) <= cfg.cross_gap_px]
+        if len(group) != 4:
+            continue
+        centre = np.mean([end_px(m) for m in group], axis=0)
+        if all(np.hypot(*(end_px(m) - centre)) <= cfg.cross_gap_px and heads_for(m, centre) for m in group):
+            node = max(incident) + 1
+            for m in group:
+                attach(m, node)
+    # one strand broken at the crossing; a loose end facing another one (the two sides of a
+    # plain break, which the walk bridges) is not that strand
+    def facing(n: int, m: int) -> float:
+        """d / (cos_n·cos_m)² of two loose ends that head for each other (inf if they do not)."""
+        gap = end_px(m) - end_px(n)
+        d = float(np.hypot(*gap))
+        if m == n or d > cfg.cross_gap_px:
+            return np.inf
+        if d < 4.0:
+            return d
+        (bn, rn), (bm, rm) = incident[n][0], incident[m][0]
+        cn, cm = float(-out_dir[id(bn), rn] @ gap) / d, float(out_dir[id(bm), rm] @ gap) / d
+        return d / (cn * cm) ** 2 if min(cn, cm) >= c_min else np.inf
+
+    ends = loose()
+    best_facing = {n: min(ends, key=lambda m: facing(n, m)) for n in ends}
+    plain = {n for n in ends if np.isfinite(facing(n, best_facing[n])) and best_facing[best_facing[n]] == n}
+    for node in [n for n, arms in incident.items() if len(arms) == 3]:
+        centre = np.mean([(b.pts[-1] if r else b.pts[0]) for b, r in incident[node]], axis=0)
+        near = [(float(np.hypot(*(centre - end_px(n)))), n) for n in loose() if n not in plain]
+        near = sorted((d, n) for d, n in near if d <= cfg.cross_gap_px and heads_for(n, centre))
+        if near:
+            attach(near[0][1], node)
 
 
 def _gap_landing(branches: list[_Branch], tail: np.ndarray, incoming: np.ndarray,

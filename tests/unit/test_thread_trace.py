@@ -166,3 +166,40 @@ def test_a_tip_fragment_clicked_near_its_inner_end_still_starts_the_whole_thread
     t = trace_thread(broken, click)
     assert np.linalg.norm(t.pixels[0] - truth[0]) < 2.0                  # tip first
     assert t.n_gaps == 1 and abs(t.length_px - full.length_px) < 5.0     # the whole thread, once
+
+
+def _crossing(P):
+    """Projected centre line, arc length (px), and the sample indices of the crossing's two passes."""
+    truth = CAMERA.project(P)
+    far = np.abs(np.arange(len(P))[:, None] - np.arange(len(P))[None]) > 100
+    d = np.where(far, np.linalg.norm(truth[:, None] - truth[None], axis=2), np.inf)
+    i, j = sorted(np.unravel_index(np.argmin(d), d.shape))
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(truth, axis=0), axis=1))])
+    return truth, arc, i, j
+
+
+@pytest.mark.parametrize("holes", [
+    [(1, -6.0, 2.5)],                     # the second pass broken just before the crossing
+    [(0, 6.0, 2.5)],                      # the first pass broken just after it
+    [(0, -6.0, 2.5)],                     # … just before it
+    [(0, 0.0, 4.0)],                      # the whole crossing erased: four loose ends
+    [(1, -6.0, 2.5), (0, -12.0, 2.5)],    # and the first pass broken 12 px before it (a plain break)
+], ids=["second-before", "first-after", "first-before", "erased", "plus-plain-break"])
+def test_a_crossing_broken_next_to_its_junction_keeps_its_loop(holes):
+    """A U-Net mask that loses a few pixels of a strand beside a shallow crossing (held-out bench
+    threads 1000201, 1000204, 1000205) leaves a three-arm junction and a loose end, or four loose
+    ends: the walk went straight on and lost the loop (15–20 % of the thread; every case here
+    failed so before). The trace must go round it. Seed 1 crosses itself at 42°."""
+    P, thick, _ = synth_curve(1, "one_crossing", 0.11)
+    truth, arc, i, j = _crossing(P)
+    mask = draw_mask(P, thick)
+    yy, xx = np.mgrid[0:mask.shape[0], 0:mask.shape[1]]
+    for which, offset, radius in holes:
+        k = (i, j)[which]
+        c = truth[int(np.searchsorted(arc, arc[k] + offset))]
+        mask[(xx - c[0]) ** 2 + (yy - c[1]) ** 2 <= radius**2] = False
+    trace = trace_thread(mask, truth[0] + 5.0)
+    idx, dist = _follow(trace.pixels, truth)
+    assert abs(trace.length_px - arc[-1]) < 0.02 * arc[-1]
+    assert idx[-1] >= len(truth) - 40 and np.median(dist) < 0.6
+    assert np.diff(arc[np.unique(idx)]).max() < 12.0                # no stretch skipped: the loop is in it
