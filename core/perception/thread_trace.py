@@ -15,7 +15,8 @@ the sequence off the mask's skeleton:
    fragment of a thread broken near its tip — from whichever end within ``max_click_px`` walks
    farthest), and at every junction leave along the unused
    branch whose direction continues the incoming one best (a crossing is passed straight
-   through, so the sequence visits it twice); at a dead end, jump a gap of up to ``max_gap_px``
+   through, so the sequence visits it twice; the last unused arm of a crossing is taken whatever
+   the turn, the way out of a tight loop); at a dead end, jump a gap of up to ``max_gap_px``
    to a branch end that continues the direction (a segmentation that broke the thread) or, when
    no end does, into a branch, split there (a crossing where both strands broke on one side and
    joined on the other: of that bend's two arms, the walk takes the one the better pairing of the
@@ -279,7 +280,11 @@ def _walk(branches: list[_Branch], start_node: int, cfg: TraceConfig) -> tuple[l
         arriving = (id(br), not rev)        # the arm of ``here`` we arrived by
         incoming = -out_dir.get(arriving, -_direction(pts[::-1], cfg.dir_px))
         nxt = partner.get(arriving)
-        if nxt is not None and not nxt[0].used and float(incoming @ out_dir[id(nxt[0]), nxt[1]]) > np.cos(cfg.max_turn):
+        # the crossing's partner arm, if the turn is plausible — or whatever the turn when it is the
+        # last unused arm there (the way out of a tight loop, whose chord directions bend its arms)
+        if nxt is not None and not nxt[0].used and (
+                float(incoming @ out_dir[id(nxt[0]), nxt[1]]) > np.cos(cfg.max_turn)
+                or all(b.used for b, _ in incident[here] if b is not nxt[0])):
             junction_pieces.append(len(pieces))
             br, rev = nxt
             continue

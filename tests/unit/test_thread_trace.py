@@ -10,7 +10,8 @@ from core.perception.thread_trace import ThreadTrace, trace_stereo, trace_thread
 from tests.unit._thread_curves import CAMERA, draw_mask, synth_curve
 
 CASES = [("curved", 0.11, 0), ("curved", 0.19, 1), ("one_crossing", 0.11, 0), ("one_crossing", 0.19, 1),
-         ("two_crossings", 0.11, 0), ("two_crossings", 0.19, 0)]
+         ("two_crossings", 0.11, 0), ("two_crossings", 0.19, 0),
+         ("two_crossings", 0.11, 2)]      # a tight loop whose way out turns more than max_turn (was cut short)
 
 
 def _follow(trace_px: np.ndarray, truth_px: np.ndarray, window: int = 60) -> tuple[np.ndarray, np.ndarray]:
