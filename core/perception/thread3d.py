@@ -34,6 +34,11 @@ literal φ̂ = φ. The naive same-index pairing the paper compares against (Tabl
 The chain Dijkstra returns is one candidate per (visited) key point; with ``cluster_mean`` each is
 replaced by the mean of its key point's candidates within Υ of it (the clustering sphere of
 eq. 8 used once more, to average out which of the close candidates the path happened to take).
+Where the chain's disparity then lies within ``snap_px`` (1 px) of the same-row pairing's at
+φ̂ — the chain confirms that pairing — the latter, exact one is taken: eq. 5's ±σ spread,
+which the path and the mean only average down, left depth errors of tenths of a mm correlated
+along the thread (a slope at the grasp point: the jaw's x-axis up to 18° off on the bench; 7°
+with it). Elsewhere (a crossing, a stretch along the rows) the chain's own pairing stays.
 Each still carries the
 disparity noise of sub-pixel centre lines (≈ 0.15 px, i.e. ≈ 0.4 mm of depth at 100 mm), whose
 zig-zag lengthens the thread by several mm. Assent therefore lifts the *left sequence* to 3D
@@ -85,6 +90,7 @@ class SSPConfig:
     weight_floor: float = 0.02  #: disparity weight t_v² + floor (a row pins a match by |t_v|)
     surface_degree: int = 2     #: degree of the disparity polynomial d(u, v) under the residual smoothing
     cluster_mean: bool = True   #: replace each chosen candidate by the mean of its key's candidates within Υ
+    snap_px: float = 1.0        #: a chosen disparity within this of the same-row pairing's takes the latter (px); 0: off
     end_keys: int = 5           #: the chain may begin/end on any of this many key points at each end
 
 
@@ -211,8 +217,9 @@ def align_sequences(L: np.ndarray, R: np.ndarray, band: int = 40, stride: int = 
 
 
 def ssp_candidates(camera: StereoCameraModel, L: np.ndarray, R: np.ndarray, cfg: SSPConfig,
-                   rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Key points φ (px), the sampled right numbers sp (K×9, eq. 5) and candidates ᶜX_{φ,i_s} (K·9×3)."""
+                   rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Key points φ (px), the centres φ̂ of eq. 5's sampling (K, px), the sampled right numbers sp
+    (K×9) and candidates ᶜX_{φ,i_s} (K·9×3)."""
     phi = np.arange(0, len(L), cfg.key_step)
     if phi[-1] != len(L) - 1:
         phi = np.append(phi, len(L) - 1)
@@ -232,7 +239,7 @@ def ssp_candidates(camera: StereoCameraModel, L: np.ndarray, R: np.ndarray, cfg:
     sp = np.clip(sp, 0.0, len(R) - 1.0)
     right = _interp(R, sp).reshape(-1, 2)
     left = np.repeat(L[phi], cfg.n_samples, axis=0)
-    return phi, sp, triangulate(camera, left, right)
+    return phi, centre, sp, triangulate(camera, left, right)
 
 
 def reconstruct(camera: StereoCameraModel, left_px: np.ndarray, right_px: np.ndarray,
@@ -244,12 +251,13 @@ def reconstruct(camera: StereoCameraModel, left_px: np.ndarray, right_px: np.nda
     cfg = cfg or SSPConfig()
     rng = np.random.default_rng(rng)
     L, R = _check(left_px, right_px, cfg)
-    phi, _, X = ssp_candidates(camera, L, R, cfg, rng)
+    phi, centre, _, X = ssp_candidates(camera, L, R, cfg, rng)
+    d_row = L[phi, 0] - _interp(R, centre)[:, 0] if cfg.align == "epipolar" and cfg.snap_px > 0 else None
     try:
-        return _shortest_chain(camera, L, phi, X, cfg)
+        return _shortest_chain(camera, L, phi, X, cfg, d_row)
     except _NoChain:
         try:
-            return _shortest_chain(camera, L, phi, X, replace(cfg, TS=2 * cfg.TS))
+            return _shortest_chain(camera, L, phi, X, replace(cfg, TS=2 * cfg.TS), d_row)
         except _NoChain:
             raise ValueError(f"no chain of candidates links the tip to the far end within TS = {2 * cfg.TS * 1e3:.1f} "
                              "mm: the sequences do not describe one continuous thread") from None
@@ -260,7 +268,7 @@ class _NoChain(Exception):
 
 
 def _shortest_chain(camera: StereoCameraModel, L: np.ndarray, phi: np.ndarray, X: np.ndarray,
-                    cfg: SSPConfig) -> Thread3D:
+                    cfg: SSPConfig, d_row: np.ndarray | None = None) -> Thread3D:
     n = cfg.n_samples
     K = len(phi)
     ok = np.isfinite(X).all(axis=1)
@@ -302,6 +310,12 @@ def _shortest_chain(camera: StereoCameraModel, L: np.ndarray, phi: np.ndarray, X
         near = np.linalg.norm(C - pts[:, None, :], axis=2) <= cfg.radius
         near &= np.isfinite(C).all(axis=2)
         pts = np.nansum(np.where(near[..., None], C, 0.0), axis=1) / near.sum(axis=1, keepdims=True)
+    if d_row is not None:
+        # the chain confirmed the same-row pairing here: take its exact disparity, without the
+        # ±σ spread of eq. 5's samples (which the chain and the cluster mean only average down)
+        d = camera.disparity_from_depth(pts[:, 2])
+        snap = np.abs(d_row[path // n] - d) <= cfg.snap_px
+        pts[snap] = camera.backproject(L[phi[path // n][snap]], camera.depth_from_disparity(d_row[path // n][snap]))
     chain = Thread3D(points=pts, key_index=phi[path // n].astype(float), candidates=X, n_key=K)
     if cfg.depth_sigma <= 0:
         return chain

@@ -112,3 +112,21 @@ def test_mismatched_or_bad_sequences_are_refused():
         reconstruct(CAMERA, bad, R)
     with pytest.raises(ValueError, match="align"):
         reconstruct(CAMERA, L, R, replace(SSPConfig(), align="sideways"))
+
+
+def test_where_the_chain_confirms_the_same_row_pairing_its_depth_is_that_pairing_s():
+    """Eq. 5 samples nine right pixels ±σ around the same-row one; the chain and the cluster mean
+    only average that spread down, leaving depth errors of a few tenths of a mm that are correlated
+    along the thread (the jaw's x-axis took them as a slope: up to 18° on the bench). With the
+    same-row disparity taken where the chain agrees with it within ``snap_px``, the reconstructed
+    points lie within 0.15 mm (median) of the true curve on each of nine traced threads (0.09–0.39
+    mm without)."""
+    for shape, length, seed in [("curved", 0.11, 1), ("curved", 0.19, 2), ("one_crossing", 0.11, 1),
+                                ("one_crossing", 0.19, 1), ("two_crossings", 0.11, 0), ("two_crossings", 0.19, 0),
+                                ("curved", 0.11, 4), ("one_crossing", 0.19, 5), ("two_crossings", 0.19, 6)]:
+        P, thick, _ = synth_curve(seed, shape, length)
+        left, right = trace_stereo(draw_mask(P, thick), draw_mask(P, thick, right=True),
+                                   CAMERA.project(P[:1])[0], camera=CAMERA)
+        T = reconstruct(CAMERA, left.pixels, right.pixels)
+        d = np.min(np.linalg.norm(T.points[:, None, :] - P[None, ::2, :], axis=2), axis=1)
+        assert np.median(d) < 0.00015 and np.percentile(d, 95) < 0.0006, (shape, length, seed)
