@@ -90,7 +90,8 @@ class SSPConfig:
     weight_floor: float = 0.02  #: disparity weight t_v² + floor (a row pins a match by |t_v|)
     surface_degree: int = 2     #: degree of the disparity polynomial d(u, v) under the residual smoothing
     cluster_mean: bool = True   #: replace each chosen candidate by the mean of its key's candidates within Υ
-    snap_px: float = 1.0        #: a chosen disparity within this of the same-row pairing's takes the latter (px); 0: off
+    snap_px: float = 1.0        #: a chain disparity within this of the same-row pairing's takes the
+                                #: latter (px); 0: off
     end_keys: int = 5           #: the chain may begin/end on any of this many key points at each end
 
 

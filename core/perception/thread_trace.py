@@ -80,7 +80,8 @@ class TraceConfig:
     max_turn: float = np.deg2rad(70.0)   #: sharpest turn accepted at a junction
     max_gap_px: float = 40.0     #: largest break bridged at a dead end (px)
     max_gap_turn: float = np.deg2rad(55.0)
-    cross_gap_px: float = 20.0   #: a loose end this close to a three-arm junction, heading for it, is its broken fourth arm (11–19 px on U-Net masks)
+    cross_gap_px: float = 20.0   #: a loose end this close to a three-arm junction, heading for it, is its
+                                 #: broken fourth arm (11–19 px on the bench's U-Net masks)
     max_hole_px: int = 12        #: holes in the mask up to this area (px) are filled first
     step_px: float = 1.0         #: resampling step along the sequence
     smooth_px: float = 2.0       #: Gaussian σ of the smoothing along the sequence (in steps)
@@ -317,6 +318,9 @@ def _walk(branches: list[_Branch], start_node: int, cfg: TraceConfig) -> tuple[l
         br, rev = b, r
 
 
+_THERE_PX = 4.0   #: an end this close to a point is at it, whichever way it heads
+
+
 def _join_broken_crossings(incident: dict, out_dir: dict, start_node: int, cfg: TraceConfig) -> None:
     """Make crossings whose mask broke near them whole again, in place, so the crossing pairing
     applies (walked as they are, the thread skips a strand: a loop lost).
@@ -325,8 +329,8 @@ def _join_broken_crossings(incident: dict, out_dir: dict, start_node: int, cfg: 
     centroid, each heading for it, become the arms of one new junction. One strand broken: a
     three-arm junction and, ``cross_gap_px`` away or less, a loose end whose strand heads for it;
     that end (the nearest; never ``start_node``, the tip; never one of two ends that face each
-    other best, a plain break the walk bridges) becomes the junction's fourth arm. A branch is joined
-    by re-labelling its end node."""
+    other best, a plain break the walk bridges) becomes the junction's fourth arm. A branch is
+    joined by re-labelling its end node."""
     c_min = np.cos(cfg.max_gap_turn)
 
     def end_px(n: int) -> np.ndarray:
@@ -337,7 +341,7 @@ def _join_broken_crossings(incident: dict, out_dir: dict, start_node: int, cfg: 
         gap = centre - end_px(n)
         d = float(np.hypot(*gap))
         b, r = incident[n][0]
-        return d < 4.0 or float(-out_dir[id(b), r] @ gap) / d >= c_min   # within 4 px: already there
+        return d < _THERE_PX or float(-out_dir[id(b), r] @ gap) / d >= c_min
 
     def attach(n: int, node: int) -> None:
         b, r = incident.pop(n)[0]
@@ -370,7 +374,7 @@ def _join_broken_crossings(incident: dict, out_dir: dict, start_node: int, cfg: 
         d = float(np.hypot(*gap))
         if m == n or d > cfg.cross_gap_px:
             return np.inf
-        if d < 4.0:
+        if d < _THERE_PX:
             return d
         (bn, rn), (bm, rm) = incident[n][0], incident[m][0]
         cn, cm = float(-out_dir[id(bn), rn] @ gap) / d, float(out_dir[id(bm), rm] @ gap) / d
