@@ -333,9 +333,12 @@ def _join_broken_crossings(incident: dict, out_dir: dict, start_node: int, cfg: 
     joined by re-labelling its end node."""
     c_min = np.cos(cfg.max_gap_turn)
 
-    def end_px(n: int) -> np.ndarray:
-        b, r = incident[n][0]
+    def arm_px(b: _Branch, r: bool) -> np.ndarray:
+        """The pixel where arm (b, r) meets its node."""
         return (b.pts[-1] if r else b.pts[0]).astype(float)
+
+    def end_px(n: int) -> np.ndarray:
+        return arm_px(*incident[n][0])
 
     def heads_for(n: int, centre) -> bool:
         gap = centre - end_px(n)
@@ -384,7 +387,7 @@ def _join_broken_crossings(incident: dict, out_dir: dict, start_node: int, cfg: 
     best_facing = {n: min(ends, key=lambda m: facing(n, m)) for n in ends}
     plain = {n for n in ends if np.isfinite(facing(n, best_facing[n])) and best_facing[best_facing[n]] == n}
     for node in [n for n, arms in incident.items() if len(arms) == 3]:
-        centre = np.mean([(b.pts[-1] if r else b.pts[0]) for b, r in incident[node]], axis=0)
+        centre = np.mean([arm_px(b, r) for b, r in incident[node]], axis=0)
         near = [(float(np.hypot(*(centre - end_px(n)))), n) for n in loose() if n not in plain]
         near = sorted((d, n) for d, n in near if d <= cfg.cross_gap_px and heads_for(n, centre))
         if near:
