@@ -59,6 +59,9 @@ DEPTH_RANGE = (0.060, 0.150)      # m, thread points from the camera
 DIAMETER_RANGE = (0.0002, 0.0004)  # m
 CURVE_STEP = 0.00025               # m, spacing of ThreadSample.curve
 _MARGIN_PX = 16.0
+#: The tissue kinds of the texture, and how often each is drawn.
+TISSUES = ("mucosa", "muscle", "fat", "phantom")
+TISSUE_P = (0.35, 0.3, 0.15, 0.2)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -71,7 +74,8 @@ class ThreadSample:
     each curve point, pointing towards the camera.  tip_left, tip_right: (u, v) pixels of the
     cut tip (curve[0]) in each image.  index_left, index_right: H×W int32, index into ``curve``
     of the visible (top) strand at each mask pixel, −1 elsewhere.  crossings: K×2 arc lengths
-    (m from the tip) of the lower and the upper strand at each self-crossing.
+    (m from the tip) of the lower and the upper strand at each self-crossing.  tissue: the
+    background's kind, one of :data:`TISSUES`.
     """
 
     seed: int
@@ -91,6 +95,7 @@ class ThreadSample:
     index_right: np.ndarray
     crossings: np.ndarray
     distractors: tuple[str, ...]
+    tissue: str
 
     @property
     def n_crossings(self) -> int:
@@ -356,15 +361,32 @@ _THREAD_COLOURS = np.array([[270, 0.6, 0.45], [220, 0.8, 0.5], [0, 0.0, 0.08], [
                             [250, 0.5, 0.25]])
 
 
+def _tissue_kind(u: float, tissues: tuple[str, ...] | None) -> str:
+    """The kind that the uniform draw ``u`` ∈ [0, 1) picks from :data:`TISSUES` with
+    :data:`TISSUE_P`. With ``tissues``, a pick among them is kept, and a pick outside them is
+    replaced by one of them, drawn with the renormalised probabilities from where ``u`` lies within
+    the pick's interval — so each allowed kind comes with probability p_k / Σ p_allowed."""
+    cdf = np.concatenate([[0.0], np.cumsum(TISSUE_P)])
+    i = min(int(np.searchsorted(cdf, u, side="right")) - 1, len(TISSUES) - 1)
+    if tissues is None or TISSUES[i] in tissues:
+        return TISSUES[i]
+    kinds = [k for k in TISSUES if k in tissues]
+    sub = np.cumsum([TISSUE_P[TISSUES.index(k)] for k in kinds])
+    w = (u - cdf[i]) / (cdf[i + 1] - cdf[i])
+    return kinds[min(int(np.searchsorted(sub / sub[-1], w, side="right")), len(kinds) - 1)]
+
+
 def _random_texture(rng: np.random.Generator, x0: float, y0: float, x1: float, y1: float,
-                    near: tuple[float, float] | None = None) -> _Texture:
-    """A tissue albedo + wetness map; ``near`` = (hue °, saturation) forces a phantom of about that
-    colour (hue ± 20°, saturation ± 0.15), the draws from ``rng`` staying the same."""
+                    near: tuple[float, float] | None = None,
+                    tissues: tuple[str, ...] | None = None) -> tuple[_Texture, str]:
+    """A tissue albedo + wetness map and its kind; ``near`` = (hue °, saturation) forces a phantom of
+    about that colour (hue ± 20°, saturation ± 0.15), the draws from ``rng`` staying the same;
+    ``tissues`` restricts the kind drawn to those (see :func:`_tissue_kind`)."""
     res = 0.0001
     W = int(np.ceil((x1 - x0) / res)) + 2
     H = int(np.ceil((y1 - y0) / res)) + 2
     shape = (H, W)
-    kind = rng.choice(["mucosa", "muscle", "fat", "phantom"], p=[0.35, 0.3, 0.15, 0.2])
+    kind = _tissue_kind(float(rng.random()), tissues)
     hue = {"mucosa": rng.uniform(345, 375), "muscle": rng.uniform(350, 370), "fat": rng.uniform(25, 45),
            "phantom": rng.uniform(0, 360)}[kind] % 360
     sat = rng.uniform(0.25, 0.55) if kind == "fat" else rng.uniform(0.35, 0.8)
@@ -406,7 +428,8 @@ def _random_texture(rng: np.random.Generator, x0: float, y0: float, x1: float, y
     vessel = np.array([0.45, 0.05, 0.12]) * rng.uniform(0.5, 1.0)
     rgb = rgb * (1 - canvas[..., None]) + vessel[None, None] * canvas[..., None]
     wet = np.clip(rng.uniform(0.2, 0.8) + 0.8 * _noise(rng, shape, span / rng.uniform(0.003, 0.01)), 0, 1)
-    return _Texture(rgb=np.clip(rgb, 0, 1).astype(np.float32), wet=wet.astype(np.float32), x0=x0, y0=y0, res=res)
+    return _Texture(rgb=np.clip(rgb, 0, 1).astype(np.float32), wet=wet.astype(np.float32), x0=x0, y0=y0,
+                    res=res), kind
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -529,6 +552,7 @@ def _needle(rng, surface: _Surface, thread_xy: np.ndarray, view_xy: tuple[np.nda
 
 def render_thread_sample(seed: int, *, shape: str = "curved", length: float = 0.11,
                          diameter: float | None = None, distractors: bool = True, low_contrast: bool = False,
+                         tissues: tuple[str, ...] | None = None,
                          camera: StereoCameraModel = DEFAULT_CAMERA) -> ThreadSample:
     """Render one stereo thread scene, deterministic in (seed, shape, length, options).
 
@@ -542,6 +566,11 @@ def render_thread_sample(seed: int, *, shape: str = "curved", length: float = 0.
             colour (hue within about 20°, saturation within 0.15) — the rare case the segmentation
             misses; the thread's colour is drawn apart (seed only), every other draw (curve,
             surface, vessels, light, distractors) is as without it, so the masks are the same.
+        tissues: kinds of :data:`TISSUES` the background may be (None: all). The kind comes from
+            the same draw, so ``tissues`` holding the seed's own kind changes nothing; otherwise
+            the curve, surface and masks are the seed's and the texture (and, where the fibres
+            of muscle come or go, the draws after it: light, thread colour, distractors) differ.
+            For training on some backgrounds and testing on unseen ones (paper 002, Table II).
     """
     if shape not in SHAPES:
         raise ValueError(f"shape must be one of {SHAPES}, got {shape!r}")
@@ -549,6 +578,11 @@ def render_thread_sample(seed: int, *, shape: str = "curved", length: float = 0.
         raise ValueError(f"length must be in [0.05, 0.20] m, got {length!r}")
     if diameter is not None and not (0.0001 <= diameter <= 0.0005):
         raise ValueError(f"diameter must be in [0.1, 0.5] mm (given in m), got {diameter!r}")
+    if tissues is not None:
+        tissues = tuple(tissues)
+        bad = [k for k in tissues if k not in TISSUES]
+        if bad or not tissues:
+            raise ValueError(f"tissues must be a non-empty choice of {TISSUES}, got {tissues!r}")
     length = float(length)
     rng = _seed_rng(seed, shape, length)
     dia = float(diameter) if diameter is not None else float(rng.uniform(*DIAMETER_RANGE))
@@ -577,9 +611,10 @@ def render_thread_sample(seed: int, *, shape: str = "curved", length: float = 0.
     # low contrast: the thread's colour from a draw of its own, the tissue's next to it
     thread_hsv = (_THREAD_COLOURS[int(np.random.default_rng([int(seed), 11]).integers(len(_THREAD_COLOURS)))]
                   if low_contrast else None)
-    tex = _random_texture(rng, allP[:, 0].min() - 0.002, allP[:, 1].min() - 0.002,
-                          allP[:, 0].max() + 0.002, allP[:, 1].max() + 0.002,
-                          near=None if thread_hsv is None else (thread_hsv[0], thread_hsv[1]))
+    tex, tissue = _random_texture(rng, allP[:, 0].min() - 0.002, allP[:, 1].min() - 0.002,
+                                  allP[:, 0].max() + 0.002, allP[:, 1].max() + 0.002,
+                                  near=None if thread_hsv is None else (thread_hsv[0], thread_hsv[1]),
+                                  tissues=tissues)
     light = _Lighting(light=np.array([camera.baseline / 2 + rng.uniform(-0.004, 0.004), rng.uniform(-0.004, 0.004), 0.0]),
                       gain=rng.uniform(0.75, 1.25), ambient=rng.uniform(0.15, 0.4), shininess=rng.uniform(30, 150),
                       specular=rng.uniform(0.1, 0.5), tint=np.array([1.0, rng.uniform(0.92, 1.02), rng.uniform(0.85, 1.05)]),
@@ -645,7 +680,7 @@ def render_thread_sample(seed: int, *, shape: str = "curved", length: float = 0.
                         left=images[0], right=images[1], mask_left=masks[0], mask_right=masks[1],
                         curve=curve, normals=normals, tip_left=tips[0], tip_right=tips[1],
                         index_left=indices[0], index_right=indices[1], crossings=crossings,
-                        distractors=tuple(names))
+                        distractors=tuple(names), tissue=tissue)
 
 
 def _composite_tube(img, camera, centre, radius, albedo, spec, shininess, right, eye, light, z_ref):

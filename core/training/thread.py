@@ -88,6 +88,10 @@ def add_arguments(parser) -> None:
     parser.add_argument("--low-contrast", type=float, default=0.0,
                         help="fraction of the labelled seeds rendered on a tissue of nearly the thread's colour "
                              "(the generator's low_contrast option; the same seeds, a harder scene; default 0)")
+    parser.add_argument("--labelled-tissues", default=None,
+                        help="comma-separated background kinds (mucosa, muscle, fat, phantom) of the generated labelled "
+                             "and validation images (default: all; the unlabelled ones always have all) — for testing "
+                             "on backgrounds no label showed, as paper 002's Table II")
     parser.add_argument("--init", default=None, help="start from these weights (fine-tuning) instead of random ones")
     parser.add_argument("--save-student", action="store_true", help="also save the student as OUT.student.pt")
 
@@ -299,6 +303,9 @@ def sha256(path: Path) -> str:
 def run(args) -> int:
     torch.set_num_threads(args.threads)
     cache = Path(args.cache)
+    tissues = thread_data.parse_tissues(args.labelled_tissues)
+    if tissues and args.images:
+        raise ValueError("--labelled-tissues chooses generated images; it does not apply to --images")
     if args.images:
         labelled = _folder_pairs(Path(args.images))
         lab_desc = f"folder {args.images} ({len(labelled)} pairs)"
@@ -307,9 +314,12 @@ def run(args) -> int:
             raise ValueError("--labelled must be ≥ 1")
         lab_seeds = thread_data.seeds("labelled", args.labelled)
         hard = [s for s in lab_seeds if thread_data.is_low_contrast(s, args.low_contrast)]
-        labelled = [thread_data.load_image(s, labelled=True, cache=cache, low_contrast=s in hard) for s in lab_seeds]
+        labelled = [thread_data.load_image(s, labelled=True, cache=cache, low_contrast=s in hard, tissues=tissues)
+                    for s in lab_seeds]
         lab_desc = f"generated seeds {lab_seeds[0]}…{lab_seeds[-1]}" + (f", {len(hard)} of them low-contrast"
                                                                          if hard else "")
+        if tissues:
+            lab_desc += f", on {'/'.join(tissues)} only"
     un_seeds = thread_data.seeds("unlabelled", args.unlabelled)
     unlabelled = [thread_data.load_image(s, labelled=False, cache=cache)[0] for s in un_seeds]
     print(f"labelled: {len(labelled)} ({lab_desc}); unlabelled: {len(unlabelled)}", file=sys.stderr)
@@ -329,13 +339,15 @@ def run(args) -> int:
             "lambda_cont": args.lambda_cont, "lambda_cons": args.lambda_cons, "rampup": args.rampup, "ema": args.ema,
             "seed": args.seed, "bn_labelled_only": args.bn_labelled_only,
             "channel_shuffle": args.channel_shuffle, "student_shuffle": args.student_shuffle,
-            "ridge_crops": args.ridge_crops, "low_contrast": args.low_contrast, "init": args.init,
+            "ridge_crops": args.ridge_crops, "low_contrast": args.low_contrast,
+            "labelled_tissues": list(tissues) if tissues else "all", "init": args.init,
             "weights": "EMA teacher", "threshold": 0.5,
             "train_seconds": round(log["seconds"], 1), "command": command}
     if args.validation > 0:
         from core.training.thread_eval import select_postprocessing
 
-        meta.update(select_postprocessing(model, thread_data.seeds("validation", args.validation), cache))
+        meta.update(select_postprocessing(model, thread_data.seeds("validation", args.validation), cache,
+                                          tissues=tissues))
     save_unet(model, out, metadata=meta)
     if args.save_student:
         save_unet(student, out.with_suffix(".student.pt"), metadata={**meta, "weights": "student"})

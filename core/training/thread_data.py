@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from core.sim.thread_images import HELD_OUT_SEED_START, render_random_thread_sample
+from core.sim.thread_images import HELD_OUT_SEED_START, TISSUES, render_random_thread_sample
 
 LABELLED_START = 0
 UNLABELLED_START = 100_000
@@ -30,13 +30,16 @@ VALIDATION_END = 2 * HELD_OUT_SEED_START  # the model test's seeds start here
 DEFAULT_CACHE = Path(os.environ.get("ASSENT_DATASETS", "datasets")) / "thread"
 
 
-def load_image(seed: int, *, labelled: bool, cache: Path = DEFAULT_CACHE, low_contrast: bool = False
-               ) -> tuple[np.ndarray, np.ndarray | None]:
+def load_image(seed: int, *, labelled: bool, cache: Path = DEFAULT_CACHE, low_contrast: bool = False,
+               tissues: tuple[str, ...] | None = None) -> tuple[np.ndarray, np.ndarray | None]:
     """(H×W×3 uint8 left image, H×W bool mask or None for an unlabelled image), rendered once.
     ``low_contrast``: the seed's scene on a tissue of nearly the thread's colour (the generator's
-    training-data option), cached apart."""
+    training-data option); ``tissues``: the seed's scene on one of those background kinds (the
+    generator's option); each cached apart."""
     cache = Path(cache)
     name = f"{seed}.lc" if low_contrast else f"{seed}"
+    if tissues is not None:
+        name += ".t-" + "-".join(k for k in TISSUES if k in tissues)
     path = cache / f"{name}.npz"
     if path.exists():
         with np.load(path) as z:
@@ -44,7 +47,7 @@ def load_image(seed: int, *, labelled: bool, cache: Path = DEFAULT_CACHE, low_co
             mask = z["mask"] if (labelled and "mask" in z.files) else None
         if not labelled or mask is not None:
             return image, mask
-    s = render_random_thread_sample(int(seed), low_contrast=low_contrast)
+    s = render_random_thread_sample(int(seed), low_contrast=low_contrast, tissues=tissues)
     cache.mkdir(parents=True, exist_ok=True)
     tmp = cache / f".{name}.{os.getpid()}.npz"
     if labelled:
@@ -53,6 +56,17 @@ def load_image(seed: int, *, labelled: bool, cache: Path = DEFAULT_CACHE, low_co
         np.savez_compressed(tmp, left=s.left)
     os.replace(tmp, path)
     return s.left, (s.mask_left if labelled else None)
+
+
+def parse_tissues(text: str | None) -> tuple[str, ...] | None:
+    """``"mucosa,muscle"`` → ``("mucosa", "muscle")``; None or ``""`` → None (all kinds)."""
+    if not text:
+        return None
+    kinds = tuple(k.strip() for k in text.split(",") if k.strip())
+    bad = [k for k in kinds if k not in TISSUES]
+    if bad or not kinds:
+        raise ValueError(f"unknown tissue kind(s) {bad or text!r}: choose from {', '.join(TISSUES)}")
+    return kinds
 
 
 def is_low_contrast(seed: int, fraction: float) -> bool:

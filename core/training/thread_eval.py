@@ -35,6 +35,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--images", type=int, default=100, help="number of held-out images")
     parser.add_argument("--seed", type=int, default=thread_data.EVAL_START,
                         help=f"first held-out seed (≥ {HELD_OUT_SEED_START})")
+    parser.add_argument("--tissues", default=None,
+                        help="comma-separated background kinds (mucosa, muscle, fat, phantom) of the held-out images "
+                             "(default: all, as drawn)")
     parser.add_argument("--frangi", action="store_true", help="also evaluate the Frangi-filter baseline")
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     parser.add_argument("--cache", default=str(thread_data.DEFAULT_CACHE), help="rendered-image cache folder")
@@ -102,11 +105,11 @@ MIN_COMPONENTS_PX = (0, 25, 50, 100, 200, 400)
 LINKS_PX = (0, 2, 4, 8, 16)
 
 
-def select_postprocessing(model, seeds: list[int], cache: Path) -> dict:
+def select_postprocessing(model, seeds: list[int], cache: Path, tissues: tuple[str, ...] | None = None) -> dict:
     """The threshold, minimum group size and linking distance (from :data:`THRESHOLDS` ×
-    :data:`MIN_COMPONENTS_PX` × :data:`LINKS_PX`) with the best mean IoU on the validation ``seeds``,
-    and that IoU: ``{"threshold", "min_component_px", "link_px", "validation_iou", "validation_seeds"}``.
-    ``model``: a thread U-Net in eval mode."""
+    :data:`MIN_COMPONENTS_PX` × :data:`LINKS_PX`) with the best mean IoU on the validation ``seeds``
+    (rendered on ``tissues`` only when given), and that IoU: ``{"threshold", "min_component_px",
+    "link_px", "validation_iou", "validation_seeds"}``. ``model``: a thread U-Net in eval mode."""
     from core.perception.thread_seg import ThreadSegmenter, drop_small_components
 
     lo, hi = thread_data.VALIDATION_START, thread_data.VALIDATION_END
@@ -116,7 +119,7 @@ def select_postprocessing(model, seeds: list[int], cache: Path) -> dict:
     seg = ThreadSegmenter(model=model)
     iou = np.zeros((len(THRESHOLDS), len(MIN_COMPONENTS_PX), len(LINKS_PX)))
     for seed in progress(seeds, desc="validation"):
-        img, gt = thread_data.load_image(seed, labelled=True, cache=cache)
+        img, gt = thread_data.load_image(seed, labelled=True, cache=cache, tissues=tissues)
         p = seg.probabilities(img)
         for i, t in enumerate(THRESHOLDS):
             for j, n in enumerate(MIN_COMPONENTS_PX):
@@ -126,13 +129,14 @@ def select_postprocessing(model, seeds: list[int], cache: Path) -> dict:
     i, j, k = np.unravel_index(int(np.argmax(iou)), iou.shape)
     return {"threshold": THRESHOLDS[i], "min_component_px": MIN_COMPONENTS_PX[j], "link_px": LINKS_PX[k],
             "validation_iou": round(float(iou[i, j, k] / len(seeds)), 4),
-            "validation_seeds": f"{seeds[0]}…{seeds[-1]}"}
+            "validation_seeds": f"{seeds[0]}…{seeds[-1]}" + (f" on {'/'.join(tissues)}" if tissues else "")}
 
 
-def evaluate(segment, seeds: list[int], cache: Path, desc: str) -> tuple[dict[str, float], list[dict]]:
+def evaluate(segment, seeds: list[int], cache: Path, desc: str, tissues: tuple[str, ...] | None = None
+             ) -> tuple[dict[str, float], list[dict]]:
     scores = []
     for seed in progress(seeds, desc=desc):
-        img, gt = thread_data.load_image(seed, labelled=True, cache=cache)
+        img, gt = thread_data.load_image(seed, labelled=True, cache=cache, tissues=tissues)
         s = mask_scores(segment(img), gt)
         s["seed"] = seed
         scores.append(s)
@@ -149,15 +153,17 @@ def run(args) -> int:
         raise ValueError(f"--seed must be ≥ {HELD_OUT_SEED_START}: lower seeds are training data")
     if args.images < 1:
         raise ValueError("--images must be ≥ 1")
+    tissues = thread_data.parse_tissues(args.tissues)
     cache = Path(args.cache)
     seeds = list(range(args.seed, args.seed + args.images))
     seg = load_thread_segmenter(args.model)
-    summary, per_image = evaluate(seg, seeds, cache, "eval thread")
+    summary, per_image = evaluate(seg, seeds, cache, "eval thread", tissues)
     details = {"model": str(args.model), "metadata": seg.metadata, "seeds": f"{seeds[0]}…{seeds[-1]}",
+               "tissues": list(tissues) if tissues else "all",
                "resolution": "640×480 (full)", "per_image": per_image}
     if args.frangi:
         t = calibrate_frangi(cache)
-        f_summary, f_per_image = evaluate(lambda im: frangi_response(im) >= t, seeds, cache, "eval frangi")
+        f_summary, f_per_image = evaluate(lambda im: frangi_response(im) >= t, seeds, cache, "eval frangi", tissues)
         for k, v in f_summary.items():
             if k != "images" and "1px" not in k:
                 summary["frangi_" + k] = v
