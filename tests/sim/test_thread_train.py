@@ -19,15 +19,18 @@ def test_a_tiny_run_fits_its_labelled_crops_and_chooses_postprocessing_on_valida
     out = tmp_path / "t.pt"
     rc = main(["train", "thread", "--labelled", "2", "--unlabelled", "2", "--steps", "200", "--batch", "2",
                "--crop", "64", "--base", "8", "--depth", "3", "--lr", "0.01", "--validation", "2",
-               "--ridge-crops", "0.7", "--student-shuffle", "0.5", "--low-contrast", "1",
+               "--ridge-crops", "0.7", "--student-shuffle", "0.5", "--low-contrast", "1", "--labelled-tissues", "fat",
                "--cache", str(tmp_path / "cache"), "--out", str(out)])
     assert rc == 0
     log = json.loads(out.with_suffix(".train.json").read_text())
     meta = log["metadata"]
     assert meta["bn_labelled_only"] is True and meta["n_unlabelled"] == 2
     assert (meta["ridge_crops"], meta["student_shuffle"], meta["low_contrast"]) == (0.7, 0.5, 1.0)
-    assert meta["labelled"] == "generated seeds 0…1, 2 of them low-contrast"
-    assert meta["validation_seeds"] == "1500000…1500001"
+    assert meta["labelled"] == "generated seeds 0…1, 2 of them low-contrast, on fat only"
+    assert meta["validation_seeds"] == "1500000…1500001 on fat" and meta["labelled_tissues"] == ["fat"]
+    cached = sorted(p.name for p in (tmp_path / "cache").glob("*.npz"))
+    assert cached == ["0.lc.t-fat.npz", "1.lc.t-fat.npz", "100000.npz", "100001.npz",
+                      "1500000.t-fat.npz", "1500001.t-fat.npz"]  # labelled / validation on fat; unlabelled as drawn
     assert meta["threshold"] in thread_eval.THRESHOLDS and meta["min_component_px"] in thread_eval.MIN_COMPONENTS_PX
     assert meta["link_px"] in thread_eval.LINKS_PX
     seg = load_thread_segmenter(out)
@@ -43,6 +46,8 @@ def test_a_tiny_run_fits_its_labelled_crops_and_chooses_postprocessing_on_valida
     (["--student-shuffle", "1.5"], "--student-shuffle is a probability"),
     (["--ridge-crops", "-0.1"], "--ridge-crops is a probability"),
     (["--low-contrast", "2"], "low-contrast fraction is a probability"),
+    (["--labelled-tissues", "fat,bone"], "unknown tissue kind.*bone.*choose from mucosa, muscle, fat, phantom"),
+    (["--labelled-tissues", "fat", "--images", "."], "does not apply to --images"),
 ])
 def test_bad_arguments_are_refused_before_training(tmp_path, argv, message):
     with pytest.raises(ValueError, match=message):

@@ -6,8 +6,8 @@ import cv2
 import numpy as np
 import pytest
 
-from core.sim.thread_images import (CURVE_STEP, DEPTH_RANGE, N_CROSSINGS, SHAPES, render_random_thread_sample,
-                                    render_thread_sample)
+from core.sim.thread_images import (CURVE_STEP, DEPTH_RANGE, N_CROSSINGS, SHAPES, TISSUE_P, TISSUES, _tissue_kind,
+                                    render_random_thread_sample, render_thread_sample)
 
 CASES = [(shape, length) for shape in SHAPES for length in (0.11, 0.19)]
 
@@ -112,3 +112,43 @@ def test_low_contrast_option_moves_only_the_tissue_next_to_the_thread_colour():
                 gaps[lc].append(_hue_gap(thread, tissue))
     assert len(gaps[True]) >= 4
     assert np.median(gaps[True]) < 35 and np.median(gaps[False]) > 60
+
+
+def test_tissue_kinds_are_drawn_with_their_probabilities_and_restricted_by_renormalising():
+    """The kind a uniform draw picks: :data:`TISSUE_P` over a fine grid of draws; with ``tissues``
+    a pick inside them is kept, and the allowed kinds come with p_k / Σ p_allowed."""
+    us = (np.arange(20000) + 0.5) / 20000
+    free = [_tissue_kind(u, None) for u in us]
+    for k, p in zip(TISSUES, TISSUE_P):
+        assert abs(free.count(k) / len(us) - p) < 1e-3
+    for allowed in (("fat", "phantom"), ("mucosa", "muscle"), ("muscle",)):
+        picked = [_tissue_kind(u, allowed) for u in us]
+        assert set(picked) == set(allowed)
+        assert all(p == f for p, f in zip(picked, free) if f in allowed)  # a pick inside is kept
+        total = sum(TISSUE_P[TISSUES.index(k)] for k in allowed)
+        for k in allowed:
+            assert abs(picked.count(k) / len(us) - TISSUE_P[TISSUES.index(k)] / total) < 1e-3
+
+
+def test_tissues_option_changes_the_background_only():
+    """``tissues=`` (train on some backgrounds, test on unseen ones): the seed's own kind changes
+    nothing; another kind keeps the curve and the masks and changes the image; bad kinds are refused."""
+    changed = 0
+    for seed in range(6):
+        a = render_random_thread_sample(seed)
+        assert a.tissue in TISSUES
+        own = render_random_thread_sample(seed, tissues=(a.tissue,))
+        assert np.array_equal(own.left, a.left) and np.array_equal(own.right, a.right)
+        other = tuple(k for k in ("fat", "phantom") if k != a.tissue) if a.tissue in ("fat", "phantom") else ("fat",)
+        b = render_random_thread_sample(seed, tissues=other)
+        assert b.tissue in other
+        assert np.array_equal(a.mask_left, b.mask_left) and np.array_equal(a.mask_right, b.mask_right)
+        assert np.array_equal(a.curve, b.curve)
+        # a different texture: the tissue's median colour away from the thread moves
+        away = ~(cv2.dilate(a.mask_left.astype(np.uint8), np.ones((15, 15), np.uint8)) > 0)
+        gap = np.abs(np.median(a.left[away], axis=0) - np.median(b.left[away], axis=0)).max()
+        changed += gap > 10
+    assert changed >= 5
+    for bad in (("bone",), ()):
+        with pytest.raises(ValueError, match="tissues must be"):
+            render_thread_sample(1, tissues=bad)
