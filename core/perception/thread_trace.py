@@ -20,7 +20,8 @@ the sequence off the mask's skeleton:
    to a branch end that continues the direction (a segmentation that broke the thread) or, when
    no end does, into a branch, split there (a crossing where both strands broke on one side and
    joined on the other: of that bend's two arms, the walk takes the one the better pairing of the
-   two loose ends with the two arms gives it);
+   two loose ends with the two arms gives it); failing both, up to ``long_gap_px`` to a branch
+   end straight on, within ``long_gap_turn`` (a strand lost where it crosses a dark vessel);
 5. resample the walked polyline at ``step_px`` (1 px) arc length, smooth it along the sequence
    (Gaussian, ``smooth_px``), move every point across the thread to the centroid of the
    (bilinearly sampled) mask for a sub-pixel centre line (away from junctions), and extend both
@@ -80,6 +81,8 @@ class TraceConfig:
     max_turn: float = np.deg2rad(70.0)   #: sharpest turn accepted at a junction
     max_gap_px: float = 40.0     #: largest break bridged at a dead end (px)
     max_gap_turn: float = np.deg2rad(55.0)
+    long_gap_px: float = 80.0    #: a longer break is bridged only straight on, from end to branch end:
+    long_gap_turn: float = np.deg2rad(20.0)  #: gap and onward direction within this of the walk's
     cross_gap_px: float = 20.0   #: a loose end this close to a three-arm junction, heading for it, is its
                                  #: broken fourth arm (11–19 px on the bench's U-Net masks)
     max_hole_px: int = 12        #: holes in the mask up to this area (px) are filled first
@@ -400,15 +403,18 @@ def _gap_landing(branches: list[_Branch], tail: np.ndarray, incoming: np.ndarray
     of an unused branch within ``max_gap_px``, whose gap and onward direction (forward along the
     branch, or backward when the flag is set) both lie within ``max_gap_turn`` of ``incoming``,
     nearest and straightest first (score d / (cos_gap·cos_dir)²). Branch ends are tried first;
-    only when none qualifies, pixels inside branches. None when nothing qualifies."""
-    c_min = np.cos(cfg.max_gap_turn)
-    for interior in (False, True):
+    only when none qualifies, pixels inside branches; then, up to ``long_gap_px``, branch ends
+    straight on (gap and onward direction within ``long_gap_turn``: a strand the mask lost where it
+    crosses a dark vessel). None when nothing qualifies."""
+    for interior, reach, turn in ((False, cfg.max_gap_px, cfg.max_gap_turn), (True, cfg.max_gap_px, cfg.max_gap_turn),
+                                  (False, cfg.long_gap_px, cfg.long_gap_turn)):
+        c_min = np.cos(turn)
         best, best_score = None, np.inf
         for b in branches:
             if b.used:
                 continue
             d_all = np.hypot(*(b.pts - tail).T)
-            ok = (d_all >= 1.0) & (d_all <= cfg.max_gap_px)
+            ok = (d_all >= 1.0) & (d_all <= reach)
             ends = np.zeros(len(ok), bool)
             ends[[0, -1]] = True
             for k in np.flatnonzero(ok & (~ends if interior else ends)):

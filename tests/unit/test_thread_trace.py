@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from core.perception.thread_trace import ThreadTrace, trace_stereo, trace_thread
+from core.perception.thread_trace import ThreadTrace, TraceConfig, trace_stereo, trace_thread
 from tests.unit._thread_curves import CAMERA, draw_mask, synth_curve
 
 CASES = [("curved", 0.11, 0), ("curved", 0.19, 1), ("one_crossing", 0.11, 0), ("one_crossing", 0.19, 1),
@@ -204,3 +204,45 @@ def test_a_crossing_broken_next_to_its_junction_keeps_its_loop(holes):
     assert abs(trace.length_px - arc[-1]) < 0.02 * arc[-1]
     assert idx[-1] >= len(truth) - 40 and np.median(dist) < 0.6
     assert np.diff(arc[np.unique(idx)]).max() < 12.0                # no stretch skipped: the loop is in it
+
+
+
+def _gapped_thread(turn_deg: float, gap_px: float = 55.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A 0.3 mm thread 100 mm away: 25 mm straight, an arc turning ``turn_deg`` over 6.4 mm (55 px),
+    25 mm straight on; returns (full mask, the mask with the arc's ``gap_px`` erased, tip (u, v))."""
+    Z, thick, step = 0.1, 0.0003, 0.00002
+    arc = gap_px * Z / CAMERA.fx                      # m of arc that spans gap_px
+    turn = np.deg2rad(turn_deg)
+    s = np.arange(0.0, 0.05 + arc, step)
+    heading = np.clip((s - 0.025) / arc, 0.0, 1.0) * turn
+    x = np.cumsum(np.cos(heading)) * step - 0.025
+    y = np.cumsum(np.sin(heading)) * step - 0.004
+    P = np.stack([x, y, np.full_like(x, Z)], axis=1)
+    on_arc = (s >= 0.025) & (s <= 0.025 + arc)
+    hole = draw_mask(P[on_arc], 4 * thick)
+    full = draw_mask(P, thick)
+    return full, full & ~hole, CAMERA.project(P[:1])[0]
+
+
+@pytest.mark.parametrize("turn_deg", [0.0, 8.0])
+def test_a_long_break_straight_on_is_bridged(turn_deg):
+    """A strand the mask lost over ~60 px (as where a thread crosses a dark vessel), beyond
+    ``max_gap_px`` = 40: bridged when the thread runs straight on across it (``long_gap_px``,
+    ``long_gap_turn``), and not without that bridge."""
+    full_mask, broken, tip = _gapped_thread(turn_deg)
+    full = trace_thread(full_mask, tip)
+    t = trace_thread(broken, tip)
+    assert t.n_gaps == 1 and abs(t.length_px - full.length_px) < 3.0
+    assert np.linalg.norm(t.pixels[-1] - full.pixels[-1]) < 1.5
+    short = trace_thread(broken, tip, cfg=TraceConfig(long_gap_px=0.0))
+    assert short.n_gaps == 0 and short.length_px < 0.6 * full.length_px
+
+
+@pytest.mark.parametrize("turn_deg", [50.0, 90.0])
+def test_a_long_break_where_the_thread_turns_is_not_bridged(turn_deg):
+    """Across a long break where the thread turns, a straight-on jump could land on anything: the
+    walk stops at the break instead (the caller then sees a short thread, not a wrong one)."""
+    full_mask, broken, tip = _gapped_thread(turn_deg)
+    full = trace_thread(full_mask, tip)
+    t = trace_thread(broken, tip)
+    assert t.n_gaps == 0 and t.length_px < 0.6 * full.length_px
