@@ -81,8 +81,8 @@ class TraceConfig:
     max_turn: float = np.deg2rad(70.0)   #: sharpest turn accepted at a junction
     max_gap_px: float = 40.0     #: largest break bridged at a dead end (px)
     max_gap_turn: float = np.deg2rad(55.0)
-    long_gap_px: float = 80.0    #: a longer break is bridged only straight on, from end to branch end:
-    long_gap_turn: float = np.deg2rad(20.0)  #: gap and onward direction within this of the walk's
+    long_gap_px: float = 80.0    #: a longer break (px) is bridged only to a branch end straight on:
+    long_gap_turn: float = np.deg2rad(20.0)  #: gap and onward direction within this of the walk's direction
     cross_gap_px: float = 20.0   #: a loose end this close to a three-arm junction, heading for it, is its
                                  #: broken fourth arm (11–19 px on the bench's U-Net masks)
     max_hole_px: int = 12        #: holes in the mask up to this area (px) are filled first
