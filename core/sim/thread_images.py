@@ -75,7 +75,8 @@ class ThreadSample:
     cut tip (curve[0]) in each image.  index_left, index_right: H×W int32, index into ``curve``
     of the visible (top) strand at each mask pixel, −1 elsewhere.  crossings: K×2 arc lengths
     (m from the tip) of the lower and the upper strand at each self-crossing.  tissue: the
-    background's kind, one of :data:`TISSUES`.
+    background's kind, one of :data:`TISSUES` (with ``low_contrast`` its colour is moved next to
+    the thread's, whatever the kind).
     """
 
     seed: int
@@ -361,6 +362,19 @@ _THREAD_COLOURS = np.array([[270, 0.6, 0.45], [220, 0.8, 0.5], [0, 0.0, 0.08], [
                             [250, 0.5, 0.25]])
 
 
+def check_tissues(tissues) -> tuple[str, ...] | None:
+    """``tissues`` as a tuple of :data:`TISSUES` kinds (None stays None: all kinds); a ValueError
+    that names the unknown ones otherwise."""
+    if tissues is None:
+        return None
+    tissues = tuple(tissues)
+    bad = [k for k in tissues if k not in TISSUES]
+    if bad or not tissues:
+        raise ValueError(f"tissues must be a non-empty choice of {', '.join(TISSUES)}; got "
+                         + (f"unknown kind(s) {bad}" if bad else "none"))
+    return tissues
+
+
 def _tissue_kind(u: float, tissues: tuple[str, ...] | None) -> str:
     """The kind that the uniform draw ``u`` ∈ [0, 1) picks from :data:`TISSUES` with
     :data:`TISSUE_P`. With ``tissues``, a pick among them is kept, and a pick outside them is
@@ -578,11 +592,7 @@ def render_thread_sample(seed: int, *, shape: str = "curved", length: float = 0.
         raise ValueError(f"length must be in [0.05, 0.20] m, got {length!r}")
     if diameter is not None and not (0.0001 <= diameter <= 0.0005):
         raise ValueError(f"diameter must be in [0.1, 0.5] mm (given in m), got {diameter!r}")
-    if tissues is not None:
-        tissues = tuple(tissues)
-        bad = [k for k in tissues if k not in TISSUES]
-        if bad or not tissues:
-            raise ValueError(f"tissues must be a non-empty choice of {TISSUES}, got {tissues!r}")
+    tissues = check_tissues(tissues)
     length = float(length)
     rng = _seed_rng(seed, shape, length)
     dia = float(diameter) if diameter is not None else float(rng.uniform(*DIAMETER_RANGE))

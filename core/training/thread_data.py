@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from core.sim.thread_images import HELD_OUT_SEED_START, TISSUES, render_random_thread_sample
+from core.sim.thread_images import HELD_OUT_SEED_START, TISSUES, check_tissues, render_random_thread_sample
 
 LABELLED_START = 0
 UNLABELLED_START = 100_000
@@ -62,11 +62,7 @@ def parse_tissues(text: str | None) -> tuple[str, ...] | None:
     """``"mucosa,muscle"`` → ``("mucosa", "muscle")``; None or ``""`` → None (all kinds)."""
     if not text:
         return None
-    kinds = tuple(k.strip() for k in text.split(",") if k.strip())
-    bad = [k for k in kinds if k not in TISSUES]
-    if bad or not kinds:
-        raise ValueError(f"unknown tissue kind(s) {bad or text!r}: choose from {', '.join(TISSUES)}")
-    return kinds
+    return check_tissues(k.strip() for k in text.split(",") if k.strip())
 
 
 def is_low_contrast(seed: int, fraction: float) -> bool:

@@ -46,7 +46,8 @@ def test_a_tiny_run_fits_its_labelled_crops_and_chooses_postprocessing_on_valida
     (["--student-shuffle", "1.5"], "--student-shuffle is a probability"),
     (["--ridge-crops", "-0.1"], "--ridge-crops is a probability"),
     (["--low-contrast", "2"], "low-contrast fraction is a probability"),
-    (["--labelled-tissues", "fat,bone"], "unknown tissue kind.*bone.*choose from mucosa, muscle, fat, phantom"),
+    (["--labelled-tissues", "fat,bone"], "choice of mucosa, muscle, fat, phantom; got unknown kind.*'bone'"),
+    (["--labelled-tissues", ",,"], "choice of mucosa, muscle, fat, phantom; got none"),
     (["--labelled-tissues", "fat", "--images", "."], "does not apply to --images"),
 ])
 def test_bad_arguments_are_refused_before_training(tmp_path, argv, message):
@@ -81,3 +82,24 @@ def test_low_contrast_seeds_are_a_fixed_growing_subset():
     assert picked[0.3] <= picked[0.6] and 40 <= len(picked[0.3]) <= 80
     with pytest.raises(ValueError, match="probability"):
         is_low_contrast(1, 1.2)
+
+
+def test_eval_on_chosen_tissues_scores_those_renders_and_refuses_unknown_kinds(tmp_path):
+    """``assent eval thread --tissues fat``: the held-out seeds rendered on fat, each scored against
+    its own ground truth (the same IoU as segmenting that render directly), recorded as such."""
+    from core.sim.thread_images import render_random_thread_sample
+
+    out = tmp_path / "e.json"
+    rc = main(["eval", "thread", "--tissues", "fat", "--images", "2", "--seed", "1000000",
+               "--cache", str(tmp_path / "cache"), "--json", str(out)])
+    assert rc == 0
+    report = json.loads(out.read_text())
+    assert report["details"]["tissues"] == ["fat"] and report["summary"]["images"] == 2
+    assert sorted(p.name for p in (tmp_path / "cache").glob("*.npz")) == ["1000000.t-fat.npz", "1000001.t-fat.npz"]
+    seg = load_thread_segmenter()
+    for row in report["details"]["per_image"]:
+        s = render_random_thread_sample(row["seed"], tissues=("fat",))
+        assert s.tissue == "fat"
+        assert abs(row["iou"] - thread_eval.mask_scores(seg(s.left), s.mask_left)["iou"]) < 1e-9
+    with pytest.raises(ValueError, match="unknown kind.*'bone'"):
+        main(["eval", "thread", "--tissues", "bone", "--images", "1", "--cache", str(tmp_path / "cache")])
