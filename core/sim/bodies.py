@@ -68,17 +68,23 @@ class WorldState:
 
     t: float
     link_poses: Mapping[str, np.ndarray]     # "body/link" → 4×4 world pose
-    psm_q: np.ndarray                        # (6,) measured joint positions
-    psm_jaw: float                           # measured jaw opening (rad)
-    ecm_q: np.ndarray                        # (4,)
+    joints: Mapping[str, np.ndarray]         # robot name ("psm1", "ecm", …) → measured joint positions
+    jaws: Mapping[str, float]                # robot name → measured jaw opening (rad), robots with a jaw
     T_world_cam: np.ndarray                  # true left-camera pose
 
     @staticmethod
-    def make(*, t: float, link_poses: Mapping[str, np.ndarray], psm_q, psm_jaw: float, ecm_q,
-             T_world_cam) -> "WorldState":
+    def make(*, t: float, link_poses: Mapping[str, np.ndarray], joints: Mapping[str, np.ndarray],
+             jaws: Mapping[str, float], T_world_cam) -> "WorldState":
         poses = MappingProxyType({k: _frozen(v) for k, v in link_poses.items()})
-        return WorldState(t=float(t), link_poses=poses, psm_q=_frozen(psm_q), psm_jaw=float(psm_jaw),
-                          ecm_q=_frozen(ecm_q), T_world_cam=_frozen(T_world_cam))
+        return WorldState(t=float(t), link_poses=poses,
+                          joints=MappingProxyType({k: _frozen(v) for k, v in joints.items()}),
+                          jaws=MappingProxyType({k: float(v) for k, v in jaws.items()}),
+                          T_world_cam=_frozen(T_world_cam))
+
+    def replace_poses(self, link_poses: Mapping[str, np.ndarray]) -> "WorldState":
+        """The same state with other link poses (e.g. a body hidden for a reference render)."""
+        return WorldState.make(t=self.t, link_poses=link_poses, joints=self.joints, jaws=self.jaws,
+                               T_world_cam=self.T_world_cam)
 
 
 # ------------------------------------------------------------------------------ flap geometry
@@ -346,5 +352,5 @@ def rest_state(spec: SceneSpec) -> WorldState:
         poses.update(psm_link_poses(spec.psm.T_world_base(), q, spec.psm.jaw_home))
     T_eb, q_ecm = ecm_placement(spec)
     poses.update(ecm_link_poses(T_eb, q_ecm))
-    return WorldState.make(t=0.0, link_poses=poses, psm_q=q, psm_jaw=spec.psm.jaw_home, ecm_q=q_ecm,
-                           T_world_cam=spec.T_world_cam())
+    return WorldState.make(t=0.0, link_poses=poses, joints={"psm1": q, "ecm": q_ecm},
+                           jaws={"psm1": spec.psm.jaw_home}, T_world_cam=spec.T_world_cam())

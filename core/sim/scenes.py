@@ -143,6 +143,7 @@ class SceneSpec:
     """One retraction scene. ``seed`` drives the procedural textures (and nothing else)."""
 
     name: str
+    task: str = "retraction"         # the gesture kind the scene is built for (GET /api/v1/scenes)
     description: str = ""
     seed: int = 0
     flap: FlapSpec

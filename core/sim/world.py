@@ -144,6 +144,16 @@ class World:
                           jaw0=spec.psm.jaw_home, T_world_cam=self.T_world_cam(), seed=self.seed, world=self)
         self.camera: StereoCameraModel = camera_model(spec)
 
+    @property
+    def robots(self) -> dict:
+        """The rig's robots by name (``psm1``, ``ecm``), each behind the CRTK robot protocol."""
+        return {"psm1": self.psm, "ecm": self.ecm}
+
+    @property
+    def task(self) -> str:
+        """The gesture kind this scene is built for (``SceneSpec.task``)."""
+        return self.spec.task
+
     @classmethod
     def from_scene(cls, name_or_spec: str | SceneSpec, seed: int = 0) -> "World":
         spec = load_scene(name_or_spec) if isinstance(name_or_spec, str) else name_or_spec
@@ -246,8 +256,10 @@ class World:
         for j, key in PSM_LINK_KEYS.items():
             poses[key] = frames[j]
         poses["ecm/scope"] = self.ecm.link_frames_world()[3]
-        return WorldState.make(t=self.time, link_poses=poses, psm_q=self.psm.measured_jp(),
-                               psm_jaw=self.psm.jaw.measured_jp(), ecm_q=self.ecm.measured_jp(),
+        return WorldState.make(t=self.time, link_poses=poses,
+                               joints={name: r.measured_jp() for name, r in self.robots.items()},
+                               jaws={name: r.jaw.measured_jp() for name, r in self.robots.items()
+                                     if getattr(r, "jaw", None) is not None},
                                T_world_cam=self.T_world_cam())
 
     def visuals(self) -> list[BodyVisual]:

@@ -22,7 +22,7 @@ from multiprocessing.connection import Connection
 def _payload(state) -> dict:
     """A ``WorldState`` as picklable keyword arguments of ``WorldState.make``."""
     return {"t": float(state.t), "link_poses": {k: v.copy() for k, v in state.link_poses.items()},
-            "psm_q": state.psm_q.copy(), "psm_jaw": float(state.psm_jaw), "ecm_q": state.ecm_q.copy(),
+            "joints": {k: v.copy() for k, v in state.joints.items()}, "jaws": dict(state.jaws),
             "T_world_cam": state.T_world_cam.copy()}
 
 

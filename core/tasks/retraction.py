@@ -156,13 +156,10 @@ def visible(frame, reference=None) -> VisibleBackground:
 
 def tissue_free(state):
     """A copy of a ``WorldState`` with the tissue (flap links) moved 10 m below the scene, out of view."""
-    from core.sim.bodies import WorldState
-
     below = np.eye(4)
     below[2, 3] = -10.0
     poses = {k: (below @ np.asarray(v) if k.startswith("flap/") else v) for k, v in state.link_poses.items()}
-    return WorldState.make(t=state.t, link_poses=poses, psm_q=state.psm_q, psm_jaw=state.psm_jaw,
-                           ecm_q=state.ecm_q, T_world_cam=state.T_world_cam)
+    return state.replace_poses(poses)
 
 
 def metrics_dict(before: VisibleBackground, after: VisibleBackground, before_raw: VisibleBackground | None = None,

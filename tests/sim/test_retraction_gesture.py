@@ -118,7 +118,7 @@ def test_refused_acks_change_nothing_and_missed_heartbeats_lost_connections_and_
         sup.tick()
         snap = sup.snapshot()
         assert snap.current_step == "approach" and snap.steps[0]["state"] == "awaiting_ack"
-        q0 = np.array(sup.world.snapshot().psm_q)
+        q0 = np.array(sup.world.snapshot().joints["psm1"])
         digest = snap.steps[0]["digest"]
         with pytest.raises(AckRefused, match="not awaiting"):
             sup.acknowledge("retract", digest, "test")
@@ -129,7 +129,7 @@ def test_refused_acks_change_nothing_and_missed_heartbeats_lost_connections_and_
             sup.heartbeat("test")
             sup.tick()
         assert [s["state"] for s in sup.snapshot().steps] == ["awaiting_ack", "planned"]
-        np.testing.assert_allclose(sup.world.snapshot().psm_q, q0, atol=1e-6)   # physics jitter only
+        np.testing.assert_allclose(sup.world.snapshot().joints["psm1"], q0, atol=1e-6)   # physics jitter only
         assert sum(e.kind == "ack_refused" for e in events) == 2
         sup.pedal(False, "test")
 
