@@ -39,8 +39,8 @@ def run_trial(scene: str, seed: int, model_path=None, max_time: float = 60.0) ->
     from core.tasks.supervisor import Supervisor, SupervisorConfig
 
     t0 = time.perf_counter()
-    sup = Supervisor(task="retraction", scene=scene, seed=seed, model_path=model_path,
-                     config=SupervisorConfig(live_frame_period=None))
+    sup = Supervisor.for_scene("retraction", scene, seed, gesture_config={"model_path": model_path},
+                               config=SupervisorConfig(live_frame_period=None))
     try:
         snap = run_session(sup, ScriptedSurgeon(), max_time=max_time)
     finally:

@@ -122,8 +122,8 @@ def _realtime_periods(scene: str, seed: int, seconds: float, model_path) -> dict
 
     def loop():
         # the control thread builds the Supervisor: it owns the physics world from the start
-        sup = Supervisor(task="retraction", scene=scene, seed=seed, model_path=model_path, executor=pool,
-                         clock=time.monotonic, config=SupervisorConfig())
+        sup = Supervisor.for_scene("retraction", scene, seed, gesture_config={"model_path": model_path},
+                                   executor=pool, clock=time.monotonic, config=SupervisorConfig())
         try:
             period = sup.control_period
             deadline = time.monotonic()
@@ -179,8 +179,8 @@ def run(args) -> int:
     while len(trials) < args.trials and i < 200:
         scene, seed = scenes[i % 3], args.seed + i
         i += 1
-        sup = Supervisor(task="retraction", scene=scene, seed=seed, model_path=args.model,
-                         config=SupervisorConfig(live_frame_period=None, heartbeat_timeout=args.heartbeat_timeout))
+        sup = Supervisor.for_scene("retraction", scene, seed, gesture_config={"model_path": args.model},
+                                   config=SupervisorConfig(live_frame_period=None, heartbeat_timeout=args.heartbeat_timeout))
         period = sup.control_period
         try:
             if not _to_retraction(sup, ScriptedSurgeon(source="bench")):

@@ -200,6 +200,37 @@ class RetractionPlan:
             },
         }
 
+    def view(self):
+        """The plan as drawing primitives (:mod:`core.tasks.view`): the flap mask, the crop bounds,
+        CT, CB, GP (pixels and 3D), the approach point, the tool path and the retraction arrow, the
+        final position, and the figures of :meth:`to_dict`'s ``display`` in millimetres."""
+        from core.tasks.view import Arrow, Figure, Mask, PlanView, Point, Polyline
+
+        u0, v0, u1, v1 = (float(x) for x in self.bounds_px)
+        p_approach, p_contact, p_final = (np.asarray(T)[:3, 3] for T in (self.T_cam_approach, self.T_cam_contact,
+                                                                         self.T_cam_final))
+        d = self.to_dict()["display"]
+        labels = {"depth_CT_mm": "depth CT", "depth_CB_mm": "depth CB", "depth_GP_mm": "depth GP",
+                  "approach_depth_mm": "approach depth", "approach_above_flap_mm": "approach above flap",
+                  "descent_mm": "descent", "retraction_length_mm": "retraction length", "GP_to_CB_mm": "GP → CB"}
+        return PlanView(primitives=(
+            Mask(id="flap_mask", label="flap mask", array=self.flap_mask, color_rgba=(80, 200, 255, 110)),
+            Polyline(id="bounds", label="bounds −5 %", uv=[[u0, v0], [u1, v0], [u1, v1], [u0, v1]], closed=True,
+                     dashed=True, color=(220, 230, 240)),
+            Polyline(id="CT_CB", label="CT → CB", uv=[self.CT, self.CB], dashed=True, color=(200, 200, 200)),
+            Polyline(id="tool_path", label="tool path", xyz_cam=[p_approach, p_contact, p_final],
+                     color=(90, 170, 255)),
+            Arrow(id="direction", label="retraction", uv=[self.approach_px, self.final_px],
+                  xyz_cam=[p_contact, p_final], color=(230, 120, 255)),
+            Point(id="CT", label="CT", uv=self.CT, xyz_cam=self.p_CT, color=(255, 196, 0)),
+            Point(id="CB", label="CB", uv=self.CB, xyz_cam=self.p_CB, color=(60, 200, 120)),
+            Point(id="GP", label="GP", uv=self.GP, xyz_cam=self.p_GP, color=(255, 80, 80)),
+            Point(id="approach", label="approach", uv=self.approach_px, xyz_cam=p_approach, color=(90, 170, 255),
+                  marker="ring"),
+            Point(id="final", label="final", uv=self.final_px, xyz_cam=p_final, color=(230, 120, 255),
+                  marker="diamond"),
+        ), figures=tuple(Figure(label=labels[k], value=v, unit="mm") for k, v in d.items()))
+
 
 def _check_mask(mask: np.ndarray) -> np.ndarray:
     mask = np.asarray(mask)

@@ -1,13 +1,14 @@
-"""Tissue retraction as a supervised gesture — paper 003, Alg. 1.
+"""Tissue retraction as a supervised gesture — paper 003, Alg. 1 (:class:`RetractionGesture`).
 
 ```
-1  if tissue not detected then return                       perceive()  → "no tissue flap detected"
-3-8  CT, CB, GP, 3D, approach point, Z = 0.9·Z_CT             perceive()  → plan_retraction()
-9  moveTo(X, Y, Z)                                          step "approach" (acknowledge):  above
+1  if tissue not detected then return                       Perceive(perceive) → "no tissue flap detected"
+3-8  CT, CB, GP, 3D, approach point, Z = 0.9·Z_CT             perceive() → plan_retraction() → Propose
+9  moveTo(X, Y, Z)                                          Run "approach" (acknowledge):  above
 10 align(Z)                                                                                   align
 11 OpenGripper()                                                                             open
 12-13 Z = getQuote(CB); moveTo(X, Y, Z)                                                      descend
-14-15 while commandPressed() ∧ inside bounds: moveAlong    step "retract" (hold to run)
+14-15 while commandPressed() ∧ inside bounds: moveAlong    Run "retract" (hold to run)
+   (Fig. 12) visible background after, the tool holding     Perceive(measure) → Metrics
 ```
 
 The plan is in the left camera frame; the executors command the robot in its base frame through
@@ -21,6 +22,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
@@ -29,7 +31,11 @@ from core.geometry.se3 import rotation_angle
 from core.metrics.visibility import VisibleBackground, gain_points, visible_background
 from core.planning.retraction import RetractionConfig, RetractionPlan, in_bounds, plan_retraction
 from core.robots.psm import JAW_LENGTH, tip_pose_from_direction
+from core.tasks.gesture import (ExecContext, Interrupted, Metrics, Outcome, Perceive, PerceiveContext, Propose,
+                                Record, Run)
 from core.tasks.steps import Step, StepKind
+from core.tasks.view import Figure
+from core.versions import model_version
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -64,18 +70,6 @@ class ExecutionConfig:
             raise ValueError(f"tool_reach must be ≥ 0 m, got {self.tool_reach}")
         if self.jaw_open_time < 0:
             raise ValueError("jaw_open_time must be ≥ 0")
-
-
-@dataclass(frozen=True, kw_only=True)
-class ExecContext:
-    """What an executor sees at one tick: the robot, the time (s), the period (s), the estimated
-    camera pose in the robot's base frame, and whether a hold-to-run step may move now."""
-
-    robot: object
-    t: float
-    dt: float
-    T_base_cam: np.ndarray
-    may_move: bool
 
 
 # ----------------------------------------------------------------------------- perception
@@ -478,5 +472,92 @@ class RetractExecutor:
         self.s = float(np.clip(along, 0.0, self.s))
 
 
-__all__ = ["ExecutionConfig", "ExecContext", "PerceptionResult", "perceive", "visible", "tissue_free", "metrics_dict", "steps",
-           "executor_for", "ApproachExecutor", "RetractExecutor", "CartesianMove"]
+# ----------------------------------------------------------------------------- the gesture
+
+def visible_figures(m: dict) -> tuple[Figure, ...]:
+    """The visible-background metrics (paper 003 Fig. 12) as the console shows them (%, pp)."""
+    out = []
+    for part, name in (("whole", "whole image"), ("roi", "central ROI")):
+        for when in ("before", "after"):
+            k = f"visible_{when}_{part}"
+            if k in m:
+                out.append(Figure(label=f"visible background, {name}, {when}", value=100.0 * m[k], unit="%"))
+        if f"gain_{part}_pp" in m:
+            out.append(Figure(label=f"visible background gain, {name}", value=m[f"gain_{part}_pp"], unit="pp"))
+    return tuple(out)
+
+
+class RetractionGesture:
+    """Paper 003's tissue retraction on the dVRK PSM (``psm1``), as a program the supervisor drives.
+
+    Owns its model (the flap U-Net, ``model_path``, default ``models/flap_unet.pt``) and its
+    settings: ``planner`` (:class:`~core.planning.retraction.RetractionConfig`, §II-E) and
+    ``execution`` (:class:`ExecutionConfig`: speeds, tolerances).
+    """
+
+    name = "retraction"
+    main_robot = "psm1"
+
+    def __init__(self, *, model_path: str | Path | None = None, planner: RetractionConfig = RetractionConfig(),
+                 execution: ExecutionConfig = ExecutionConfig()) -> None:
+        from core.perception.flap import DEFAULT_MODEL_PATH, FlapModel
+
+        self.model_path = Path(model_path) if model_path is not None else DEFAULT_MODEL_PATH
+        self.model = FlapModel.load(self.model_path)
+        self.planner, self.execution = planner, execution
+
+    def versions(self) -> dict:
+        """The flap U-Net's weights: path relative to the repository, sha256."""
+        return {"flap_unet": model_version(self.model_path)}
+
+    # jobs for the perception worker
+    def _perceive(self, ctx: PerceiveContext) -> PerceptionResult:
+        """Alg. 1 lines 1–8 on a fresh render, with the tissue-free reference of the same state."""
+        frame = ctx.render()
+        reference = ctx.render(tissue_free(ctx.state))
+        return perceive(frame, self.model, self.planner, reference=reference)
+
+    @staticmethod
+    def _measure(ctx: PerceiveContext):
+        return ctx.render(), ctx.render(tissue_free(ctx.state))
+
+    def program(self, rig):
+        """Alg. 1: perceive → propose (approach, retract) → approach → retract → visible background
+        after (also after an abort, an emergency stop or a failed step: the tool stays where it is)."""
+        res = yield Perceive(self._perceive, "perceiving: rendering the stereo pair, disparity, flap U-Net, planning")
+        yield Record("detection", res.detection_data(), res.detection_images())
+        if res.visible_before is not None:
+            before = res.visible_before.as_dict("before")
+            yield Metrics(before, figures=visible_figures(before))
+        if res.plan is None:                                   # line 1: nothing to retract
+            yield Record("message", {"message": res.message})
+            return Outcome("nothing_detected", res.message)
+        plan = res.plan
+        proposed = steps(plan)
+        yield Propose(plan, proposed, data={"timings_ms": res.timings_ms})
+        try:
+            outcome = Outcome("done", "retraction complete")
+            for step in proposed:                              # approach (lines 9–13), retract (14–15)
+                result = yield Run(step.id, executor_for(step, plan, self.execution))
+                if not result.done:
+                    outcome = Outcome("failed", f"step '{step.name}' failed: {result.reason}")
+                    break
+        except Interrupted as stop:
+            outcome = Outcome(stop.outcome, stop.reason)
+        if res.visible_before is None:                         # no ground truth: nothing to measure
+            return outcome
+        try:
+            frame, reference = yield Perceive(self._measure, "measuring the visible background", phase="measuring")
+        except Interrupted:
+            return outcome
+        except Exception as exc:  # noqa: BLE001 - the retraction's outcome stands without the after-figures
+            yield Record("error", {"where": "metrics render", "error": repr(exc)})
+            return outcome
+        m = metrics_dict(res.visible_before, visible(frame, reference), res.visible_before_raw, visible(frame))
+        yield Metrics(m, figures=visible_figures(m), images={"after_left": frame.left})
+        return outcome
+
+
+__all__ = ["RetractionGesture", "ExecutionConfig", "ExecContext", "PerceptionResult", "perceive", "visible",
+           "tissue_free", "metrics_dict", "visible_figures", "steps", "executor_for", "ApproachExecutor",
+           "RetractExecutor", "CartesianMove"]

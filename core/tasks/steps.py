@@ -1,7 +1,7 @@
 """Steps of a supervised gesture and the rules that move them (design notes, "The supervisory loop").
 
-A step goes ``planned → awaiting_ack → executing → done | aborted | failed``; nothing else.
-Two kinds:
+A step goes ``planned → awaiting_ack → executing → done | aborted | failed``; nothing else (an
+automatic step goes ``planned → executing`` directly). Three kinds:
 
 - ``acknowledge``: runs to completion once the surgeon acknowledges it with the digest of the plan
   that was shown (pedal, key or button — the console turns each into :meth:`Supervisor.acknowledge`).
@@ -9,6 +9,9 @@ Two kinds:
   (a press that started *after* the step began awaiting; a pedal still held from an earlier step
   does not count); release, a lost connection or a stale heartbeat halts it, and a new press
   resumes it.
+- ``automatic``: runs as soon as the step before it is done, without an acknowledgement of its own:
+  the acknowledgement of the step before it covers it (e.g. the grasp trials after an acknowledged
+  approach). The supervisor runs one only when the step run before it in the same plan is done.
 
 Only the step that is awaiting acknowledgement can be acknowledged, and only with the digest of
 the plan the surgeon was shown: :func:`ack_refusal` says why anything else is refused.
@@ -38,11 +41,13 @@ class StepState(str, Enum):
 class StepKind(str, Enum):
     ACKNOWLEDGE = "acknowledge"
     HOLD_TO_RUN = "hold_to_run"
+    AUTOMATIC = "automatic"
 
 
-#: the only legal transitions
+#: the only legal transitions (``planned → executing`` only for automatic steps, which never await
+#: acknowledgement; see :meth:`Step.advance`)
 TRANSITIONS: dict[StepState, frozenset[StepState]] = {
-    StepState.PLANNED: frozenset({StepState.AWAITING_ACK, StepState.ABORTED}),
+    StepState.PLANNED: frozenset({StepState.AWAITING_ACK, StepState.EXECUTING, StepState.ABORTED}),
     StepState.AWAITING_ACK: frozenset({StepState.EXECUTING, StepState.ABORTED}),
     StepState.EXECUTING: frozenset({StepState.DONE, StepState.ABORTED, StepState.FAILED}),
     StepState.DONE: frozenset(),
@@ -95,8 +100,11 @@ class Step:
     def advance(self, to: StepState, t: float, reason: str = "") -> tuple[StepState, StepState]:
         """Move to ``to`` at time ``t`` (s); returns ``(from, to)``. Raises :class:`IllegalTransition`."""
         to = StepState(to)
-        if to not in TRANSITIONS[self.state]:
-            raise IllegalTransition(f"step {self.id!r}: {self.state.value} → {to.value} is not a legal transition")
+        automatic = self.kind is StepKind.AUTOMATIC
+        if to not in TRANSITIONS[self.state] or (self.state is StepState.PLANNED and (
+                (to is StepState.EXECUTING and not automatic) or (to is StepState.AWAITING_ACK and automatic))):
+            raise IllegalTransition(f"step {self.id!r} ({self.kind.value}): {self.state.value} → {to.value} "
+                                    "is not a legal transition")
         before, self.state = self.state, to
         if to is StepState.AWAITING_ACK:
             self.t_awaiting = t

@@ -1,19 +1,27 @@
-"""The supervisor: one session of one gesture on the simulated robot, advanced one control period at a time.
+"""The supervisor: one session of one gesture on one rig, advanced one control period at a time.
+
+The supervisor drives a gesture's *program* (:mod:`core.tasks.gesture`): it carries out the
+effects the program yields — perception jobs, inputs, a plan and its steps, step executions,
+records, metrics — and keeps what every gesture shares and what safety needs: the command queue,
+the acknowledgement/digest rule, hold-to-run, heartbeats, the emergency stop, abort, interlocks,
+robot faults, events and snapshots. It names no gesture, model or plan field.
 
 Threads (design notes, "The supervisory loop"):
 
 - the **control thread** calls :meth:`Supervisor.tick` at the fixed ``control_period``; it owns the
-  physics world and the robot. ``tick`` never blocks on perception, rendering, I/O or a network:
-  perception (render → disparity → U-Net → plan) is submitted to ``executor`` and its result is
-  picked up by a later tick when the future is done;
+  rig (physics world, robots) and runs the program and the executors. ``tick`` never blocks on
+  perception, rendering, I/O or a network: a perception job is submitted to ``executor`` and its
+  result is picked up by a later tick when the future is done;
 - the **perception worker** (``executor``: a single-worker ``ThreadPoolExecutor`` in the server)
-  owns the renderer's pybullet client: every render runs there. ``executor=None`` runs each job
-  inline at submission, so a test drives a whole gesture deterministically, with no sleeps;
+  owns the renderer: every render runs there (in a child process, :mod:`core.tasks.render_process`,
+  when an executor is given: pybullet holds the GIL while it renders). ``executor=None`` runs each
+  job inline at submission, so a test drives a whole gesture deterministically, with no sleeps;
 - **any thread** may call the commands (:meth:`acknowledge`, :meth:`pedal`, :meth:`heartbeat`,
-  :meth:`connection_lost`, :meth:`emergency_stop`, :meth:`abort`) and the views
-  (:meth:`snapshot`, :meth:`world_state`, :meth:`latest_frame`). Commands are queued and applied at
-  the start of the next tick, i.e. within one control period; :meth:`acknowledge` is checked at
-  once (it raises :class:`AckRefused` and changes nothing when refused).
+  :meth:`connection_lost`, :meth:`emergency_stop`, :meth:`abort`, :meth:`submit_input`,
+  :meth:`set_interlock`) and the views (:meth:`snapshot`, :meth:`world_state`,
+  :meth:`latest_frame`). Commands are queued and applied at the start of the next tick, i.e.
+  within one control period; :meth:`acknowledge`, :meth:`submit_input` and :meth:`set_interlock`
+  are checked at once (a refused acknowledgement or input raises and changes nothing).
 
 Listeners (:meth:`add_listener`) are called on the control thread, in event order, at the end of
 each tick (and once from :meth:`close`); they must not block (the session store queues events to
@@ -22,15 +30,21 @@ its writer thread).
 Safety rules enforced here:
 
 - only the step awaiting acknowledgement can be acknowledged, only with the digest of its plan;
+  an automatic step runs only when the step run before it in the same plan is done;
 - a hold-to-run step moves only while the pedal is held after a press made while that step was
   current; release, :meth:`connection_lost`, or a heartbeat older than
-  ``config.heartbeat_timeout`` halts the tool (``robot.hold()``) within one control period and a
-  new press is needed to resume;
-- :meth:`emergency_stop` works in every state: the tool holds, the current step is aborted, the
-  session ends; :meth:`abort` does the same without the emergency flag.
+  ``config.heartbeat_timeout`` halts it (``executor.halt``) within one control period and a new
+  press is needed to resume;
+- :meth:`emergency_stop` works in every state: every robot holds, the current and remaining steps
+  are aborted, the session ends; :meth:`abort` does the same without the emergency flag;
+- while an interlock is set (:meth:`set_interlock`) nothing moves: hold-to-run halts, an executing
+  acknowledge or automatic step is halted and the session interrupted, acknowledgements and inputs
+  are refused with the interlock's reason;
+- a robot whose ``operating_state`` is ``"FAULT"`` halts every robot, fails the executing step with
+  the robot's ``fault_reason`` and ends the session ``failed``.
 
-Times are seconds of ``clock()``; with ``clock=None`` the clock is the simulated time of the world
-(``world.time``), so acknowledgement latencies and heartbeat ages are in simulated seconds.
+Times are seconds of ``clock()``; with ``clock=None`` the clock is the simulated time of the rig
+(``rig.time``), so acknowledgement latencies and heartbeat ages are in simulated seconds.
 """
 
 from __future__ import annotations
@@ -42,23 +56,30 @@ import traceback
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from core.planning.retraction import RetractionConfig
-from core.tasks.retraction import ExecutionConfig
+from core.geometry.se3 import inv_T
+from core.tasks.gesture import (AskInput, ExecContext, Input, InputRefused, Interrupted, Metrics, Outcome,
+                                Perceive, PerceiveContext, Propose, Record, Refuse, Run, StepResult, click_value)
 from core.tasks.steps import Acknowledgement, AckRefused, Step, StepKind, StepState, ack_refusal
+from core.tasks.view import PlanView
+from core.versions import software_versions
 
-__all__ = ["Supervisor", "SupervisorConfig", "SupervisorSnapshot", "Event", "AckRefused", "TASKS"]
+__all__ = ["Supervisor", "SupervisorConfig", "SupervisorSnapshot", "Event", "AckRefused", "InputRefused",
+           "EVENT_KINDS", "run_inline"]
 
-#: tasks a Supervisor can run → the module that implements them
-TASKS = {"retraction": "core.tasks.retraction"}
+#: the events the supervisor itself emits; a program's ``Record`` may use any other kind
+#: (``detection``, ``trial``, ``simi``, ``message``, ``error``, …)
+EVENT_KINDS = ("session_started", "plan", "step_state", "ack", "ack_refused", "pedal", "halt", "heartbeat_lost",
+               "connection_lost", "estop", "abort", "trace", "metrics", "input", "input_refused", "interlock",
+               "fault", "error", "message", "session_ended")
+_RESERVED = frozenset(EVENT_KINDS) - {"error", "message"}
 
-EVENT_KINDS = ("session_started", "detection", "plan", "step_state", "ack", "ack_refused", "pedal", "halt",
-               "heartbeat_lost", "connection_lost", "estop", "abort", "trace", "metrics", "message", "error",
-               "session_ended")
+#: effects a program may yield in a row without waiting (a program that loops without waiting is a bug)
+MAX_EFFECTS_PER_RESUME = 1000
+_ERROR_SOURCE_PERCEPTION = "perception"
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -69,12 +90,11 @@ class SupervisorConfig:
         (``None``: heartbeats are not required — only for scripted use without a console).
     trace_period: period of ``trace`` events (tool pose) while a step executes (20 Hz).
     live_frame_period: period of live renders for :meth:`latest_frame` (``None``: only the
-        perception and the metrics frames are rendered — tests).
-    state_period: period of the world snapshots returned by :meth:`world_state`.
+        frames the gesture's perception jobs render — tests).
+    state_period: period of the rig snapshots returned by :meth:`world_state`.
     render_process: render in a child process (:mod:`core.tasks.render_process`) — pybullet holds
         the GIL while it renders, which would stall the control thread; ``None``: a process when an
         executor is given, in the calling thread when inline (tests).
-    retraction: the planner's settings (paper 003 §II-E); execution: speeds and tolerances.
     """
 
     heartbeat_timeout: float | None = 0.5
@@ -82,8 +102,6 @@ class SupervisorConfig:
     live_frame_period: float | None = 0.1
     state_period: float = 1.0 / 30.0
     render_process: bool | None = None
-    retraction: RetractionConfig = field(default_factory=RetractionConfig)
-    execution: ExecutionConfig = field(default_factory=ExecutionConfig)
 
     def __post_init__(self) -> None:
         if self.heartbeat_timeout is not None and self.heartbeat_timeout <= 0:
@@ -109,14 +127,16 @@ class Event:
 class SupervisorSnapshot:
     """A consistent, immutable view of the session for the console.
 
-    steps: ``[{id, name, kind ('acknowledge' | 'hold_to_run'), state, digest, description, ack, reason}]``;
-    plan: the plan as a JSON-able dict (metres and pixels; mm only in its ``display`` fields) or None;
-    phase: 'perceiving' | 'awaiting_ack' | 'executing' | 'measuring' | 'finished';
-    tool: ``{"T_world_tool": 4×4 list (m, simulator truth), "jaw": rad, "T_cam_tool_estimate": 4×4 list
-    (the tool in the camera frame as the robot believes it, through the hand-eye estimate)}``;
-    metrics: visible background before/after (fractions of the background a tissue-free render of
-    the same state shows) and gains (percentage points); ``*_raw``: the same against the whole image;
-    outcome: None until finished, then 'done' | 'aborted' | 'emergency_stop' | 'failed' | 'nothing_detected'.
+    steps: ``[{id, name, kind ('acknowledge' | 'hold_to_run' | 'automatic'), state, digest,
+    description, ack, reason}]``; plan: the plan's JSON dict (``plan.to_dict()``) or None;
+    view: the plan's drawing primitives (``PlanView.to_json()``) or None;
+    phase: 'perceiving' | 'awaiting_input' | 'awaiting_ack' | 'executing' | 'measuring' | 'finished';
+    input: the awaited input ``{kind, prompt, options, error, pending}`` or None;
+    tool: the main robot's tool ``{"T_world_tool": 4×4 list (m, simulator truth) or None, "jaw": rad,
+    "T_cam_tool_estimate": 4×4 list (the tool in the camera frame as the robot believes it)}``;
+    metrics: what the program measured; measurements: how to show them (``Figure.to_json()``);
+    interlocks: name → reason of every interlock set; faults: robot name → fault reason;
+    outcome: None until decided, then 'done' | 'aborted' | 'emergency_stop' | 'failed' | 'nothing_detected'.
     """
 
     t: float
@@ -127,9 +147,14 @@ class SupervisorSnapshot:
     steps: tuple[dict, ...]
     current_step: str | None
     plan: dict | None
+    view: dict | None
+    input: dict | None
     message: str
     tool: dict
     metrics: dict
+    measurements: tuple[dict, ...]
+    interlocks: dict
+    faults: dict
     pedal_held: bool
     moving: bool
     estopped: bool
@@ -149,109 +174,187 @@ class _InlineExecutor(concurrent.futures.Executor):
         return future
 
 
+@dataclass
+class _Wait:
+    """What the program waits for: a perception job, an input, or a step."""
+
+    kind: str                                  # "perceive" | "input" | "run"
+    effect: Any
+    future: concurrent.futures.Future | None = None
+    ctx: PerceiveContext | None = None
+    step: Step | None = None
+
+
+class _BadEffect(Exception):
+    """An effect the supervisor cannot carry out: ``cause`` is thrown into the program."""
+
+    def __init__(self, cause: BaseException) -> None:
+        super().__init__(str(cause))
+        self.cause = cause
+
+
+class _CloseProgram(Exception):
+    """The program asked for something it may no longer do (after an interruption): close it."""
+
+
 class Supervisor:
-    """One session: a world, its robot, a task's steps, and the surgeon's commands.
+    """One session: a rig, a gesture's program, its steps, and the surgeon's commands.
 
     Args:
-        task: ``"retraction"`` (see :data:`TASKS`).
-        scene: a scene name (``flap-left``, ``flap-right``, ``flap-bottom``) or a ``SceneSpec``.
-        seed: seeds the world (textures, calibration error) — a scene + seed is reproducible.
-        model_path: the flap U-Net weights (default ``models/flap_unet.pt``).
+        gesture: a :class:`~core.tasks.gesture.Gesture` (``name``, ``main_robot``, ``versions()``,
+            ``program(rig)``).
+        rig: what a scene builds (``robots`` by name, ``camera``, ``spec``, ``control_period``,
+            ``time``, ``step()``, ``snapshot()``, ``visuals()``, ``close()``; optionally
+            ``make_renderer(process=...)``). The supervisor owns it and closes it.
         executor: runs perception and rendering off the control thread; ``None`` = inline.
         clock: time source (s) for events, latencies and heartbeat ages; ``None`` = simulated time.
         config: :class:`SupervisorConfig`.
 
-    Raises ValueError for an unknown task or scene (the message names the known ones).
+    :meth:`for_scene` builds gesture and rig from a task name, a scene and a seed.
     """
 
-    def __init__(self, *, task: str, scene, seed: int, model_path=None,
-                 executor: concurrent.futures.Executor | None = None,
-                 clock: Callable[[], float] | None = None,
-                 config: SupervisorConfig = SupervisorConfig()) -> None:
-        import importlib
-
-        if task not in TASKS:
-            raise ValueError(f"unknown task {task!r}; known tasks: {', '.join(TASKS)}")
-        from core.perception.flap import DEFAULT_MODEL_PATH, FlapModel
-        from core.sim.world import World
-
-        self.task_name = task
-        self.seed = int(seed)
-        self.config = config
-        self._task_module = importlib.import_module(TASKS[task])
-        self.world = World.from_scene(scene, self.seed)
-        self.robot = self.world.psm
-        self.scene_name = getattr(self.world.spec, "name", str(scene))
-        self.control_period: float = float(self.world.control_period)
-        self._clock = clock if clock is not None else (lambda: float(self.world.time))
-        self.model_path = Path(model_path) if model_path is not None else DEFAULT_MODEL_PATH
-        self.model = FlapModel.load(self.model_path)
+    def __init__(self, *, gesture: Any, rig: Any, executor: concurrent.futures.Executor | None = None,
+                 clock: Callable[[], float] | None = None, config: SupervisorConfig = SupervisorConfig()) -> None:
+        self.gesture, self.rig, self.config = gesture, rig, config
+        self.task_name = str(gesture.name)
+        spec = getattr(rig, "spec", None)
+        self.scene_name = str(getattr(spec, "name", None) or type(rig).__name__)
+        self.seed = int(getattr(rig, "seed", 0) or 0)
+        self.control_period: float = float(rig.control_period)
+        self._clock = clock if clock is not None else (lambda: float(self.rig.time))
         self._executor = executor if executor is not None else _InlineExecutor()
-        self._renderer = None  # created on the perception worker, which owns its pybullet client
-        self._visuals = self.world.visuals()
+        self._renderer = None  # created on the perception worker, which owns it
+        self._visuals = list(rig.visuals()) if hasattr(rig, "visuals") else []
         self._render_in_process = (executor is not None) if config.render_process is None else config.render_process
+        self._robots: dict[str, Any] = dict(rig.robots)
+        if not self._robots:
+            raise ValueError("the rig has no robots")
+        main = getattr(gesture, "main_robot", None)
+        self._main = main if main in self._robots else next(iter(self._robots))
 
         self._lock = threading.RLock()
         self._commands: deque[tuple[str, float, Any, str]] = deque()
         self._listeners: list[Callable[[Event], None]] = []
         self._pending: list[Event] = []
+        # the plan and its steps
+        self._plan = None
+        self._plan_dict: dict | None = None
+        self._view: PlanView | None = None
+        self._view_json: dict | None = None
         self._steps: list[Step] = []
         self._executors: dict[str, Any] = {}
         self._to_start: set[str] = set()
-        self._tool = {}
-        self._plan = None
-        self._plan_view: dict | None = None
-        self._message = "perceiving: rendering the stereo pair, disparity, flap U-Net, planning"
-        self._phase = "perceiving"
-        self._outcome: str | None = None
-        self._finished = False
+        self._fresh: set[str] = set()          # steps that started executing during this tick's program run
+        self._last_run: Step | None = None
+        # the program
+        self._program = None
+        self._wait: _Wait | None = None
+        self._interrupt: Interrupted | None = None
+        self._closing = False
+        self._thrown: tuple[BaseException, str] | None = None
+        # inputs
+        self._input_future: concurrent.futures.Future | None = None
+        self._input_received: Input | None = None
+        self._input_error: str | None = None
+        # safety state
+        self._interlocks: dict[str, str] = {}
+        self._faults: dict[str, str] = {}
         self._estopped = False
         self._pedal_held = False
         self._pedal_armed = False
         self._last_heartbeat: float | None = None
         self._moving = False
+        # what the console sees
+        self._phase = "perceiving"
+        self._message = "starting"
+        self._outcome: str | None = None
+        self._finished = False
         self._metrics: dict = {}
-        self._visible_before = None
-        self._visible_before_raw = None
-        self._perception: concurrent.futures.Future | None = None
-        self._measure: concurrent.futures.Future | None = None
+        self._measurements: dict[str, dict] = {}
         self._live: concurrent.futures.Future | None = None
         self._t_last_live = -np.inf
         self._t_last_trace = -np.inf
         self._t_last_state = -np.inf
         self._latest_frame = None
-        self._world_state = self.world.snapshot()
+        self._world_state = rig.snapshot()
         self._closed = False
         self._tool = self._tool_view()
 
         t = self.now()
+        camera = getattr(rig, "camera", None)
         self._emit("session_started", t, data={
-            "task": task, "scene": self.scene_name, "seed": self.seed, "control_period_s": self.control_period,
-            "versions": self._versions(), "camera": self.world.camera.to_dict()
-            if hasattr(self.world, "camera") else None})
-        self._perception = self._executor.submit(self._perceive_job, self._world_state)
-        self._snapshot = self._build_snapshot(t)
+            "task": self.task_name, "scene": self.scene_name, "seed": self.seed,
+            "control_period_s": self.control_period, "main_robot": self._main, "robots": list(self._robots),
+            "versions": {"software": software_versions(), "gesture": gesture.versions()},
+            "camera": camera.to_dict() if hasattr(camera, "to_dict") else None})
+        with self._lock:
+            self._program = gesture.program(rig)
+            self._resume(t)
+            self._snapshot = self._build_snapshot(t)
+
+    @classmethod
+    def for_scene(cls, task: Any, scene: Any, seed: int, *, gesture_config: dict | None = None,
+                  **kwargs: Any) -> "Supervisor":
+        """A session of ``task`` (a task name from :mod:`core.tasks.registry`, or a gesture) on the
+        simulated rig of ``scene`` (a scene name or ``SceneSpec``) with ``seed``.
+
+        Raises ValueError for an unknown task or scene (naming the known ones) and for a scene built
+        for another gesture kind (``SceneSpec.task``). ``kwargs`` go to the constructor.
+        """
+        from core.sim.world import World
+        from core.tasks.registry import make_gesture
+
+        gesture = make_gesture(task, **(gesture_config or {})) if isinstance(task, str) else task
+        rig = World.from_scene(scene, seed)
+        try:
+            kind = getattr(getattr(rig, "spec", None), "task", None)
+            if kind is not None and kind != gesture.name:
+                name = getattr(rig.spec, "name", scene)
+                raise ValueError(f"scene {name!r} is a {kind!r} scene; it cannot run task {gesture.name!r}")
+            return cls(gesture=gesture, rig=rig, **kwargs)
+        except BaseException:
+            rig.close()
+            raise
 
     # ------------------------------------------------------------------ views
     def now(self) -> float:
         return float(self._clock())
 
     def snapshot(self) -> SupervisorSnapshot:
-        """The latest immutable view (rebuilt after every tick and every accepted acknowledgement)."""
+        """The latest immutable view (rebuilt after every tick and every accepted command checked at once)."""
         return self._snapshot
 
     def world_state(self):
-        """The latest world snapshot (``WorldState``: link poses, joints, jaw) for the 3D view."""
+        """The latest rig snapshot (``WorldState``: link poses, joints, jaws) for the 3D view."""
         return self._world_state
 
     def latest_frame(self):
-        """The latest rendered ``StereoFrame`` (perception, live or metrics render), or None."""
+        """The latest rendered ``StereoFrame`` (perception, live or measurement render), or None."""
         return self._latest_frame
 
     @property
     def plan(self):
-        """The current plan (a frozen ``RetractionPlan``) or None."""
+        """The current plan object (the gesture's frozen plan) or None."""
         return self._plan
+
+    @property
+    def view(self) -> PlanView | None:
+        """The current plan's drawing primitives (masks with their pixels), or None."""
+        return self._view
+
+    @property
+    def robot(self):
+        """The gesture's main robot."""
+        return self._robots[self._main]
+
+    @property
+    def robots(self) -> dict:
+        return dict(self._robots)
+
+    @property
+    def world(self):
+        """The rig (kept under its old name: the simulated world)."""
+        return self.rig
 
     def add_listener(self, fn: Callable[[Event], None]) -> None:
         """Call ``fn(event)`` for every later event, on the control thread. ``fn`` must not block."""
@@ -263,12 +366,13 @@ class Supervisor:
         """Acknowledge the step awaiting acknowledgement with the digest of the plan shown.
 
         Raises :class:`AckRefused` (and changes nothing) for any other step, an older or wrong
-        digest, or a finished session. Records the source and the latency since the step began
-        awaiting.
+        digest, a finished session or while an interlock is set. Records the source and the
+        latency since the step began awaiting.
         """
         with self._lock:
             t = self.now()
-            reason = "session is finished" if self._ended else ack_refusal(self._steps, step_id, digest)
+            reason = ("session is finished" if self._ended else self._interlock_reason()
+                      or ack_refusal(self._steps, step_id, digest))
             if reason is not None:
                 self._emit("ack_refused", t, step_id=step_id,
                            data={"reason": reason, "digest": digest, "source": source})
@@ -290,30 +394,87 @@ class Supervisor:
         self._commands.append(("connection_lost", self.now(), None, source))
 
     def emergency_stop(self, source: str) -> None:
-        """Emergency stop, in every state: the tool holds, the current step is aborted, the session ends."""
+        """Emergency stop, in every state: every robot holds, the steps are aborted, the session ends."""
         self._commands.append(("estop", self.now(), None, source))
 
     def abort(self, source: str) -> None:
-        """Abort the session: the tool holds, the current and later steps are aborted."""
+        """Abort the session: every robot holds, the current and later steps are aborted."""
         self._commands.append(("abort", self.now(), None, source))
+
+    def submit_input(self, kind: str, value: Any, source: str) -> concurrent.futures.Future:
+        """Answer the awaited input (a ``click`` ``(u, v)`` on the left image, or a ``choice``).
+
+        Returns a Future that resolves to ``("plan", plan_dict)`` when the program proposes a plan
+        after it, or ``("refused", reason)`` when the program (or this check: a click off the image,
+        an option not offered) refuses it. Raises :class:`InputRefused` at once, changing nothing,
+        when no input of that kind is awaited, one is already being answered, an interlock is set
+        or the session is finished; the Future raises it when the session ends before answering.
+        """
+        with self._lock:
+            t = self.now()
+            w = self._wait
+            if self._ended:
+                reason = "session is finished"
+            elif self._interlock_reason():
+                reason = self._interlock_reason()
+            elif w is None or w.kind != "input" or w.effect.kind != kind:
+                awaited = f"a {w.effect.kind} is awaited" if w is not None and w.kind == "input" else "no input is awaited"
+                reason = f"no {kind} is awaited now ({awaited}; phase {self._phase}); nothing was changed"
+            elif self._input_future is not None:
+                reason = f"a {kind} is already being answered; wait for its answer"
+            else:
+                reason = None
+            if reason is not None:
+                raise InputRefused(reason)
+            fut: concurrent.futures.Future = concurrent.futures.Future()
+            try:
+                value = self._check_input(w.effect, value)
+            except ValueError as e:
+                self._input_error = str(e)
+                self._emit("input_refused", t, data={"kind": kind, "value": _jsonable_value(value),
+                                                     "source": source, "reason": str(e)})
+                fut.set_result(("refused", str(e)))
+                self._snapshot = self._build_snapshot(t)
+                return fut
+            self._input_future = fut
+            self._commands.append(("input", t, Input(kind=kind, value=value, source=source, t=t), source))
+            return fut
+
+    def set_interlock(self, name: str, reason: str | None) -> None:
+        """Set (``reason``) or clear (``None``) the interlock ``name``. While any is set nothing moves:
+        hold-to-run halts, an executing acknowledge/automatic step is halted and the session
+        interrupted (next tick), acknowledgements and inputs are refused with the reason."""
+        if not name:
+            raise ValueError("an interlock needs a name")
+        with self._lock:
+            t = self.now()
+            was = self._interlocks.get(name)
+            if reason is None:
+                self._interlocks.pop(name, None)
+            else:
+                self._interlocks[name] = str(reason)
+            if was != reason:
+                self._emit("interlock", t, data={"name": name, "reason": reason, "set": reason is not None})
+            self._snapshot = self._build_snapshot(t)
 
     # ------------------------------------------------------------------- tick
     def tick(self) -> None:
-        """One control period: apply queued commands, advance the state machine, step the world."""
+        """One control period: apply commands, safety checks, advance the program, step the rig."""
         if self._closed:
             raise RuntimeError("supervisor is closed")
         with self._lock:
             t = self.now()
+            self._fresh.clear()
             self._apply_commands(t)
             self._check_heartbeat(t)
-            self._poll_perception(t)
-            self._advance_steps(t)
-            self._poll_measure(t)
-        self.world.step()
+            self._check_faults(t)
+            self._check_interlocks(t)
+            self._drive(t)
+        self.rig.step()
         with self._lock:
             t = self.now()
             if t - self._t_last_state >= self.config.state_period - 1e-12:
-                self._world_state = self.world.snapshot()
+                self._world_state = self.rig.snapshot()
                 self._t_last_state = t
             self._tool = self._tool_view()
             self._trace(t)
@@ -324,39 +485,44 @@ class Supervisor:
         self._dispatch(events, listeners)
 
     def close(self) -> None:
-        """End the session (aborting what runs), release the world and the renderer. Idempotent."""
+        """End the session (interrupting what runs, without further measurements), release the rig
+        and the renderer. Idempotent."""
         if self._closed:
             return
         with self._lock:
             t = self.now()
+            self._closing = True
             if not self._ended:
-                self._halt("session closed")
-                self._abort_remaining(t, "session closed")
-                self._finish(t, "aborted", "session closed")
-            if not self._finished:            # closed while measuring: end without the after-figures
+                self._interrupt_session(t, "aborted", "session closed", step_reason="session closed")
+            if self._program is not None:      # still waiting (e.g. measuring after an interruption)
+                self._close_program(t, None)
+            if not self._finished:
                 self._end(t)
+            self._snapshot = self._build_snapshot(t)
             events, self._pending = self._pending, []
             listeners = list(self._listeners)
             self._closed = True
         self._dispatch(events, listeners)
-        for fut in (self._perception, self._measure, self._live):
-            if fut is not None:
-                fut.cancel()
+        if self._live is not None:
+            self._live.cancel()
         with contextlib.suppress(Exception):  # closing is best effort; the worker may be gone
             self._executor.submit(self._close_renderer).result(timeout=10)
-        self.world.close()
+        self.rig.close()
 
-    # ---------------------------------------------------------- perception jobs (worker thread)
+    # ---------------------------------------------------------- perception worker
     def _render(self, state):
         if self._renderer is None:
-            if self._render_in_process:
+            make = getattr(self.rig, "make_renderer", None)
+            if make is not None:
+                self._renderer = make(process=self._render_in_process)
+            elif self._render_in_process:
                 from core.tasks.render_process import RenderProcess
 
-                self._renderer = RenderProcess(self.world.spec, visuals=self._visuals)
+                self._renderer = RenderProcess(self.rig.spec, visuals=self._visuals)
             else:
                 from core.sim.render import StereoRenderer
 
-                self._renderer = StereoRenderer(self.world.spec, visuals=self._visuals)
+                self._renderer = StereoRenderer(self.rig.spec, visuals=self._visuals)
         return self._renderer.render(state)
 
     def _close_renderer(self) -> None:
@@ -364,16 +530,306 @@ class Supervisor:
             self._renderer.close()
             self._renderer = None
 
-    def _perceive_job(self, state):
-        frame = self._render(state)
-        reference = self._render(self._task_module.tissue_free(state))
-        return self._task_module.perceive(frame, self.model, self.config.retraction, reference=reference)
-
-    def _measure_job(self, state):
-        return self._render(state), self._render(self._task_module.tissue_free(state))
-
     def _live_job(self, state):
         return self._render(state)
+
+    # ---------------------------------------------------------- the program (control thread)
+    def _resume(self, t: float, value: Any = None, exc: BaseException | None = None) -> None:
+        """Send ``value`` (or throw ``exc``) into the program; carry out what it yields until it waits or ends."""
+        gen = self._program
+        if gen is None:
+            return
+        for _ in range(MAX_EFFECTS_PER_RESUME):
+            try:
+                effect = gen.throw(exc) if exc is not None else gen.send(value)
+            except StopIteration as stop:
+                self._program_returned(t, stop.value)
+                return
+            except Interrupted as it:
+                if it is self._interrupt:          # the program let the interruption through
+                    self._program_returned(t, None)
+                else:
+                    self._program_failed(t, it)
+                return
+            except Exception as err:  # noqa: BLE001 - a failing program is a failed session, not a crash
+                self._program_failed(t, err)
+                return
+            value, exc = None, None
+            try:
+                if self._carry_out(effect, t):
+                    return
+            except _BadEffect as bad:
+                exc = bad.cause
+            except _CloseProgram as why:
+                self._close_program(t, str(why))
+                return
+            except Exception as err:  # noqa: BLE001 - e.g. the worker refused the job: thrown into the program
+                exc = err
+        self._program_failed(t, RuntimeError(f"the program yielded {MAX_EFFECTS_PER_RESUME} effects without waiting"))
+
+    def _carry_out(self, effect: Any, t: float) -> bool:
+        """Carry out one effect; True when the program now waits (perception, input, step)."""
+        if self._interrupt is not None and isinstance(effect, (Run, AskInput, Propose)):
+            raise _CloseProgram(f"the program yielded {type(effect).__name__} after the session was interrupted")
+        if isinstance(effect, Perceive):
+            if self._closing:
+                raise _CloseProgram("")                # closing: end without further measurements
+            ctx = PerceiveContext(self.rig.snapshot(), getattr(self.rig, "camera", None), self._render)
+            self._phase, self._message = effect.phase, effect.label
+            self._wait = _Wait("perceive", effect, future=self._executor.submit(effect.job, ctx), ctx=ctx)
+            return True
+        if isinstance(effect, AskInput):
+            if self._input_future is not None:     # asked again without answering the last input
+                self._answer_input(("refused", self._input_error or "the gesture asks again"))
+            self._phase, self._message = "awaiting_input", effect.prompt
+            self._wait = _Wait("input", effect)
+            return True
+        if isinstance(effect, Refuse):
+            self._input_error = str(effect.reason)
+            self._emit("input_refused", t, data={"reason": self._input_error})
+            self._answer_input(("refused", self._input_error))
+            return False
+        if isinstance(effect, Propose):
+            self._propose(effect, t)
+            return False
+        if isinstance(effect, Run):
+            self._run(effect, t)
+            return True
+        if isinstance(effect, Record):
+            if effect.kind in _RESERVED or not effect.kind:
+                raise _BadEffect(ValueError(f"Record kind {effect.kind!r} is the supervisor's own; use another"))
+            step = self._wait.step if self._wait is not None else None
+            self._emit(effect.kind, t, step.id if step is not None else None, dict(effect.data), dict(effect.images))
+            return False
+        if isinstance(effect, Metrics):
+            self._metrics.update(dict(effect.values))
+            for f in effect.figures:
+                self._measurements[f.label] = f.to_json()
+            self._emit("metrics", t, None, dict(self._metrics), dict(effect.images))
+            return False
+        raise _BadEffect(TypeError(f"not an effect: {effect!r}"))
+
+    def _propose(self, effect: Propose, t: float) -> None:
+        if any(s.state is StepState.EXECUTING for s in self._steps):
+            raise _BadEffect(RuntimeError("a new plan cannot be proposed while a step executes"))
+        plan = effect.plan
+        try:
+            plan_dict, view = plan.to_dict(), plan.view()
+        except Exception as err:  # noqa: BLE001 - the plan's own error, thrown back into the program
+            raise _BadEffect(err) from err
+        if not isinstance(view, PlanView):
+            raise _BadEffect(TypeError(f"plan.view() must return a PlanView, got {type(view).__name__}"))
+        for s in self._steps:
+            if not s.state.terminal:
+                self._transition(s, StepState.ABORTED, t, "superseded by a new plan")
+        self._plan, self._plan_dict, self._view, self._view_json = plan, plan_dict, view, view.to_json()
+        self._steps = list(effect.steps)
+        self._executors, self._to_start, self._last_run = {}, set(), None
+        self._emit("plan", t, None, {"plan": plan_dict, "digest": plan.digest, "view": self._view_json,
+                                     **dict(effect.data)})
+        self._input_error = None
+        self._answer_input(("plan", plan_dict))
+        self._message = "plan ready"
+
+    def _run(self, effect: Run, t: float) -> None:
+        step = next((s for s in self._steps if s.id == effect.step_id), None)
+        if step is None:
+            known = ", ".join(s.id for s in self._steps) or "none proposed"
+            raise _BadEffect(ValueError(f"Run: step {effect.step_id!r} is not a proposed step (steps: {known})"))
+        if step.state is not StepState.PLANNED:
+            raise _BadEffect(ValueError(f"Run: step {step.id!r} is {step.state.value}, not planned"))
+        if step.kind is StepKind.AUTOMATIC and (self._last_run is None or self._last_run.state is not StepState.DONE):
+            raise _BadEffect(RuntimeError(f"Run: automatic step {step.id!r} must follow a step of the same plan that "
+                                          "is done (its acknowledgement covers it)"))
+        for s in self._steps[: self._steps.index(step)]:
+            if s.state is StepState.PLANNED:
+                self._transition(s, StepState.ABORTED, t, f"skipped: step {step.id!r} ran instead")
+        self._executors[step.id] = effect.executor
+        self._last_run = step
+        self._wait = _Wait("run", effect, step=step)
+        if step.kind is StepKind.AUTOMATIC:
+            self._transition(step, StepState.EXECUTING, t)
+            self._to_start.add(step.id)
+            self._fresh.add(step.id)
+            self._phase, self._message = "executing", f"running step '{step.name}'"
+            return
+        self._transition(step, StepState.AWAITING_ACK, t)
+        self._phase = "awaiting_ack"
+        if step.kind is StepKind.ACKNOWLEDGE:
+            self._message = f"acknowledge step '{step.name}'"
+        else:
+            self._message = f"hold the pedal to run step '{step.name}'"
+            self._pedal_armed = False  # a press made before this step does not count
+
+    def _drive(self, t: float) -> None:
+        """Pick up what the program waits for, when it is there; tick the executing step once."""
+        ticked = False
+        while self._program is not None and self._wait is not None:
+            w = self._wait
+            if w.kind == "perceive":
+                if not w.future.done():
+                    return
+                self._wait = None
+                if w.ctx.frames:
+                    self._latest_frame = w.ctx.frames[-1]
+                try:
+                    result = w.future.result()
+                except Exception as err:  # noqa: BLE001 - thrown into the program
+                    self._thrown = (err, _ERROR_SOURCE_PERCEPTION)
+                    self._resume(t, exc=err)
+                else:
+                    self._resume(t, result)
+            elif w.kind == "input":
+                inp, self._input_received = self._input_received, None
+                if inp is None:
+                    return
+                self._wait = None
+                self._resume(t, inp)
+            else:
+                step = w.step
+                if ticked or step.state is not StepState.EXECUTING or step.id in self._fresh:
+                    return
+                ticked = True
+                result = self._tick_step(step, t)
+                if result is None:
+                    return
+                self._wait = None
+                self._resume(t, result)
+
+    def _tick_step(self, step: Step, t: float) -> StepResult | None:
+        ex = self._executors[step.id]
+        ctx = self._context(t)
+        try:
+            if step.id in self._to_start:
+                self._to_start.discard(step.id)
+                ex.start(ctx)
+            status, reason = ex.tick(ctx)
+        except Exception as err:  # noqa: BLE001 - a failing executor fails its step; the robots hold
+            self._emit("error", t, step.id, {"where": f"executor of step {step.id!r}", "error": repr(err),
+                                             "traceback": traceback.format_exc()})
+            status, reason = "failed", f"executor error: {err!r}"
+        self._moving = bool(getattr(ex, "moving", False))
+        if status == "running":
+            return None
+        self._moving = False
+        if status == "done":
+            self._transition(step, StepState.DONE, t, reason)
+            return StepResult("done", reason)
+        if status != "failed":
+            reason = f"executor returned status {status!r} (expected running, done or failed)"
+        self._hold_robots()
+        self._transition(step, StepState.FAILED, t, reason)
+        self._abort_remaining(t, f"step {step.id!r} failed")
+        return StepResult("failed", reason)
+
+    def _program_returned(self, t: float, value: Any) -> None:
+        self._program, self._wait = None, None
+        if isinstance(value, Outcome):
+            self._metrics.update(dict(value.metrics))
+        if self._interrupt is not None:
+            outcome, message = self._interrupt.outcome, self._interrupt.reason
+        elif isinstance(value, Outcome):
+            outcome, message = value.outcome, value.message
+        else:
+            self._emit("error", t, None, {"where": "program", "error": f"the program returned {value!r}, not an Outcome"})
+            outcome, message = "failed", "the gesture ended without an outcome"
+        self._conclude(t, outcome, message)
+
+    def _program_failed(self, t: float, err: BaseException) -> None:
+        self._program, self._wait = None, None
+        where = "program"
+        if self._thrown is not None and self._thrown[0] is err:
+            where = self._thrown[1]
+        self._emit("error", t, None, {"where": where, "error": repr(err),
+                                     "traceback": "".join(traceback.format_exception(err))})
+        if self._interrupt is not None:
+            self._conclude(t, self._interrupt.outcome, self._interrupt.reason)
+        else:
+            self._hold_robots()
+            self._conclude(t, "failed", f"{'perception' if where == _ERROR_SOURCE_PERCEPTION else 'the gesture'} "
+                                        f"failed: {err}")
+
+    def _close_program(self, t: float, why: str | None) -> None:
+        gen, self._program, self._wait = self._program, None, None
+        if why:
+            self._emit("error", t, None, {"where": "program", "error": why})
+        with contextlib.suppress(Exception):
+            gen.close()
+        outcome = self._interrupt.outcome if self._interrupt is not None else "aborted"
+        message = self._interrupt.reason if self._interrupt is not None else (why or "session closed")
+        self._conclude(t, outcome, message)
+
+    def _conclude(self, t: float, outcome: str, message: str) -> None:
+        self._abort_remaining(t, f"session ended ({outcome})")
+        self._answer_input(exc=InputRefused(f"the session ended ({outcome}) before answering"))
+        self._outcome, self._message = outcome, message
+        self._end(t)
+
+    def _end(self, t: float) -> None:
+        self._phase = "finished"
+        self._finished = True
+        self._moving = False
+        self._emit("session_ended", t, None, {"outcome": self._outcome, "message": self._message,
+                                             "metrics": dict(self._metrics)})
+
+    def _answer_input(self, result: Any = None, exc: BaseException | None = None) -> None:
+        fut, self._input_future = self._input_future, None
+        if fut is None or fut.done():
+            return
+        if exc is not None:
+            fut.set_exception(exc)
+        else:
+            fut.set_result(result)
+
+    def _check_input(self, ask: AskInput, value: Any) -> Any:
+        if ask.kind == "click":
+            u, v = click_value(value)
+            cam = getattr(self.rig, "camera", None)
+            if cam is not None and not (0 <= u < cam.width and 0 <= v < cam.height):
+                raise ValueError(f"click ({u:.1f}, {v:.1f}) px is off the left image ({cam.width}×{cam.height} px)")
+            return (u, v)
+        if value not in ask.options:
+            raise ValueError(f"{value!r} is not one of the options ({', '.join(ask.options)})")
+        return value
+
+    # ---------------------------------------------------------- interruption (control thread)
+    def _interrupt_session(self, t: float, outcome: str, reason: str, *, step_reason: str,
+                           fail_current: bool = False) -> None:
+        """Halt every robot; when the session is still running, end its steps and throw
+        :class:`Interrupted` into the program (it may measure, then it returns)."""
+        self._halt_all(t)
+        if self._ended or self._program is None:
+            return
+        self._interrupt = Interrupted(outcome, reason)
+        self._outcome, self._message = outcome, reason
+        for s in self._steps:
+            if s.state is StepState.EXECUTING and fail_current:
+                self._transition(s, StepState.FAILED, t, step_reason)
+        self._abort_remaining(t, step_reason)
+        self._answer_input(exc=InputRefused(f"the session was interrupted: {reason}"))
+        w, self._wait = self._wait, None
+        if w is not None and w.future is not None:
+            w.future.cancel()
+        self._resume(t, exc=self._interrupt)
+
+    def _halt_all(self, t: float) -> None:
+        self._moving = False
+        self._pedal_held = False
+        self._pedal_armed = False
+        step = self._running_step()
+        if step is not None and step.state is StepState.EXECUTING:
+            try:
+                self._executors[step.id].halt(self._context(t))
+            except Exception as err:  # noqa: BLE001 - the robots are held below regardless
+                self._emit("error", t, step.id, {"where": f"halt of step {step.id!r}", "error": repr(err)})
+        self._hold_robots()
+
+    def _hold_robots(self) -> None:
+        for name, robot in self._robots.items():
+            try:
+                robot.hold()
+            except Exception as err:  # noqa: BLE001 - a faulted robot may refuse; hold the others
+                self._emit("error", self.now(), None, {"where": f"hold of robot {name!r}", "error": repr(err)})
 
     # --------------------------------------------------------------- internals (control thread)
     def _emit(self, kind: str, t: float, step_id: str | None = None, data: dict | None = None,
@@ -388,53 +844,66 @@ class Supervisor:
                 except Exception:  # noqa: BLE001 - a faulty listener must not stop the robot
                     traceback.print_exc()
 
-    def _versions(self) -> dict:
-        from importlib import metadata
-
-        try:
-            version = metadata.version("assent")
-        except metadata.PackageNotFoundError:
-            version = "unknown"
-        model_meta = self.model.metadata or {}
-        return {"assent": version, "model_path": str(self.model_path),
-                "model_sha256": model_meta.get("sha256") or _sha256(self.model_path)}
-
     @property
     def _ended(self) -> bool:
-        """The task is over (outcome decided); ``_finished`` follows once the metrics are measured."""
+        """The outcome is decided (``_finished`` follows once the program has returned)."""
         return self._outcome is not None
 
+    def _interlock_reason(self) -> str | None:
+        if not self._interlocks:
+            return None
+        return "; ".join(f"interlock {k!r}: {v}" for k, v in self._interlocks.items()) + " — nothing moves until it clears"
+
+    def _running_step(self) -> Step | None:
+        w = self._wait
+        return w.step if w is not None and w.kind == "run" else None
+
     def _current(self) -> Step | None:
-        for s in self._steps:
-            if not s.state.terminal:
-                return s
-        return None
+        step = self._running_step()
+        if step is not None and not step.state.terminal:
+            return step
+        return next((s for s in self._steps if not s.state.terminal), None)
 
     def _transition(self, step: Step, to: StepState, t: float, reason: str = "") -> None:
         before, after = step.advance(to, t, reason)
         self._emit("step_state", t, step.id, {"from": before.value, "to": after.value, "reason": reason,
                                               "name": step.name, "kind": step.kind.value})
 
+    def _abort_remaining(self, t: float, reason: str) -> None:
+        for s in self._steps:
+            if not s.state.terminal:
+                self._transition(s, StepState.ABORTED, t, reason)
+
     def _accept_ack(self, step: Step, source: str, t: float) -> None:
         latency = t - (step.t_awaiting if step.t_awaiting is not None else t)
         step.ack = Acknowledgement(step_id=step.id, digest=step.digest, source=source, t=t, latency=latency)
         self._emit("ack", t, step.id, {"digest": step.digest, "source": source, "latency_s": latency})
         self._transition(step, StepState.EXECUTING, t)
-        self._to_start.add(step.id)          # the control thread starts it (it owns the robot)
+        self._to_start.add(step.id)          # the control thread starts it (it owns the robots)
         self._phase = "executing"
+        self._message = f"running step '{step.name}'"
 
     def _apply_commands(self, t: float) -> None:
         while self._commands:
             kind, t_cmd, value, source = self._commands.popleft()
+            current = self._current()
             if kind == "pedal":
-                self._emit("pedal", t, self._current().id if self._current() else None,
+                self._emit("pedal", t, current.id if current else None,
                            {"pressed": value, "source": source, "t_command": t_cmd})
                 if value:
                     self._pedal_held = True
+                    step = self._running_step()
+                    awaiting = (step is not None and step.kind is StepKind.HOLD_TO_RUN
+                                and step.state is StepState.AWAITING_ACK and not self._ended)
+                    refusal = self._interlock_reason()
+                    if refusal is not None:          # no press counts while an interlock is set
+                        self._pedal_armed = False
+                        if awaiting:
+                            self._emit("ack_refused", t, step.id, {"reason": refusal, "digest": step.digest,
+                                                                   "source": source})
+                        continue
                     self._pedal_armed = True
-                    step = self._current()
-                    if (step is not None and step.kind is StepKind.HOLD_TO_RUN
-                            and step.state is StepState.AWAITING_ACK and not self._ended):
+                    if awaiting:
                         self._accept_ack(step, source, t)
                 else:
                     self._release("pedal released", t, source, event=False)
@@ -443,23 +912,27 @@ class Supervisor:
                 self._release("connection lost", t, source)
             elif kind == "estop":
                 self._estopped = True
-                self._emit("estop", t, self._current().id if self._current() else None, {"source": source})
-                self._halt("emergency stop")
-                if not self._ended:
-                    self._abort_remaining(t, f"emergency stop ({source})")
-                    self._finish(t, "emergency_stop", f"emergency stop by {source}")
+                self._emit("estop", t, current.id if current else None, {"source": source})
+                self._interrupt_session(t, "emergency_stop", f"emergency stop by {source}",
+                                        step_reason=f"emergency stop ({source})")
             elif kind == "abort":
-                self._emit("abort", t, self._current().id if self._current() else None, {"source": source})
+                self._emit("abort", t, current.id if current else None, {"source": source})
                 if not self._ended:
-                    self._halt("aborted")
-                    self._abort_remaining(t, f"aborted by {source}")
-                    self._finish(t, "aborted", f"aborted by {source}")
+                    self._interrupt_session(t, "aborted", f"aborted by {source}", step_reason=f"aborted by {source}")
+            elif kind == "input":
+                w = self._wait
+                if self._ended or w is None or w.kind != "input" or w.effect.kind != value.kind:
+                    self._answer_input(exc=InputRefused(f"the {value.kind} came too late: no {value.kind} is awaited now"))
+                    continue
+                self._emit("input", t, None, {"kind": value.kind, "value": _jsonable_value(value.value),
+                                              "source": value.source})
+                self._input_received = value
 
     def _release(self, reason: str, t: float, source: str, event: bool = True) -> None:
         was_moving = self._moving
         self._pedal_held = False
         self._pedal_armed = False
-        step = self._current()
+        step = self._running_step()
         if step is not None and step.kind is StepKind.HOLD_TO_RUN and step.state is StepState.EXECUTING:
             self._executors[step.id].halt(self._context(t))
             self._moving = False
@@ -475,143 +948,50 @@ class Supervisor:
             self._emit("heartbeat_lost", t, None, {"age_s": age, "timeout_s": timeout})
             self._release("heartbeat missed", t, "supervisor")
 
-    def _halt(self, reason: str) -> None:
-        self._moving = False
-        self._pedal_held = False
-        self._pedal_armed = False
-        step = self._current()
-        if step is not None and step.id in self._executors and step.state is StepState.EXECUTING:
-            self._executors[step.id].halt(self._context(self.now()))
+    def _check_faults(self, t: float) -> None:
+        new = []
+        for name, robot in self._robots.items():
+            if getattr(robot, "operating_state", "ENABLED") == "FAULT" and name not in self._faults:
+                reason = str(getattr(robot, "fault_reason", None) or "robot fault")
+                self._faults[name] = reason
+                self._emit("fault", t, None, {"robot": name, "reason": reason})
+                new.append((name, reason))
+        if new:
+            message = "; ".join(f"robot {n} fault: {r}" for n, r in new)
+            self._interrupt_session(t, "failed", message, step_reason=message, fail_current=True)
+
+    def _check_interlocks(self, t: float) -> None:
+        reason = self._interlock_reason()
+        if reason is None:
+            return
+        step = self._running_step()
+        if step is None or step.state is not StepState.EXECUTING:
+            self._pedal_armed = False
+            return
+        if step.kind is StepKind.HOLD_TO_RUN:
+            if self._pedal_armed or self._moving:
+                self._release(reason, t, "interlock")
         else:
-            self.robot.hold()
+            self._interrupt_session(t, "aborted", reason, step_reason=reason)
 
-    def _abort_remaining(self, t: float, reason: str) -> None:
-        for s in self._steps:
-            if not s.state.terminal:
-                self._transition(s, StepState.ABORTED, t, reason)
-
-    def _finish(self, t: float, outcome: str, message: str) -> None:
-        """Stop the task; measure visible background after (one more render) unless nothing was planned."""
-        self._outcome = outcome
-        self._message = message
-        if self._perception is not None and not self._perception.done():
-            self._perception.cancel()
-        if self._visible_before is not None and self._measure is None:
-            self._phase = "measuring"
-            self._measure = self._executor.submit(self._measure_job, self.world.snapshot())
-            self._poll_measure(t)
-        else:
-            self._end(t)
-
-    def _end(self, t: float) -> None:
-        self._phase = "finished"
-        self._finished = True
-        self._emit("session_ended", t, None, {"outcome": self._outcome, "message": self._message,
-                                             "metrics": dict(self._metrics)})
-
-    def _context(self, t: float):
-        return self._task_module.ExecContext(robot=self.robot, t=t, dt=self.control_period,
-                                             T_base_cam=self._T_base_cam(), may_move=self._may_move(t))
-
-    def _T_base_cam(self) -> np.ndarray:
-        from core.geometry.se3 import inv_T
-
-        return inv_T(np.asarray(self.robot.T_cam_base_estimate))
+    def _context(self, t: float) -> ExecContext:
+        T_base_cams = {}
+        for name, robot in self._robots.items():
+            T = getattr(robot, "T_cam_base_estimate", None)
+            if T is not None:
+                T_base_cams[name] = inv_T(np.asarray(T, dtype=float))
+        return ExecContext(t=t, dt=self.control_period, may_move=self._may_move(t), robots=self._robots,
+                           main=self._main, T_base_cams=T_base_cams, rig=self.rig)
 
     def _may_move(self, t: float) -> bool:
-        if self._ended or self._estopped or not (self._pedal_held and self._pedal_armed):
+        if (self._ended or self._estopped or self._interlocks or self._faults
+                or not (self._pedal_held and self._pedal_armed)):
             return False
         timeout = self.config.heartbeat_timeout
         return timeout is None or (self._last_heartbeat is not None and t - self._last_heartbeat <= timeout)
 
-    def _poll_perception(self, t: float) -> None:
-        fut = self._perception
-        if fut is None or not fut.done() or self._ended:
-            return
-        self._perception = None
-        try:
-            result = fut.result()
-        except Exception as exc:  # noqa: BLE001 - perception failure ends the session cleanly
-            self._emit("error", t, None, {"where": "perception", "error": repr(exc),
-                                         "traceback": traceback.format_exc()})
-            self._finish(t, "failed", f"perception failed: {exc}")
-            return
-        self._latest_frame = result.frame
-        self._emit("detection", t, None, result.detection_data(), result.detection_images())
-        self._visible_before = result.visible_before
-        self._visible_before_raw = result.visible_before_raw
-        if result.visible_before is not None:
-            self._metrics.update(result.visible_before.as_dict("before"))
-        if result.plan is None:
-            self._message = result.message
-            self._emit("message", t, None, {"message": result.message})
-            self._visible_before = None  # nothing will move: no after-measurement
-            self._finish(t, "nothing_detected", result.message)
-            return
-        self._plan = result.plan
-        self._plan_view = result.plan.to_dict()
-        self._emit("plan", t, None, {"plan": self._plan_view, "digest": result.plan.digest,
-                                     "timings_ms": result.timings_ms}, result.plan_images())
-        self._steps = self._task_module.steps(result.plan)
-        self._executors = {s.id: self._task_module.executor_for(s, result.plan, self.config.execution)
-                           for s in self._steps}
-        self._message = "plan ready: acknowledge the approach"
-        self._advance_steps(t)
-
-    def _advance_steps(self, t: float) -> None:
-        if self._ended or not self._steps:
-            return
-        step = self._current()
-        if step is None:
-            self._finish(t, "done", "retraction complete")
-            return
-        if step.state is StepState.PLANNED:
-            self._transition(step, StepState.AWAITING_ACK, t)
-            self._phase = "awaiting_ack"
-            self._message = (f"acknowledge step '{step.name}'" if step.kind is StepKind.ACKNOWLEDGE
-                             else f"hold the pedal to run step '{step.name}'")
-            if step.kind is StepKind.HOLD_TO_RUN:
-                self._pedal_armed = False  # a press made before this step does not count
-            return
-        if step.state is not StepState.EXECUTING:
-            return
-        ctx = self._context(t)
-        if step.id in self._to_start:
-            self._to_start.discard(step.id)
-            self._executors[step.id].start(ctx)
-        status, reason = self._executors[step.id].tick(ctx)
-        self._moving = bool(getattr(self._executors[step.id], "moving", False))
-        if status == "done":
-            self._transition(step, StepState.DONE, t, reason)
-            self._moving = False
-            self._advance_steps(t)
-        elif status == "failed":
-            self.robot.hold()
-            self._moving = False
-            self._transition(step, StepState.FAILED, t, reason)
-            self._abort_remaining(t, f"step {step.id!r} failed")
-            self._finish(t, "failed", f"step '{step.name}' failed: {reason}")
-
-    def _poll_measure(self, t: float) -> None:
-        fut = self._measure
-        if fut is None or not fut.done() or self._finished:
-            return
-        try:
-            frame, reference = fut.result()
-        except Exception as exc:  # noqa: BLE001
-            self._emit("error", t, None, {"where": "metrics render", "error": repr(exc)})
-            self._end(t)
-            return
-        self._latest_frame = frame
-        after = self._task_module.visible(frame, reference)
-        metrics = self._task_module.metrics_dict(self._visible_before, after, self._visible_before_raw,
-                                                 self._task_module.visible(frame))
-        self._metrics.update(metrics)
-        self._emit("metrics", t, None, dict(self._metrics), {"after_left": frame.left})
-        self._end(t)
-
     def _trace(self, t: float) -> None:
-        step = self._current()
+        step = self._running_step()
         if step is None or step.state is not StepState.EXECUTING:
             return
         if t - self._t_last_trace < self.config.trace_period - 1e-12:
@@ -632,36 +1012,43 @@ class Supervisor:
             with contextlib.suppress(Exception):  # a dropped live frame is not an error of the session
                 self._latest_frame = self._live.result()
             self._live = None
-        if t - self._t_last_live >= period and (self._perception is None or self._perception.done()):
+        perceiving = self._wait is not None and self._wait.kind == "perceive"
+        if t - self._t_last_live >= period and not perceiving:
             self._t_last_live = t
-            self._live = self._executor.submit(self._live_job, self.world.snapshot())
+            self._live = self._executor.submit(self._live_job, self.rig.snapshot())
 
     def _build_snapshot(self, t: float) -> SupervisorSnapshot:
         current = self._current()
+        w = self._wait
+        inp = None
+        if w is not None and w.kind == "input":
+            inp = {"kind": w.effect.kind, "prompt": w.effect.prompt,
+                   "options": list(w.effect.options) if w.effect.options else None,
+                   "error": self._input_error, "pending": self._input_future is not None}
         return SupervisorSnapshot(
             t=t, task=self.task_name, scene=self.scene_name, seed=self.seed, phase=self._phase,
             steps=tuple(s.view() for s in self._steps), current_step=current.id if current else None,
-            plan=self._plan_view, message=self._message, tool=dict(self._tool), metrics=dict(self._metrics),
-            pedal_held=self._pedal_held, moving=self._moving, estopped=self._estopped,
-            finished=self._finished, outcome=self._outcome)
+            plan=self._plan_dict, view=self._view_json, input=inp, message=self._message, tool=dict(self._tool),
+            metrics=dict(self._metrics), measurements=tuple(self._measurements.values()),
+            interlocks=dict(self._interlocks), faults=dict(self._faults), pedal_held=self._pedal_held,
+            moving=self._moving, estopped=self._estopped, finished=self._finished, outcome=self._outcome)
 
     def _tool_view(self) -> dict:
-        T_base_tool = np.asarray(self.robot.measured_cp())
-        T_cam_tool = np.asarray(self.robot.T_cam_base_estimate) @ T_base_tool
-        T_world_base = getattr(self.robot, "T_world_base", None)
+        robot = self._robots[self._main]
+        T_base_tool = np.asarray(robot.measured_cp(), dtype=float)
+        T_cam_base = getattr(robot, "T_cam_base_estimate", None)
+        T_cam_tool = None if T_cam_base is None else (np.asarray(T_cam_base) @ T_base_tool).round(6).tolist()
+        T_world_base = getattr(robot, "T_world_base", None)
         T_world_tool = None if T_world_base is None else (np.asarray(T_world_base) @ T_base_tool).round(6).tolist()
-        jaw = getattr(self.robot, "jaw", None)
-        return {"T_cam_tool_estimate": T_cam_tool.round(6).tolist(), "T_world_tool": T_world_tool,
+        jaw = getattr(robot, "jaw", None)
+        return {"robot": self._main, "T_cam_tool_estimate": T_cam_tool, "T_world_tool": T_world_tool,
                 "jaw": None if jaw is None else float(np.asarray(jaw.measured_jp()).reshape(-1)[0])}
 
 
-def _sha256(path: Path) -> str | None:
-    import hashlib
-
-    try:
-        return hashlib.sha256(Path(path).read_bytes()).hexdigest()
-    except OSError:
-        return None
+def _jsonable_value(value: Any) -> Any:
+    if isinstance(value, (tuple, list, np.ndarray)):
+        return [float(x) if isinstance(x, (int, float, np.number)) else str(x) for x in np.asarray(value).reshape(-1)]
+    return value if isinstance(value, (str, int, float, bool)) or value is None else repr(value)
 
 
 def run_inline(sup: Supervisor, until: Callable[[SupervisorSnapshot], bool], max_time: float) -> SupervisorSnapshot:
@@ -673,4 +1060,3 @@ def run_inline(sup: Supervisor, until: Callable[[SupervisorSnapshot], bool], max
             return snap
         sup.tick()
     return sup.snapshot()
-

@@ -28,7 +28,7 @@ def true_tool_points_cam(sup) -> np.ndarray:
 @pytest.fixture(scope="module")
 def left_session():
     """One whole retraction on flap-left, with a 0.3 s pedal release in the middle of it."""
-    sup = Supervisor(task="retraction", scene="flap-left", seed=7, config=CONFIG)
+    sup = Supervisor.for_scene("retraction", "flap-left", 7, config=CONFIG)
     events = []
     sup.add_listener(events.append)
     surgeon = ScriptedSurgeon(reaction=0.25)
@@ -111,7 +111,7 @@ def hold_pedal(sup, n: int) -> float:
 
 def test_refused_acks_change_nothing_and_missed_heartbeats_lost_connections_and_estop_halt_the_tool():
     cfg = SupervisorConfig(live_frame_period=None, heartbeat_timeout=0.2)
-    sup = Supervisor(task="retraction", scene="flap-right", seed=3, config=cfg)
+    sup = Supervisor.for_scene("retraction", "flap-right", 3, config=cfg)
     events = []
     sup.add_listener(events.append)
     try:
@@ -195,7 +195,7 @@ def test_threaded_perception_and_an_estop_while_awaiting_keep_the_outcome_throug
     import time
 
     pool = concurrent.futures.ThreadPoolExecutor(max_workers=1)
-    sup = Supervisor(task="retraction", scene="flap-left", seed=11, executor=pool, config=CONFIG)
+    sup = Supervisor.for_scene("retraction", "flap-left", 11, executor=pool, config=CONFIG)
     try:
         deadline = time.monotonic() + 180
         while sup.snapshot().current_step is None and not sup.snapshot().finished and time.monotonic() < deadline:

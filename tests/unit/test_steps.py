@@ -82,7 +82,7 @@ def a_plan():
 
 
 def ctx(robot, t, may_move=False):
-    return ExecContext(robot=robot, t=t, dt=DT, T_base_cam=T_BASE_CAM, may_move=may_move)
+    return ExecContext.single(robot, t=t, dt=DT, T_base_cam=T_BASE_CAM, may_move=may_move)
 
 
 def run(executor, robot, t0=0.0, n=20000, may_move=lambda i: False, on_tick=None):
@@ -114,6 +114,21 @@ def test_the_legal_path_and_refused_transitions_leave_the_state_unchanged():
         with pytest.raises(IllegalTransition):
             s.advance(bad, 5.0)
         assert s.state is StepState.DONE
+
+
+def test_an_automatic_step_goes_from_planned_to_executing_and_never_awaits():
+    auto = Step(id="descend", name="descend", kind=StepKind.AUTOMATIC, digest="abc")
+    with pytest.raises(IllegalTransition, match="automatic"):
+        auto.advance(StepState.AWAITING_ACK, 0.0)
+    assert auto.state is StepState.PLANNED
+    auto.advance(StepState.EXECUTING, 1.0)
+    auto.advance(StepState.DONE, 2.0)
+    assert (auto.t_awaiting, auto.t_started, auto.view()["kind"]) == (None, 1.0, "automatic")
+    ack = Step(id="approach", name="approach", kind=StepKind.HOLD_TO_RUN, digest="abc")
+    with pytest.raises(IllegalTransition):          # only automatic steps skip the acknowledgement
+        ack.advance(StepState.EXECUTING, 0.0)
+    assert ack.state is StepState.PLANNED
+    assert "not awaiting" in ack_refusal([auto, ack], "descend", "abc")
 
 
 def test_ack_refusal_rules():
