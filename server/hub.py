@@ -19,6 +19,10 @@ Protocol — client → server (JSON text):
     Emergency stop, from any connected browser, controller or not, in every state.
 ``{"type": "abort"}``
     Abort the session. Controller only.
+``{"type": "input", "kind": "click", "uv": [u, v], "session_id"}``
+    A click on the live left image (pixels) while the gesture asks for one. Controller only.
+    Answered at once with ``input`` (taken) or ``refused``; the gesture's answer follows to every
+    page as ``input_result`` (``result``: ``plan`` with its ``digest``, or ``refused`` with the reason).
 
 A lost websocket of the controller calls ``supervisor.connection_lost``.
 
@@ -192,6 +196,10 @@ class Hub:
                 return {"type": "refused", "reason": "no session is running"}
             sup.emergency_stop(f"{msg.get('source') or 'key:Escape'}@{cid}")
             return {"type": "estop", "ok": True}
+        if kind == "input":  # a click on the live image for a gesture that asks for one (controller only)
+            if self.controller != cid:
+                return {"type": "refused", "reason": "this page does not hold control; take control first"}
+            return self.console.input_message(msg, source, self.notify)
         if kind not in ("pedal", "ack", "heartbeat", "abort"):
             return {"type": "refused", "reason": f"unknown message type {kind!r}"}
         if self.controller != cid:

@@ -2,8 +2,9 @@
 
 Threads (design notes, The supervisory loop):
 
-- the **control thread** builds the :class:`~core.tasks.supervisor.Supervisor` (so it owns the
-  physics world from the start) and calls ``supervisor.tick()`` every ``control_period`` with a
+- the **control thread** builds the :class:`~core.tasks.supervisor.Supervisor` with the
+  session's gesture through ``factory(gesture=…, scene=…, seed=…, executor=…)`` (so it owns the
+  rig from the start) and calls ``supervisor.tick()`` every ``control_period`` with a
   sleep-until-deadline loop: the deadline advances by exactly one period per tick, so the mean
   period does not drift; when a tick overruns by more than a period the schedule restarts from
   now (counted in ``overruns``). The measured periods are kept for ``/api/v1/live/status`` and
@@ -23,6 +24,7 @@ import concurrent.futures
 import logging
 import threading
 import time
+import traceback
 from dataclasses import dataclass
 from typing import Any, Callable
 
@@ -70,17 +72,17 @@ def outcome_of(snap: dict) -> str:
 class LiveSession:
     """One running supervisor with its control thread; see the module docstring."""
 
-    def __init__(self, *, session_id: str, task: str, scene: str, seed: int,
+    def __init__(self, *, session_id: str, task: str, scene: str, seed: int, gesture: Any,
                  factory: SupervisorFactory, store: SessionStore,
                  notify: Callable[[dict], None] = lambda msg: None,
-                 on_image: Callable[[str, str, np.ndarray], None] = lambda kind, name, img: None,
-                 clock: Callable[[], float] | None = None, model_path=None,
+                 clock: Callable[[], float] | None = None,
                  on_ready: Callable[["LiveSession"], None] | None = None, config: Any = None,
                  start_timeout: float = 300.0):
         self.session_id, self.task, self.scene, self.seed = session_id, task, scene, seed
-        self.store, self._notify, self._on_image = store, notify, on_image
+        self.store, self._notify, self.gesture = store, notify, gesture
+        self.notify = notify  # to every page (thread-safe): e.g. the answer to a click in the 3D view
         self.executor = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="perception")
-        self._factory, self._clock, self._model_path = factory, clock, model_path
+        self._factory, self._clock = factory, clock
         self._on_ready, self._config = on_ready, config
         self._stop = threading.Event()
         self._ready = threading.Event()
@@ -104,11 +106,9 @@ class LiveSession:
     # ---------------------------------------------------------------- control thread
     def _run(self) -> None:
         try:
-            kwargs = dict(task=self.task, scene=self.scene, seed=self.seed, executor=self.executor)
+            kwargs = dict(gesture=self.gesture, scene=self.scene, seed=self.seed, executor=self.executor)
             if self._clock is not None:
                 kwargs["clock"] = self._clock
-            if self._model_path is not None:
-                kwargs["model_path"] = self._model_path
             if self._config is not None:
                 kwargs["config"] = self._config
             sup = self._factory(**kwargs)
@@ -148,9 +148,11 @@ class LiveSession:
                 elif delay < -period:
                     self._overruns += 1
                     deadline = time.perf_counter()
-        except Exception as e:
+        except Exception as e:  # a bug below the supervisor's own error handling: recorded, the session fails
             log.exception("control loop failed")
-            self._finish(outcome=f"error: {e}")
+            self.store.submit_event(self.session_id, kind="error", t=float(time.monotonic()), data={
+                "where": "control loop", "error": repr(e), "traceback": traceback.format_exc()})
+            self._finish(outcome="failed")
             return
         self._finish(outcome=self._stop_outcome)
 
@@ -191,8 +193,6 @@ class LiveSession:
         data = dict(getattr(ev, "data", None) or {})
         kind, t, step_id = ev.kind, float(ev.t), getattr(ev, "step_id", None)
         self.store.submit_event(self.session_id, kind=kind, t=t, step_id=step_id, data=data, images=images)
-        for name, img in images.items():
-            self._on_image(kind, name, img)
         if kind != "trace":
             self._notify({"type": "event", "session_id": self.session_id, "kind": kind, "t": t,
                           "step_id": step_id, "data": jsonable(data)})

@@ -12,10 +12,28 @@ WEB_DIR = REPO_ROOT / "web"
 DEFAULT_MODEL = REPO_ROOT / "models" / "flap_unet.pt"
 
 
-def _real_supervisor_factory(**kwargs: Any) -> Any:
+def _real_supervisor_factory(*, gesture: Any, scene: str, seed: int, **kwargs: Any) -> Any:
     from core.tasks.supervisor import Supervisor
 
-    return Supervisor(**kwargs)
+    return Supervisor.for_scene(gesture, scene, seed, **kwargs)
+
+
+def _real_tasks() -> tuple[str, ...]:
+    from core.tasks.registry import gesture_names
+
+    return gesture_names()
+
+
+def _real_make_gesture(task: str, **config: Any) -> Any:
+    from core.tasks.registry import make_gesture
+
+    return make_gesture(task, **config)
+
+
+def _real_scene_task(name: str) -> str | None:
+    from core.sim.scenes import load_scene
+
+    return load_scene(name).task
 
 
 def _real_config(heartbeat_timeout: float) -> Any:
@@ -40,22 +58,28 @@ def _real_ack_refused() -> type[BaseException]:
 class Settings:
     """Where the store lives, which supervisor runs, and whether the 3D view starts.
 
-    ``supervisor_factory``, ``list_scenes`` and ``ack_refused`` default to the real
-    ``core.tasks.supervisor.Supervisor``, ``core.sim.scenes.list_scenes`` and ``AckRefused``;
-    they are injectable so the API can be exercised against another implementation of the same
-    interface.
+    ``supervisor_factory`` (``factory(gesture=, scene=, seed=, executor=, clock=, config=)``),
+    ``list_scenes``, ``scene_task``, ``make_gesture`` and ``ack_refused`` default to the real
+    ``Supervisor.for_scene``, the scene files, the gesture registry and ``AckRefused``; they are
+    injectable so the API can run on a fake rig and gesture (tests).
     """
 
     data_dir: Path = Path("data")
     database_url: str | None = None
-    tasks: tuple[str, ...] = ("retraction",)
-    model_path: Path | None = DEFAULT_MODEL
+    #: the gestures a session can run (default: ``core.tasks.registry``)
+    tasks: tuple[str, ...] = field(default_factory=_real_tasks)
+    #: weights for the gesture's model (its ``model_path`` setting); None: the gesture's shipped model
+    model_path: Path | None = None
     viser: bool = True
     #: clock handed to the Supervisor: wall time, so ack latencies and heartbeat ages are real
     #: seconds (None = the simulated time)
     clock: Callable[[], float] | None = time.monotonic
     supervisor_factory: Callable[..., Any] = field(default=_real_supervisor_factory)
     list_scenes: Callable[[], list[str]] = field(default=_real_scenes)
+    #: the gesture kind a scene is built for (``SceneSpec.task``)
+    scene_task: Callable[[str], str | None] = field(default=_real_scene_task)
+    #: builds a session's gesture: ``make_gesture(task, **config)`` (default: the registry)
+    make_gesture: Callable[..., Any] = field(default=_real_make_gesture)
     ack_refused: Callable[[], type[BaseException]] = field(default=_real_ack_refused)
     start_timeout_s: float = 300.0
     #: hold-to-run halts when the controlling page's heartbeats (sent every 100 ms) stop for this

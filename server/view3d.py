@@ -1,10 +1,15 @@
-"""The viser 3D view: PSM, ECM, tissue, background, the endoscope frustum with the live left image,
-and the plan (CT, CB, GP, approach point, direction arrow, final position).
+"""The viser 3D view: the rig's bodies, the endoscope frustum with the live left image, and the
+plan's 3D primitives (points, polylines, arrows, frames of its view, mapped from the left camera
+frame to the world with ``T_world_cam``; primitives with pixels only stay on the image). When the
+gesture asks for a click, a click in the 3D view becomes one: viser's click ray meets the scene's
+measured depth (SGBM disparity of the latest frame, Z = f·b/d; its ground-truth depth where the
+disparity has no match) and the hit is projected into the left image.
 
 viser (pinned 1.1.1) listens on 127.0.0.1 only, on an internal port; the console serves its
 client and proxies its websocket (``server.routers.viser_proxy``). Scene nodes are created once
-per session from ``world.visuals()`` and then only moved, from ``supervisor.world_state()``, by an
-updater thread at ~20 Hz (never the control thread). Images go to the client as JPEG. The share
+per session from ``rig.visuals()`` and then only moved, from ``supervisor.world_state()``, by an
+updater thread at ~20 Hz (never the control thread); a plan's nodes are created once per plan
+and hidden when there is no plan. Images go to the client as JPEG. The share
 button (it needs the internet) is hidden. Each session is recorded with
 ``server.get_scene_serializer()`` and stored with the session for replay
 (``/viser/?playbackPath=…``).
@@ -28,8 +33,53 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
-PLAN_COLORS = {"CT": (255, 196, 0), "CB": (60, 200, 120), "GP": (255, 80, 80),
-               "approach": (90, 170, 255), "final": (230, 120, 255)}
+def _node_name(id_: str) -> str:
+    return "".join(c if c.isalnum() or c in "-_" else "_" for c in str(id_)) or "_"
+
+
+def plan_nodes(view: dict) -> list[dict]:
+    """The 3D view's nodes of a plan view (``PlanView.to_json()``), in the left camera frame (m):
+    ``sphere`` (a point), ``segments`` (a polyline: N×2×3), ``arrow`` (start, end), ``frame`` (4×4).
+    Primitives given in pixels only, and masks, have no place in 3D and are left out."""
+    nodes = []
+    for p in (view or {}).get("primitives", []):
+        t, xyz = p.get("type"), p.get("xyz_cam")
+        base = {"id": _node_name(p.get("id")), "label": p.get("label", ""),
+                "color": tuple(int(c) for c in (p.get("color") or (255, 255, 255))[:3])}
+        if t == "point" and xyz is not None:
+            nodes.append({**base, "kind": "sphere", "position": np.asarray(xyz, float)})
+        elif t == "polyline" and xyz is not None:
+            P = np.asarray(xyz, float)
+            pairs = [(P[i], P[i + 1]) for i in range(len(P) - 1)] + ([(P[-1], P[0])] if p.get("closed") else [])
+            nodes.append({**base, "kind": "segments", "points": np.asarray(pairs, np.float32)})
+        elif t == "arrow" and xyz is not None:
+            nodes.append({**base, "kind": "arrow", "points": np.asarray(xyz, np.float32).reshape(1, 2, 3)})
+        elif t == "frame":
+            nodes.append({**base, "kind": "frame", "T": np.asarray(p["T_cam"], float),
+                          "size": float(p.get("size_m", 0.005))})
+    return nodes
+
+
+def click_pixel(frame: Any, ray_origin_world: Any, ray_direction_world: Any) -> np.ndarray | None:
+    """The left-image pixel where a 3D-view click ray meets the scene in ``frame`` (see the module
+    docstring), or None when it meets nothing."""
+    from core.perception.stereo import compute_disparity
+    from core.tasks.view import ray_pixel
+
+    T_cam_world = np.linalg.inv(np.asarray(frame.T_world_cam, dtype=float))
+    o = T_cam_world[:3, :3] @ np.asarray(ray_origin_world, float) + T_cam_world[:3, 3]
+    d = T_cam_world[:3, :3] @ np.asarray(ray_direction_world, float)
+    cam = frame.camera
+    try:
+        measured = cam.depth_from_disparity(compute_disparity(frame.left, frame.right, cam))
+    except (ValueError, TypeError):
+        measured = None
+    for depth in (measured, getattr(frame, "depth", None)):
+        if depth is not None:
+            uv = ray_pixel(o, d, depth, cam)
+            if uv is not None:
+                return uv
+    return None
 
 
 def _rgb(rgba: Any) -> tuple[int, int, int]:
@@ -60,6 +110,9 @@ class View3D:
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._nodes: dict[str, Any] = {}
+        self._plan_handles: list[Any] = []
+        self._live: Any = None
+        self._clicks_on = False
         self._lock = threading.Lock()
         self.updates = 0
 
@@ -74,9 +127,13 @@ class View3D:
         sup = live.supervisor
         stop = threading.Event()
         with self._lock:
+            self._set_clicks(False)
             self.server.scene.reset()
             self._nodes = {}
+            self._plan_handles = []
+            self._live = live
             self._plan_digest = None
+            self._T_plan = None
             self._frame_id = None
             self._state = None
             serializer = self.server.get_scene_serializer()
@@ -113,8 +170,8 @@ class View3D:
         """One node per ``BodyVisual`` (``/world/<body>/<link>`` at the link's pose), its shape at
         ``T_link_shape`` inside; textured meshes keep their texture."""
         scene = self.server.scene
-        world = getattr(sup, "world", None)
-        visuals = list(world.visuals()) if world is not None and hasattr(world, "visuals") else []
+        rig = getattr(sup, "rig", None)
+        visuals = list(rig.visuals()) if rig is not None and hasattr(rig, "visuals") else []
         for v in visuals:
             name = "/world/" + "/".join("".join(c if c.isalnum() or c in "-_" else "_" for c in part)
                                         for part in v.key.split("/"))
@@ -183,11 +240,15 @@ class View3D:
         if frame_ is not None and id(frame_) != self._frame_id:
             self._frame_id = id(frame_)
             self._show_frame(frame_)
-        plan = getattr(sup.snapshot(), "plan", None)
+        snap = sup.snapshot()
+        plan = getattr(snap, "plan", None)
         digest = plan.get("digest") if isinstance(plan, dict) else None
         if digest != self._plan_digest:
             self._plan_digest = digest
-            self._show_plan(plan, frame_)
+            self._show_plan(getattr(snap, "view", None) if digest else None)
+        self._place_plan(frame_, state)
+        inp = getattr(snap, "input", None)
+        self._set_clicks(bool(inp) and inp.get("kind") == "click")
 
     def _show_frame(self, frame: Any) -> None:
         import cv2
@@ -206,31 +267,80 @@ class View3D:
             self._frustum.image = small
             self._frustum.wxyz, self._frustum.position = wxyz, pos
 
-    def _show_plan(self, plan: dict | None, frame: Any) -> None:
+    def _show_plan(self, view: dict | None) -> None:
+        """A new plan: remove the last plan's nodes, create this one's (once) under ``/plan``."""
         scene = self.server.scene
-        if not plan or frame is None:
-            self._plan_root.visible = False
+        for h in self._plan_handles:
+            with contextlib.suppress(Exception):
+                h.remove()
+        self._plan_handles = []
+        nodes = plan_nodes(view) if view else []
+        for n in nodes:
+            name = f"/plan/{n['id']}"
+            if n["kind"] == "sphere":
+                h = scene.add_icosphere(name, radius=0.0015, color=n["color"], position=n["position"])
+                label_at = n["position"] + np.array([0.0, 0.0, -0.003])
+            elif n["kind"] == "segments":
+                h = scene.add_line_segments(name, points=n["points"], colors=n["color"], thickness=0.0006)
+                label_at = None
+            elif n["kind"] == "arrow":
+                h = scene.add_arrows(name, points=n["points"], colors=n["color"], shaft_radius=0.0007,
+                                     head_radius=0.0018, head_length=0.004)
+                label_at = None
+            else:
+                wxyz, pos = _wxyz_pos(n["T"])
+                h = scene.add_frame(name, axes_length=n["size"], axes_radius=n["size"] / 20, wxyz=wxyz, position=pos)
+                label_at = pos
+            self._plan_handles.append(h)
+            if label_at is not None and n["label"]:
+                self._plan_handles.append(scene.add_label(f"/plan/{n['id']}_label", n["label"], position=label_at))
+        self._plan_root.visible = bool(nodes)
+
+    def _place_plan(self, frame: Any, state: Any) -> None:
+        """Keep ``/plan`` (the left camera frame) at the camera's pose in the world."""
+        T = getattr(frame, "T_world_cam", None) if frame is not None else getattr(state, "T_world_cam", None)
+        if T is None:
             return
-        wxyz, pos = _wxyz_pos(frame.T_world_cam)  # plan points are in the left camera frame
-        self._plan_root.wxyz, self._plan_root.position = wxyz, pos
-        pts = {"CT": plan.get("p_CT_cam_m"), "CB": plan.get("p_CB_cam_m"), "GP": plan.get("p_GP_cam_m")}
-        for k, T_key in (("approach", "T_cam_approach"), ("final", "T_cam_final")):
-            T = plan.get(T_key)
-            if T is not None:
-                pts[k] = np.asarray(T, dtype=float)[:3, 3]
-        for k, p in pts.items():
-            if p is None:
-                continue
-            scene.add_icosphere(f"/plan/{k}", radius=0.0015, color=PLAN_COLORS[k], position=np.asarray(p, float))
-            scene.add_label(f"/plan/{k}/label", k, position=(0.0, 0.0, -0.003))
-        if "approach" in pts and "final" in pts:
-            contact = plan.get("T_cam_contact")
-            start = np.asarray(contact, float)[:3, 3] if contact is not None else pts["approach"]
-            path = np.array([[pts["approach"], start], [start, pts["final"]]], dtype=np.float32)
-            scene.add_line_segments("/plan/path", points=path, colors=(90, 170, 255), thickness=0.0006)
-            scene.add_arrows("/plan/direction", points=np.array([[start, pts["final"]]], np.float32),
-                             colors=(230, 120, 255), shaft_radius=0.0007, head_radius=0.0018, head_length=0.004)
-        self._plan_root.visible = True
+        T = np.asarray(T, dtype=float)
+        if self._T_plan is None or not np.array_equal(T, self._T_plan):
+            self._T_plan = T.copy()
+            self._plan_root.wxyz, self._plan_root.position = _wxyz_pos(T)
+
+    # ------------------------------------------------------------ clicks in the 3D view
+    def _set_clicks(self, on: bool) -> None:
+        """Listen for scene clicks only while the gesture asks for a click (viser's orbit controls
+        are untouched otherwise)."""
+        if on == self._clicks_on:
+            return
+        if on:
+            self.server.scene.on_click()(self._on_click)
+        else:
+            with contextlib.suppress(Exception):
+                self.server.scene.remove_click_callback(self._on_click)
+        self._clicks_on = on
+
+    def _on_click(self, event: Any) -> None:
+        """viser's click → the pixel of the left image it points at → the gesture's click input."""
+        from .console import relay_answer
+
+        live = self._live
+        sup = getattr(live, "supervisor", None)
+        frame = sup.latest_frame() if sup is not None else None
+        if live is None or frame is None:
+            return
+        source = f"viser:{getattr(event, 'client_id', '?')}"
+        uv = click_pixel(frame, event.ray_origin, event.ray_direction)
+        if uv is None:
+            live.notify({"type": "input_result", "session_id": live.session_id, "kind": "click", "source": source,
+                         "result": "refused", "reason": "the click in the 3D view meets no measured surface"})
+            return
+        try:
+            fut = sup.submit_input("click", (float(uv[0]), float(uv[1])), source)
+        except Exception as e:  # noqa: BLE001 - InputRefused: no click awaited any more
+            live.notify({"type": "input_result", "session_id": live.session_id, "kind": "click", "source": source,
+                         "result": "refused", "reason": getattr(e, "reason", str(e))})
+            return
+        relay_answer(fut, live.notify, session_id=live.session_id, kind="click", source=source)
 
     def _run(self, sup: Any, serializer, stop: threading.Event) -> None:
         period = 1.0 / self.rate_hz

@@ -273,9 +273,14 @@ class HoldLine:
         self.s = float(np.clip((p - self.a) @ (self.b - self.a) / self.length, 0.0, self.s))
 
 
+def find_mask(frame: StereoFrame) -> np.ndarray:
+    """The bright disc's pixels."""
+    return np.asarray(frame.left).min(axis=2) >= 240
+
+
 def find_target(frame: StereoFrame) -> np.ndarray | None:
     """The bright disc's centroid (pixels), or None when there is none."""
-    bright = np.asarray(frame.left).min(axis=2) >= 240
+    bright = find_mask(frame)
     if bright.sum() < 10:
         return None
     vv, uu = np.nonzero(bright)
@@ -310,7 +315,7 @@ class ReachGesture:
                 return (f"no target near the click ({click[0]:.0f}, {click[1]:.0f}): the nearest is "
                         f"{np.linalg.norm(uv - np.asarray(click)):.0f} px away")
             Z = float(frame.depth[int(uv[1]), int(uv[0])])
-            return uv, CAMERA.backproject(uv, Z)[0]
+            return uv, CAMERA.backproject(uv, Z)[0], frame
         return job
 
     @staticmethod
@@ -329,8 +334,9 @@ class ReachGesture:
                 return Outcome("nothing_detected", found)
             yield Refuse(found)
             click = (yield AskInput("click", "click the target on the left image")).value
-        uv, p = found
-        yield Record("detection", {"target_px": uv.tolist()})
+        uv, p, frame = found
+        yield Record("detection", {"target_px": uv.tolist()},
+                     images={"left": frame.left, "target_mask": (find_mask(frame) * 255).astype(np.uint8)})
         plan = ReachPlan(target_px=uv, click_px=None if click is None else np.asarray(click, float), p_target=p,
                          T_cam_above=make_T(p=p - [0, 0, 0.015]), T_cam_contact=make_T(p=p - [0, 0, 0.003]),
                          T_cam_final=make_T(p=p - [0, 0, 0.003] + [0.01, 0, 0]))

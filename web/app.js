@@ -7,7 +7,7 @@ const $ = (id) => document.getElementById(id);
 const KEYS_DEFAULT = { hold0: "Space", hold1: "KeyB", stop: "Escape" };
 const keys = Object.assign({}, KEYS_DEFAULT, JSON.parse(localStorage.getItem("assent.keys") || "{}"));
 const S = { ws: null, clientId: null, control: { you: false, holder: null }, state: null, held: new Set(),
-  frame: null, mask: null, maskSeq: null, lastSession: null, binding: null, pressedStep: null };
+  frame: null, masks: {}, lastSession: null, binding: null, pressedStep: null, scenes: {} };
 
 // ---------------------------------------------------------------- websocket
 function connect() {
@@ -24,6 +24,7 @@ function connect() {
     else if (m.type === "refused") { flash(m.reason, true); }
     else if (m.type === "control") { if (m.you !== undefined) S.control.you = m.you; }
     else if (m.type === "event" && m.kind === "ack_refused") { flash(`acknowledgement refused: ${m.data.reason}`, true); }
+    else if (m.type === "input_result") { if (m.result === "refused") flash(`click refused: ${m.reason}`, true); else flash("plan ready", false); }
     else if (m.type === "session_ended") { loadSessions(); }
   };
 }
@@ -99,10 +100,11 @@ hold.addEventListener("pointerup", holdUp); hold.addEventListener("pointercancel
 
 $("start").addEventListener("click", async () => {
   $("start-error").textContent = ""; $("start").disabled = true;
-  setBanner("busy", "Starting", "building the scene, rendering the stereo pair, detecting the flap, planning…");
+  const scene = $("scene").value, task = S.scenes[scene];
+  setBanner("busy", "Starting", `building the scene, perceiving, planning (${task || "?"})…`);
   try {
     const r = await fetch("/api/v1/sessions", { method: "POST", headers: { "content-type": "application/json" },
-      body: JSON.stringify({ task: "retraction", scene: $("scene").value, seed: Number($("seed").value) }) });
+      body: JSON.stringify({ task, scene, seed: Number($("seed").value) }) });
     const body = await r.json();
     if (!r.ok) $("start-error").textContent = typeof body.detail === "string" ? body.detail : JSON.stringify(body.detail);
     else if (!S.control.you) send({ type: "take_control" });
@@ -114,11 +116,14 @@ document.querySelectorAll(".key").forEach((b) => b.addEventListener("click", () 
   S.binding = b.dataset.bind; renderKeys(); b.blur();
 }));
 
+// the page offers each scene with the task it is built for; Start runs that task
 async function loadScenes() {
   const r = await fetch("/api/v1/scenes"); const body = await r.json();
-  $("scene").innerHTML = body.data.map((s) => `<option value="${s.name}">${s.name}</option>`).join("");
-  if (body.data.some((s) => s.name === "flap-left")) $("scene").value = "flap-left";
+  S.scenes = Object.fromEntries(body.data.map((s) => [s.name, s.task]));
+  $("scene").innerHTML = body.data.map((s) => `<option value="${esc(s.name)}">${esc(s.name)} · ${esc(s.task || "?")}</option>`).join("");
+  if (body.data.length) $("scene").value = body.data[0].name;
 }
+const esc = (x) => String(x).replace(/[&<>"']/g, (c) => ({ "&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;", "'": "&#39;" }[c]));
 async function loadSessions() {
   const r = await fetch("/api/v1/sessions?limit=5"); const body = await r.json();
   $("sessions").innerHTML = body.data.length ? body.data.map((s) => {
@@ -145,7 +150,6 @@ function renderControl() {
   c.className = "pill " + (you ? "ctrl" : "watch");
   $("take-control").textContent = you ? "Release control" : "Take control";
 }
-const fmtPct = (x) => (x === null || x === undefined) ? "—" : (100 * x).toFixed(1) + " %";
 function render() {
   renderControl();
   const st = S.state, snap = st.snapshot, sess = st.session;
@@ -154,7 +158,7 @@ function render() {
   // steps
   const steps = snap.steps || [];
   $("steps").innerHTML = steps.length ? steps.map((s) =>
-    `<li class="${s.state}" data-step="${s.id}"><span><span class="nm">${s.name}</span><span class="kd">${s.kind === "hold_to_run" ? "hold to run" : "acknowledge"}</span></span><span class="state">${s.state.replace("_", " ")}</span></li>`).join("")
+    `<li class="${s.state}" data-step="${esc(s.id)}"><span><span class="nm">${esc(s.name)}</span><span class="kd">${KIND[s.kind] || s.kind}</span></span><span class="state">${s.state.replace("_", " ")}</span></li>`).join("")
     : `<li class="muted">${snap.message || "no plan yet"}</li>`;
   const cur = currentStep();
   $("ack").disabled = !(cur && cur.state === "awaiting_ack" && cur.kind === "acknowledge");
@@ -162,43 +166,56 @@ function render() {
   // tool
   const ts = $("tool-state");
   const moving = !!snap.moving;
-  ts.textContent = snap.estopped ? "emergency stop" : moving ? "moving" : (cur && cur.state === "executing" ? (cur.kind === "hold_to_run" ? "halted — hold to run" : "moving (approach)") : "holding");
-  ts.className = moving || (cur && cur.state === "executing" && cur.kind === "acknowledge") ? "moving" : "halted";
+  const runs = cur && cur.state === "executing" && cur.kind !== "hold_to_run";  // runs to completion
+  ts.textContent = snap.estopped ? "emergency stop" : moving ? "moving" : (cur && cur.state === "executing" ? (cur.kind === "hold_to_run" ? "halted — hold to run" : `moving (${cur.name})`) : "holding");
+  ts.className = moving || runs ? "moving" : "halted";
   const T = snap.tool && (snap.tool.T_cam_tool_estimate || null);
   $("tool-pos").textContent = T ? `cam [${[T[0][3], T[1][3], T[2][3]].map((v) => (1000 * v).toFixed(1)).join(", ")}] mm` : "—";
   // banner
   if (snap.estopped) setBanner("stopped", "Emergency stop", snap.message);
-  else if (snap.finished) setBanner(snap.outcome === "done" ? "done" : "stopped", snap.outcome === "done" ? "Retraction complete" : `Ended: ${snap.outcome}`, snap.message);
-  else if (cur && cur.state === "awaiting_ack") setBanner("await", cur.kind === "hold_to_run" ? `Hold ${keyName(keys.hold0)} to retract` : `Acknowledge: ${cur.name}`, `${cur.description || ""} — press ${keyName(keys.hold0)} / ${keyName(keys.hold1)} or the button`);
-  else if (moving || (cur && cur.state === "executing" && cur.kind === "acknowledge")) setBanner("moving", `Moving: ${cur ? cur.name : ""}`, cur && cur.kind === "hold_to_run" ? "release the key to stop" : "approach runs to completion — Escape stops");
+  else if (snap.finished) setBanner(snap.outcome === "done" ? "done" : "stopped", snap.outcome === "done" ? `${sess.task} complete` : `Ended: ${snap.outcome}`, snap.message);
+  else if (snap.input && snap.input.kind === "click") setBanner("await", "Click", `${snap.input.prompt} — on the live image or in the 3D view` + (snap.input.error ? ` (last click refused: ${snap.input.error})` : ""));
+  else if (cur && cur.state === "awaiting_ack") setBanner("await", cur.kind === "hold_to_run" ? `Hold ${keyName(keys.hold0)} to run: ${cur.name}` : `Acknowledge: ${cur.name}`, `${cur.description || ""} — press ${keyName(keys.hold0)} / ${keyName(keys.hold1)} or the button`);
+  else if (moving || runs) setBanner("moving", `Moving: ${cur ? cur.name : ""}`, cur && cur.kind === "hold_to_run" ? "release the key to stop" : `${cur.name} runs to completion — Escape stops`);
   else if (cur && cur.state === "executing") setBanner("halted", "Halted", `hold ${keyName(keys.hold0)} to resume`);
   else setBanner("busy", snap.phase || "working", snap.message);
-  // plan figures
-  const ov = st.overlay, figs = (ov && ov.figures) || {};
-  const names = { depth_CT_mm: "depth CT", depth_CB_mm: "depth CB", depth_GP_mm: "depth GP", approach_depth_mm: "approach depth",
-    approach_above_flap_mm: "approach above flap", descent_mm: "descent", retraction_length_mm: "retraction length", GP_to_CB_mm: "GP → CB" };
-  const rows = Object.entries(figs).map(([k, v]) => `<tr><td>${names[k] || k.replace(/_mm$/, "")}</td><td>${v.toFixed(1)} mm</td></tr>`);
-  if (snap.plan && snap.plan.digest) rows.push(`<tr><td>plan digest</td><td class="mono">${snap.plan.digest.slice(0, 12)}</td></tr>`);
-  $("figures").innerHTML = rows.join("") || `<tr><td class="muted">${snap.message || "—"}</td></tr>`;
-  // visible background (paper 003 Fig. 12)
-  const m = snap.metrics || {};
-  for (const part of ["whole", "roi"]) {
-    const b = m[`visible_before_${part}`], a = m[`visible_after_${part}`];
-    $(`vb-${part}-before`).style.width = b !== undefined ? `${100 * b}%` : "0";
-    $(`vb-${part}-after`).style.width = a !== undefined ? `${100 * a}%` : "0";
-    const g = m[`gain_${part}_pp`];
-    $(`vb-${part}`).textContent = `${fmtPct(b)} → ${a !== undefined ? fmtPct(a) : "…"}` + (g !== undefined ? ` (${g >= 0 ? "+" : ""}${Number(g).toFixed(1)} pp)` : "");
-  }
+  // the plan's figures and the measurements, with the units the gesture gives
+  const ov = st.overlay;
+  const rows = figureRows((ov && ov.figures) || []);
+  if (snap.plan && snap.plan.digest) rows.push(`<tr><td>plan digest</td><td class="mono">${esc(snap.plan.digest.slice(0, 12))}</td></tr>`);
+  $("figures").innerHTML = rows.join("") || `<tr><td class="muted">${esc(snap.message || "—")}</td></tr>`;
+  const mrows = figureRows(snap.measurements || []);
+  $("measurements").innerHTML = mrows.join("") || `<tr><td class="muted">—</td></tr>`;
+  $("cam-hint").textContent = snap.input && snap.input.kind === "click" ? "click to answer: " + snap.input.prompt : "";
+  $("cam").classList.toggle("clickable", !!(snap.input && snap.input.kind === "click"));
   const p = st.period;
   $("period").textContent = p && p.ticks ? `control ${p.target_ms.toFixed(1)} ms · measured mean ${p.mean_ms.toFixed(2)} ms, p99 ${p.p99_ms.toFixed(2)} ms` : "";
   if (!snap.finished && snap.message) flash(snap.message, false);
-  if (st.mask !== S.maskSeq) { S.maskSeq = st.mask; loadMask(); }
-  if (sess.id !== S.lastSession) { S.lastSession = sess.id; S.frame = null; }
+  if (sess.id !== S.lastSession) { S.lastSession = sess.id; S.frame = null; S.masks = {}; }
+  renderLegend(ov);
   draw();
 }
-function loadMask() {
-  if (S.maskSeq === null || S.maskSeq === undefined) { S.mask = null; return; }
-  const img = new Image(); img.onload = () => { S.mask = img; draw(); }; img.src = `/api/v1/live/mask.png?v=${S.maskSeq}`;
+const KIND = { acknowledge: "acknowledge", hold_to_run: "hold to run", automatic: "automatic" };
+function fmtFig(f) {
+  if (f.value === null || f.value === undefined) return "—";
+  return `${Number(f.value).toFixed(f.digits === undefined ? 1 : f.digits)}${f.unit ? " " + f.unit : ""}`;
+}
+function figureRows(figs) { return figs.map((f) => `<tr><td>${esc(f.label)}</td><td>${esc(fmtFig(f))}</td></tr>`); }
+const rgb = (c, a) => c ? `rgba(${c[0]},${c[1]},${c[2]},${a !== undefined ? a : (c.length > 3 ? c[3] / 255 : 1)})` : "#fff";
+// the legend: each primitive's label in its colour, then the tool
+function renderLegend(ov) {
+  const prims = (ov && ov.primitives) || [];
+  const key = prims.map((p) => p.id).join("|");
+  if (key === S.legendKey) return;
+  S.legendKey = key;
+  const sw = (p) => p.type === "mask" ? `background:${rgb(p.color, 0.55)}` : p.type === "polyline" && p.dashed ? `border:1px dashed ${rgb(p.color)}` : `background:${rgb(p.color)}`;
+  $("legend").innerHTML = prims.map((p) => `<span><i class="sw" style="${sw(p)}"></i>${esc(p.label || p.id)}</span>`).join("") +
+    `<span><i class="sw tool"></i>tool</span>`;
+}
+function maskImage(p) {
+  let m = S.masks[p.id];
+  if (!m || m.url !== p.url) { m = S.masks[p.id] = { url: p.url, img: null }; const img = new Image(); img.onload = () => { m.img = img; draw(); }; img.src = p.url; }
+  return m.img;
 }
 function showFrame(blob) {
   const url = URL.createObjectURL(blob); const img = new Image();
@@ -215,18 +232,9 @@ function draw() {
   if (S.frame) g.drawImage(S.frame, 0, 0, W, H);
   else { g.fillStyle = "#7f93a8"; g.font = "16px system-ui"; g.textAlign = "center"; g.fillText("no image yet", W / 2, H / 2); g.textAlign = "start"; }
   const st = S.state; if (!st || !st.snapshot) return;
-  if (S.mask) g.drawImage(S.mask, 0, 0, W, H);
   const ov = st.overlay;
   const lw = Math.max(1.5, W / 320);
-  if (ov) {
-    const sx = ov.size ? W / ov.size[0] : 1, sy = ov.size ? H / ov.size[1] : 1, P = (p) => [p[0] * sx, p[1] * sy];
-    if (ov.bounds) { const [u0, v0, u1, v1] = ov.bounds; g.setLineDash([6, 5]); g.strokeStyle = "rgba(220,230,240,.45)"; g.lineWidth = 1; g.strokeRect(u0 * sx, v0 * sy, (u1 - u0) * sx, (v1 - v0) * sy); g.setLineDash([]); }
-    const pts = ov.points || {};
-    if (pts.CT && pts.CB) { line(g, P(pts.CT), P(pts.CB), "rgba(255,255,255,.35)", 1, [3, 4]); }
-    if (ov.direction) arrow(g, P(ov.direction[0]), P(ov.direction[1]), "#e678ff", lw * 1.4);
-    const col = { CT: "#ffc400", CB: "#3cc878", GP: "#ff5050", approach: "#5aaaff", final: "#e678ff" };
-    for (const [k, p] of Object.entries(pts)) mark(g, P(p), col[k], k === "final" ? "diamond" : k === "approach" ? "ring" : "dot", k, lw);
-  }
+  if (ov) drawPrimitives(g, ov, W, H, lw);
   const T = st.snapshot.tool && st.snapshot.tool.T_cam_tool_estimate, cam = st.camera;
   if (T && cam && T[2][3] > 0) {
     const u = cam.fx * T[0][3] / T[2][3] + cam.cx, v = cam.fy * T[1][3] / T[2][3] + cam.cy;
@@ -235,19 +243,52 @@ function draw() {
     g.beginPath(); g.moveTo(u * sx - 11, v * sy); g.lineTo(u * sx + 11, v * sy); g.moveTo(u * sx, v * sy - 11); g.lineTo(u * sx, v * sy + 11); g.stroke();
   }
 }
+// the plan's primitives, by type (masks first, then lines, arrows, frames, points on top)
+function drawPrimitives(g, ov, W, H, lw) {
+  const sx = ov.size ? W / ov.size[0] : 1, sy = ov.size ? H / ov.size[1] : 1, P = (p) => [p[0] * sx, p[1] * sy];
+  const prims = ov.primitives || [], order = { mask: 0, polyline: 1, arrow: 2, frame: 3, point: 4 };
+  for (const p of [...prims].sort((a, b) => order[a.type] - order[b.type])) {
+    if (p.type === "mask") { const img = maskImage(p); if (img) g.drawImage(img, 0, 0, W, H); }
+    else if (p.type === "polyline") {
+      const pts = p.uv.map(P); g.strokeStyle = rgb(p.color, p.dashed ? 0.6 : 1); g.lineWidth = p.dashed ? 1 : lw; g.setLineDash(p.dashed ? [6, 5] : []);
+      g.beginPath(); g.moveTo(pts[0][0], pts[0][1]); for (const q of pts.slice(1)) g.lineTo(q[0], q[1]); if (p.closed) g.closePath(); g.stroke(); g.setLineDash([]);
+    } else if (p.type === "arrow") arrow(g, P(p.uv[0]), P(p.uv[1]), rgb(p.color), lw * 1.4);
+    else if (p.type === "frame") {
+      const o = P(p.origin); ["#ff5050", "#3cc878", "#5aaaff"].forEach((c, i) => line(g, o, P(p.axes[i]), c, lw));
+      label(g, o, p.label, rgb(p.color));
+    } else if (p.type === "point") mark(g, P(p.uv), rgb(p.color), p.marker, p.label, lw);
+  }
+}
 function line(g, a, b, c, w, dash) { g.strokeStyle = c; g.lineWidth = w; g.setLineDash(dash || []); g.beginPath(); g.moveTo(a[0], a[1]); g.lineTo(b[0], b[1]); g.stroke(); g.setLineDash([]); }
 function arrow(g, a, b, c, w) {
   line(g, a, b, c, w); const ang = Math.atan2(b[1] - a[1], b[0] - a[0]), h = 14;
   g.fillStyle = c; g.beginPath(); g.moveTo(b[0], b[1]);
   g.lineTo(b[0] - h * Math.cos(ang - 0.4), b[1] - h * Math.sin(ang - 0.4)); g.lineTo(b[0] - h * Math.cos(ang + 0.4), b[1] - h * Math.sin(ang + 0.4)); g.fill();
 }
-function mark(g, p, c, shape, label, lw) {
+function mark(g, p, c, shape, text, lw) {
   g.fillStyle = c; g.strokeStyle = c; g.lineWidth = lw;
   g.beginPath();
   if (shape === "ring") g.arc(p[0], p[1], 7, 0, 2 * Math.PI), g.stroke();
   else if (shape === "diamond") { g.moveTo(p[0], p[1] - 7); g.lineTo(p[0] + 7, p[1]); g.lineTo(p[0], p[1] + 7); g.lineTo(p[0] - 7, p[1]); g.closePath(); g.fill(); }
+  else if (shape === "cross") { g.moveTo(p[0] - 7, p[1] - 7); g.lineTo(p[0] + 7, p[1] + 7); g.moveTo(p[0] + 7, p[1] - 7); g.lineTo(p[0] - 7, p[1] + 7); g.stroke(); }
   else { g.arc(p[0], p[1], 5, 0, 2 * Math.PI); g.fill(); g.strokeStyle = "#000"; g.lineWidth = 1; g.stroke(); }
-  g.font = "600 13px system-ui"; g.lineWidth = 3; g.strokeStyle = "rgba(0,0,0,.8)"; g.strokeText(label, p[0] + 9, p[1] - 8); g.fillStyle = c; g.fillText(label, p[0] + 9, p[1] - 8);
+  label(g, p, text, c);
 }
+function label(g, p, text, c) {
+  if (!text) return;
+  g.font = "600 13px system-ui"; g.lineWidth = 3; g.strokeStyle = "rgba(0,0,0,.8)"; g.strokeText(text, p[0] + 9, p[1] - 8); g.fillStyle = c; g.fillText(text, p[0] + 9, p[1] - 8);
+}
+
+// a click on the live image while the gesture asks for one: left-image pixels to the supervisor
+$("cam").addEventListener("click", (e) => {
+  const st = S.state, snap = st && st.snapshot;
+  if (!snap || !snap.input || snap.input.kind !== "click") return;
+  if (!S.control.you) { flash("take control first: this page is watching", true); return; }
+  const cv = $("cam"), r = cv.getBoundingClientRect(), cam = st.camera;
+  const W = cam ? cam.width : cv.width, H = cam ? cam.height : cv.height;
+  const uv = [(e.clientX - r.left) * W / r.width, (e.clientY - r.top) * H / r.height];
+  send({ type: "input", kind: "click", uv, session_id: st.session && st.session.id, source: "image" });
+  flash(`click sent at (${uv[0].toFixed(0)}, ${uv[1].toFixed(0)}) px`, false);
+});
 
 renderKeys(); loadScenes(); loadSessions(); connect(); draw();

@@ -1,11 +1,14 @@
-"""REST API v1: scenes, sessions (start, list, review), acknowledge / abort / emergency stop, frames."""
+"""REST API v1: scenes, sessions (start, list, review), acknowledge / click / abort / emergency stop, frames."""
 
 from __future__ import annotations
 
+from typing import Annotated
+
 from fastapi import APIRouter, Depends, HTTPException, Query, Request, Response, WebSocket
 from fastapi.responses import FileResponse
+from pydantic import BaseModel, ConfigDict, Field
 
-from ..console import Busy, Console, Refused, UnknownScene
+from ..console import UV_LIMIT, Busy, Console, InputNotTaken, Refused, TaskMismatch, UnknownScene, check_uv
 from ..schemas import AckBody, Listing, Problem, SessionCreate, SourceBody
 from ..store import sessions_summary
 
@@ -26,23 +29,26 @@ def _session_or_404(console: Console, session_id: str) -> dict:
     return s
 
 
-@router.get("/scenes", response_model=Listing, summary="Scenes a session can run")
+@router.get("/scenes", response_model=Listing, summary="Scenes a session can run, with the task each is built for")
 def list_scenes(console: Console = Depends(get_console)):
-    names = console.scenes()
-    return {"data": [{"name": n, "tasks": list(console.settings.tasks)} for n in names], "count": len(names)}
+    """Each scene's ``name`` and ``task`` (the gesture kind it is built for: a session of that
+    scene must name that task)."""
+    data = console.scenes()
+    return {"data": data, "count": len(data)}
 
 
 @router.post("/sessions", status_code=201, summary="Start a session",
              responses={404: {"model": Problem, "description": "unknown scene (names the known ones)"},
                         409: {"model": Problem, "description": "a session is executing on the robot"},
-                        **{422: {"description": "malformed body or unknown task"}}})
+                        **{422: {"description": "malformed body, unknown task, or a scene built for another task"}}})
 def create_session(body: SessionCreate, console: Console = Depends(get_console)):
     """Start a session on the one robot: builds the scene, detects, plans, and waits for the
     surgeon's acknowledgement.
 
     There is one robot: starting a session while another one is **executing** a step is refused
     with 409 (abort it or press the emergency stop first). A session that is only waiting for an
-    acknowledgement is aborted and superseded by the new one.
+    acknowledgement is aborted and superseded by the new one. The task must be the one the scene
+    is built for (``GET /api/v1/scenes``): anything else is refused with 422 and nothing starts.
     """
     if body.task not in console.settings.tasks:
         raise HTTPException(422, f"unknown task {body.task!r}; known tasks: {', '.join(console.settings.tasks)}")
@@ -50,6 +56,8 @@ def create_session(body: SessionCreate, console: Console = Depends(get_console))
         return console.start_session(task=body.task, scene=body.scene, seed=body.seed)
     except UnknownScene as e:
         raise HTTPException(404, str(e.args[0])) from e
+    except TaskMismatch as e:
+        raise HTTPException(422, str(e)) from e
     except Busy as e:
         raise HTTPException(409, str(e)) from e
 
@@ -108,6 +116,40 @@ def acknowledge(session_id: str, body: AckBody, console: Console = Depends(get_c
         raise HTTPException(409, str(e)) from e
 
 
+# finiteness and bounds are checked by the endpoint (console.check_uv): a NaN echoed back in a
+# validation error would not serialise as JSON
+Pixel = Annotated[float, Field(allow_inf_nan=True, json_schema_extra={"minimum": -UV_LIMIT, "maximum": UV_LIMIT})]
+
+
+class ClickBody(BaseModel):
+    """A click on the live left image: ``{"uv": [u, v]}`` in pixels (u to the right, v down), finite
+    and within ±10 000 px."""
+
+    model_config = ConfigDict(extra="forbid")
+    uv: tuple[Pixel, Pixel] = Field(examples=[[312.5, 240.0]], description="left-image pixel (u, v)")
+    source: str = Field(default="api", min_length=1, max_length=64)
+
+
+@router.post("/sessions/{session_id}/click", responses={
+    **NOT_FOUND, **CONFLICT, 422: {"model": Problem, "description": "the click was refused (the reason says why: "
+                                                                  "off the image, nothing near it) or is malformed"}},
+             summary="Answer the gesture's request for a click on the left image")
+def click(session_id: str, body: ClickBody, console: Console = Depends(get_console)):
+    """For a gesture that asks the surgeon to click (e.g. a thread's cut tip): answers with the plan
+    made from the click (200), or refuses it with the reason (422); 409 when no click is awaited."""
+    try:
+        uv = check_uv(body.uv)
+    except ValueError as e:
+        raise HTTPException(422, str(e)) from e
+    _live_command(console, session_id)
+    try:
+        return console.click(session_id, uv, body.source)
+    except InputNotTaken as e:
+        raise HTTPException(422, str(e)) from e
+    except Refused as e:
+        raise HTTPException(409, str(e)) from e
+
+
 @router.post("/sessions/{session_id}/abort", responses={**NOT_FOUND, **CONFLICT}, summary="Abort the session")
 def abort(session_id: str, body: SourceBody | None = None, console: Console = Depends(get_console)):
     sup = _live_command(console, session_id)
@@ -156,11 +198,12 @@ def live_status(console: Console = Depends(get_console)):
     return {**console.live_state(), "control": console.hub.control_info(None)}
 
 
-@router.get("/live/mask.png", summary="The current flap mask as a translucent overlay")
-def live_mask(console: Console = Depends(get_console)):
-    png = console.mask_png()
+@router.get("/live/mask.png", summary="A mask of the current plan's view as a translucent overlay")
+def live_mask(id: str | None = Query(None, max_length=64, description="the mask primitive's id (default: the first)"),
+              console: Console = Depends(get_console)):
+    png = console.mask_png(id)
     if png is None:
-        raise HTTPException(404, "no flap mask yet")
+        raise HTTPException(404, "no such mask in the current plan" if id else "the current plan has no mask")
     return Response(png, media_type="image/png", headers={"Cache-Control": "no-store"})
 
 

@@ -1,4 +1,5 @@
-"""Fixtures for the console API tests: the app factory over a temporary store."""
+"""Fixtures for the console API tests: the app factory over a temporary store, the real Supervisor
+on a fake rig and gesture."""
 
 from __future__ import annotations
 
@@ -9,14 +10,16 @@ from fastapi.testclient import TestClient
 
 from server.app import create_app
 from server.settings import Settings
-from tests.api.console_fake import SCENES, FakeSupervisor
+from tests.api.console_fake import SCENES, TASK, fake_factory, make_fake_gesture, scene_task
 
 
 def fake_settings(tmp_path, **kw) -> Settings:
+    """The real app and Supervisor on the fake rig and gesture (tests/fakes.py)."""
     from core.tasks.steps import AckRefused
 
-    return Settings(data_dir=tmp_path / "data", viser=False, supervisor_factory=FakeSupervisor,
-                    list_scenes=lambda: list(SCENES), ack_refused=lambda: AckRefused, model_path=None,
+    kw = {"supervisor_factory": fake_factory, "list_scenes": lambda: list(SCENES), "scene_task": scene_task,
+          "make_gesture": make_fake_gesture, "tasks": (TASK, "thread-grasp"), **kw}
+    return Settings(data_dir=tmp_path / "data", viser=False, ack_refused=lambda: AckRefused, model_path=None,
                     supervisor_config=None, **kw)
 
 

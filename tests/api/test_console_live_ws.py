@@ -8,7 +8,7 @@ import time
 
 from tests.api.conftest import wait_for
 
-BODY = {"task": "retraction", "scene": "flap-left", "seed": 3}
+BODY = {"task": "reach", "scene": "reach-a", "seed": 3}
 
 
 def recv_until(ws, pred, limit=400):
@@ -20,6 +20,11 @@ def recv_until(ws, pred, limit=400):
         if pred(msg):
             return msg
     raise AssertionError("message not received")
+
+
+def tool_x(sup) -> float:
+    """The tool's x in the camera frame (m), as the console shows it."""
+    return sup.snapshot().tool["T_cam_tool_estimate"][0][3]
 
 
 def state_of(msg, step):
@@ -53,14 +58,16 @@ def test_watcher_cannot_move_controller_can_and_release_stops(client):
         for _ in range(3):
             a.send_text(json.dumps({"type": "heartbeat"}))
             recv_until(a, lambda m: m["type"] == "state")
-        assert sup.snapshot().tool["x"] > 0
+        x_contact = sup.plan.T_cam_contact[0, 3]
+        assert tool_x(sup) > x_contact
         a.send_text(json.dumps({"type": "pedal", "pressed": False, "source": "key:Space"}))
         wait_for(lambda: not sup.snapshot().pedal_held)
-        x = sup.snapshot().tool["x"]
+        time.sleep(0.02)                     # the tool tracks its last setpoint within a period
+        x = tool_x(sup)
         for _ in range(5):
             recv_until(a, lambda m: m["type"] == "state")
-        assert sup.snapshot().tool["x"] == x  # stopped on release
-        assert x < sup.x_final
+        assert tool_x(sup) == x  # stopped on release
+        assert x < sup.plan.T_cam_final[0, 3]
         # the watcher can still stop everything
         b.send_text(json.dumps({"type": "estop", "source": "key:Escape"}))
         recv_until(b, lambda m: m["type"] == "estop")
@@ -87,10 +94,11 @@ def test_lost_controller_connection_stops_the_tool(client):
             recv_until(a, lambda m: m["type"] == "state")
         wait_for(lambda: sup.snapshot().pedal_held)
     wait_for(lambda: not sup.snapshot().pedal_held)  # websocket closed → connection_lost
-    x = sup.snapshot().tool["x"]
+    time.sleep(0.02)
+    x = tool_x(sup)
     assert client.app.state.console.hub.controller is None
     time.sleep(0.1)
-    assert sup.snapshot().tool["x"] == x
+    assert tool_x(sup) == x
 
 
 def test_malformed_ws_message_refused(client):

@@ -3,13 +3,16 @@
 from __future__ import annotations
 
 
+import numpy as np
 import pytest
 
 from server.app import create_app
 from server.store import StoreError
 from tests.api.conftest import fake_settings, wait_for
+from tests.api.console_fake import SCENES
+from tests.fakes import CAMERA
 
-BODY = {"task": "retraction", "scene": "flap-left", "seed": 7}
+BODY = {"task": "reach", "scene": "reach-a", "seed": 7}
 
 
 def live(client):
@@ -25,7 +28,8 @@ def test_healthz_and_scenes(client):
     h = client.get("/healthz").json()
     assert h["status"] == "ok" and h["database"] == "sqlite" and h["journal_mode"] == "wal"
     scenes = client.get("/api/v1/scenes").json()
-    assert scenes["count"] == 3 and {s["name"] for s in scenes["data"]} == {"flap-left", "flap-right", "flap-bottom"}
+    assert scenes["count"] == 3 and {s["name"] for s in scenes["data"]} == set(SCENES)
+    assert all(s["task"] == "reach" for s in scenes["data"])
     paths = client.get("/openapi.json").json()["paths"]
     for p in ("/api/v1/sessions", "/api/v1/sessions/{session_id}/acknowledge", "/api/v1/sessions/{session_id}/events"):
         assert p in paths
@@ -49,10 +53,20 @@ def test_session_lifecycle_stored_and_reviewable(client):
     sid = r.json()["id"]
     step = wait_for(lambda: awaiting(client, "approach"))
     ov = live(client)["overlay"]
-    assert ov["points"]["GP"] == [70.0, 60.0] and ov["direction"] == [[80.0, 60.0], [8.0, 60.0]]
-    assert ov["figures"]["depth_CT_mm"] == 92.0 and ov["bounds"] == [8.0, 6.0, 152.0, 114.0]
-    mask = client.get("/api/v1/live/mask.png")
+    sup = client.app.state.console.live.supervisor
+    assert ov["points"]["target"] == pytest.approx(list(sup.rig.target_uv), abs=0.5)
+    prims = {p["id"]: p for p in ov["primitives"]}
+    assert prims["bounds"]["uv"] == [[8, 6], [152, 6], [152, 114], [8, 114]] and prims["bounds"]["closed"]
+    # a primitive given in 3D only is projected with the camera model: the push arrow, contact → final
+    ends = CAMERA.project(np.array([sup.plan.T_cam_contact[:3, 3], sup.plan.T_cam_final[:3, 3]]))
+    np.testing.assert_allclose(prims["push"]["uv"], ends, atol=0.01)  # xyz sent rounded to 1 µm
+    assert ends[1, 0] - ends[0, 0] == pytest.approx(200 * 0.01 / 0.097, abs=1e-6)
+    figs = {f["label"]: (f["value"], f["unit"]) for f in ov["figures"]}
+    assert figs["target depth"] == (pytest.approx(100.0), "mm") and figs["push length"] == (pytest.approx(10.0), "mm")
+    mask = client.get(prims["target_region"]["url"])
     assert mask.status_code == 200 and mask.content[:4] == b"\x89PNG"
+    assert client.get("/api/v1/live/mask.png").content == mask.content
+    assert client.get("/api/v1/live/mask.png?id=nope").status_code == 404
     ack = client.post(f"/api/v1/sessions/{sid}/acknowledge",
                       json={"step_id": "approach", "digest": step["digest"], "source": "button"})
     assert ack.status_code == 200, ack.text
@@ -61,10 +75,10 @@ def test_session_lifecycle_stored_and_reviewable(client):
     wait_for(lambda: client.get(f"/api/v1/sessions/{sid}").json()["status"] == "ended")
     client.app.state.console.store.flush()
     s = client.get(f"/api/v1/sessions/{sid}").json()
-    assert (s["scene"], s["seed"], s["task"]) == ("flap-left", 7, "retraction")
+    assert (s["scene"], s["seed"], s["task"]) == ("reach-a", 7, "reach")
     assert s["outcome"] == "emergency_stop"
     states = {st["id"]: st["state"] for st in s["steps"]}
-    assert states == {"approach": "done", "retract": "aborted"}
+    assert states == {"approach": "done", "descend": "done", "retract": "aborted"}
     assert [a["source"] for a in s["acknowledgements"]] == ["button"]
     assert s["acknowledgements"][0]["latency_s"] >= 0
     assert s["versions"]["software"]["python"]
@@ -73,8 +87,8 @@ def test_session_lifecycle_stored_and_reviewable(client):
     assert kinds[0] == "session_started" and "plan" in kinds and "estop" in kinds and kinds[-1] == "session_ended"
     frames = client.get(f"/api/v1/sessions/{sid}/frames").json()
     names = {f["name"] for f in frames["data"]}
-    assert {"flap_mask", "left"} <= names
-    png = client.get(next(f["url"] for f in frames["data"] if f["name"] == "flap_mask"))
+    assert {"target_mask", "left"} <= names
+    png = client.get(next(f["url"] for f in frames["data"] if f["name"] == "target_mask"))
     assert png.status_code == 200 and png.content[:4] == b"\x89PNG"
     listing = client.get("/api/v1/sessions").json()
     assert listing["count"] == 1 and listing["data"][0]["id"] == sid
@@ -95,14 +109,14 @@ def test_events_are_append_only(client, tmp_path):
 
 
 def test_unknown_scene_404_names_known(client):
-    r = client.post("/api/v1/sessions", json={**BODY, "scene": "flap-top"})
+    r = client.post("/api/v1/sessions", json={**BODY, "scene": "reach-z"})
     assert r.status_code == 404
-    for name in ("flap-left", "flap-right", "flap-bottom"):
+    for name in SCENES:
         assert name in r.json()["detail"]
     assert client.get("/api/v1/sessions").json()["count"] == 0
 
 
-@pytest.mark.parametrize("body", [{"task": "retraction", "scene": "flap-left"},
+@pytest.mark.parametrize("body", [{"task": "reach", "scene": "reach-a"},
                                   {**BODY, "seed": "seven"}, {**BODY, "seed": -1},
                                   {**BODY, "extra": 1}, {**BODY, "task": "juggling"}])
 def test_malformed_body_422(client, body):
@@ -130,8 +144,9 @@ def test_ack_wrong_step_or_old_digest_409_nothing_moves(client):
     r = client.post(url, json={"step_id": "approach"})
     assert r.status_code == 422
     snap = live(client)["snapshot"]
-    assert {s["id"]: s["state"] for s in snap["steps"]} == {"approach": "awaiting_ack", "retract": "planned"}
-    assert snap["tool"]["x"] == 0.0
+    assert {s["id"]: s["state"] for s in snap["steps"]} == {"approach": "awaiting_ack", "descend": "planned",
+                                                              "retract": "planned"}
+    assert [row[3] for row in snap["tool"]["T_cam_tool_estimate"][:3]] == [0.0, 0.0, 0.06]  # where it started
 
 
 def test_second_session_refused_while_executing(client):
@@ -142,7 +157,7 @@ def test_second_session_refused_while_executing(client):
     wait_for(lambda: awaiting(client, "retract"))
     console.live.supervisor.pedal(True, "test")  # a fresh press: retract executes (held or halted)
     wait_for(lambda: {s["id"]: s["state"] for s in live(client)["snapshot"]["steps"]}["retract"] == "executing")
-    r = client.post("/api/v1/sessions", json={**BODY, "scene": "flap-right"})
+    r = client.post("/api/v1/sessions", json={**BODY, "scene": "reach-b"})
     assert r.status_code == 409 and "executing" in r.json()["detail"]
     assert console.live.session_id == sid
 
@@ -196,7 +211,7 @@ def test_serve_refuses_unusable_data_dir(tmp_path, capsys):
 def test_new_session_supersedes_one_that_only_awaits_ack(client):
     first = client.post("/api/v1/sessions", json=BODY).json()["id"]
     wait_for(lambda: awaiting(client, "approach"))
-    r = client.post("/api/v1/sessions", json={**BODY, "scene": "flap-bottom"})
+    r = client.post("/api/v1/sessions", json={**BODY, "scene": "reach-c"})
     assert r.status_code == 201
     client.app.state.console.store.flush()
     old = client.get(f"/api/v1/sessions/{first}").json()
