@@ -97,7 +97,8 @@ class FakeSpec:
 
 
 class FakeRenderer:
-    """Draws the surface texture, the target disc and the tool's dot (at its true position)."""
+    """Draws the surface texture, the target disc and the tool's dot (at its true position); the
+    right image is the left one shifted by the surface's disparity (a flat scene)."""
 
     def __init__(self, texture: np.ndarray, target_uv: np.ndarray) -> None:
         self.texture, self.target_uv = texture, target_uv
@@ -114,8 +115,9 @@ class FakeRenderer:
             u, v = CAMERA.project(state.tool[None])[0]
             img[(uu - u) ** 2 + (vv - v) ** 2 <= 9] = (10, 10, 10)
         depth = np.full((CAMERA.height, CAMERA.width), SURFACE_Z)
-        return StereoFrame(left=img, right=img.copy(), camera=CAMERA, T_world_cam=state.T_world_cam, t=state.t,
-                           depth=depth)
+        d = int(round(CAMERA.fx * CAMERA.baseline / SURFACE_Z))       # the flat surface's disparity (px)
+        return StereoFrame(left=img, right=np.roll(img, -d, axis=1), camera=CAMERA, T_world_cam=state.T_world_cam,
+                           t=state.t, depth=depth)
 
     def close(self) -> None:
         self.closed = True

@@ -51,6 +51,7 @@ function pedal(pressed, source) {
   const msg = { type: "pedal", pressed, source };
   if (pressed && st && st.state === "awaiting_ack") { msg.step_id = st.id; msg.digest = st.digest; }
   if (!S.control.you) { if (pressed) flash("take control first: this page is watching", true); return; }
+  if (pressed) send({ type: "heartbeat" });  // a press proves the page is alive: the heartbeat it carries is fresh
   send(msg);
 }
 function estop(source) { send({ type: "estop", source }); }

@@ -1,14 +1,18 @@
-"""A scripted surgeon for tests and benchmarks: acknowledges what is shown, holds the pedal.
+"""A scripted surgeon for tests and benchmarks: acknowledges what is shown, holds the pedal, clicks.
 
 It reads only what a surgeon at the console sees (:meth:`Supervisor.snapshot`) and acts through
-the same commands the console sends (acknowledge with the digest shown, pedal, heartbeat).
+the same commands the console sends (acknowledge with the digest shown, pedal, heartbeat, input).
 ``reaction`` is the time (s) it waits before acknowledging a step; ``releases`` is a list of
-``(t_release, t_press_again)`` intervals (s, session clock) during which it lets go of the pedal.
+``(t_release, t_press_again)`` intervals (s, session clock) during which it lets go of the pedal;
+``click(snapshot)`` gives the pixel ``(u, v)`` it clicks when a click is asked for (None: it does
+not click). Automatic steps need nothing from it.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 
 @dataclass(kw_only=True)
@@ -19,6 +23,8 @@ class ScriptedSurgeon:
     heartbeat_period: float = 0.05
     pedal_down: bool = False
     acks: list[tuple[str, str]] = field(default_factory=list)
+    click: Callable[[Any], tuple[float, float] | None] | None = None
+    answers: list = field(default_factory=list)
     _t_seen: dict = field(default_factory=dict)
     _t_heartbeat: float = -1e9
 
@@ -37,8 +43,18 @@ class ScriptedSurgeon:
                 sup.pedal(False, self.source)
                 self.pedal_down = False
             return
+        inp = snap.input
+        if inp is not None and inp["kind"] == "click":
+            if self.click is not None and not inp["pending"]:
+                key = ("click", len(self.answers))      # each click (a refused one is followed by another)
+                self._t_seen.setdefault(key, t)
+                if t - self._t_seen[key] >= self.reaction:
+                    uv = self.click(snap)
+                    if uv is not None:
+                        self.answers.append(sup.submit_input("click", uv, self.source))
+            return
         step = next((s for s in snap.steps if s["id"] == snap.current_step), None)
-        if step is None:
+        if step is None or step["kind"] == "automatic":
             return
         key = (step["id"], step["state"])
         self._t_seen.setdefault(key, t)

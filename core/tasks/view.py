@@ -256,9 +256,9 @@ def ray_pixel(origin_cam: Any, direction_cam: Any, depth: np.ndarray, camera: An
 
     ``origin_cam``, ``direction_cam``: the ray in the left camera frame (m); ``depth``: H×W z-depth
     of the left image (m; NaN or ≤ 0 where unknown), e.g. ``Z = f·b/d`` from the measured
-    disparity. The ray is sampled every ``step`` from ``near`` to ``far`` along it; the first sample
-    in view that lies at or behind the depth at its pixel is the hit (linearly refined between it
-    and the sample before).
+    disparity. The ray is sampled every ``step`` from ``near`` to ``far`` along it; the hit is where
+    it first passes from in front of the depth at its pixel to behind it (linearly refined between
+    the two samples); a ray that never does (it misses, or starts behind the surface) gives None.
     """
     o = np.asarray(origin_cam, dtype=float).reshape(3)
     d = np.asarray(direction_cam, dtype=float).reshape(3)
@@ -279,14 +279,12 @@ def ray_pixel(origin_cam: Any, direction_cam: Any, depth: np.ndarray, camera: An
     Z[inside] = depth[vi[inside], ui[inside]]
     valid = inside & np.isfinite(Z) & (Z > 0)
     behind = valid & (P[:, 2] >= Z)
-    idx = np.flatnonzero(behind)
-    if idx.size == 0:
+    front = valid & ~behind
+    cross = np.flatnonzero(behind[1:] & front[:-1]) + 1      # in front of the surface, then behind it
+    if cross.size == 0:
         return None
-    i = int(idx[0])
-    if i > 0 and valid[i - 1]:
-        g0, g1 = Z[i - 1] - P[i - 1, 2], Z[i] - P[i, 2]       # > 0 in front of the surface, ≤ 0 behind
-        a = g0 / (g0 - g1) if g0 != g1 else 1.0
-        p = P[i - 1] + a * (P[i] - P[i - 1])
-    else:
-        p = P[i]
+    i = int(cross[0])
+    g0, g1 = Z[i - 1] - P[i - 1, 2], Z[i] - P[i, 2]             # > 0 in front of the surface, ≤ 0 behind
+    a = g0 / (g0 - g1) if g0 != g1 else 1.0
+    p = P[i - 1] + a * (P[i] - P[i - 1])
     return camera.project(p[None])[0]

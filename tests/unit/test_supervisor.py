@@ -526,3 +526,16 @@ def test_perception_runs_on_the_worker_thread_and_the_tick_does_not_wait_for_it(
     finally:
         sup.close()
         pool.shutdown()
+
+
+def test_a_scripted_surgeon_clicks_acknowledges_and_holds_through_the_whole_gesture():
+    from core.tasks.scripted import ScriptedSurgeon, run_session
+
+    sup, rig, events = session()
+    surgeon = ScriptedSurgeon(reaction=0.1)
+    surgeon.click = lambda snap: tuple(rig.target_uv + (30.0 if not surgeon.answers else 1.0))
+    snap = run_session(sup, surgeon, max_time=30.0)
+    assert snap.outcome == "done" and [s["state"] for s in snap.steps] == ["done"] * 3
+    assert [f.result(timeout=0)[0] for f in surgeon.answers] == ["refused", "plan"]
+    assert [a[0] for a in surgeon.acks] == ["approach"]          # the automatic step needed nothing
+    assert snap.metrics["travel_m"] == pytest.approx(0.01, abs=1e-6)

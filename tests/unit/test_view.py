@@ -85,6 +85,7 @@ def test_a_click_ray_meets_the_measured_depth_at_the_pixel_it_passes_through():
     target = CAM.backproject(np.array([[200.0, 100.0]]), 0.10)[0]
     uv = ray_pixel(origin, target - origin, depth, CAM)
     assert uv is not None and np.linalg.norm(uv - [200.0, 100.0]) < 1.0
-    # a ray that never meets the scene, and an unknown depth, give None
+    # a ray that never meets the scene, one from behind the surface, and an unknown depth, give None
     assert ray_pixel(origin, [0.0, 0.0, -1.0], depth, CAM) is None
+    assert ray_pixel([0.0, 0.0, 0.2], [0.0, 0.0, -1.0], depth, CAM) is None
     assert ray_pixel(origin, target - origin, np.full((480, 640), np.nan), CAM) is None
