@@ -418,7 +418,8 @@ class Supervisor:
             elif self._interlock_reason():
                 reason = self._interlock_reason()
             elif w is None or w.kind != "input" or w.effect.kind != kind:
-                awaited = f"a {w.effect.kind} is awaited" if w is not None and w.kind == "input" else "no input is awaited"
+                waiting = w is not None and w.kind == "input"
+                awaited = f"a {w.effect.kind} is awaited" if waiting else "no input is awaited"
                 reason = f"no {kind} is awaited now ({awaited}; phase {self._phase}); nothing was changed"
             elif self._input_future is not None:
                 reason = f"a {kind} is already being answered; wait for its answer"
@@ -731,7 +732,8 @@ class Supervisor:
         elif isinstance(value, Outcome):
             outcome, message = value.outcome, value.message
         else:
-            self._emit("error", t, None, {"where": "program", "error": f"the program returned {value!r}, not an Outcome"})
+            self._emit("error", t, None, {"where": "program",
+                                         "error": f"the program returned {value!r}, not an Outcome"})
             outcome, message = "failed", "the gesture ended without an outcome"
         self._conclude(t, outcome, message)
 
@@ -852,7 +854,8 @@ class Supervisor:
     def _interlock_reason(self) -> str | None:
         if not self._interlocks:
             return None
-        return "; ".join(f"interlock {k!r}: {v}" for k, v in self._interlocks.items()) + " — nothing moves until it clears"
+        held = "; ".join(f"interlock {k!r}: {v}" for k, v in self._interlocks.items())
+        return f"{held} — nothing moves until it clears"
 
     def _running_step(self) -> Step | None:
         w = self._wait
@@ -922,7 +925,8 @@ class Supervisor:
             elif kind == "input":
                 w = self._wait
                 if self._ended or w is None or w.kind != "input" or w.effect.kind != value.kind:
-                    self._answer_input(exc=InputRefused(f"the {value.kind} came too late: no {value.kind} is awaited now"))
+                    late = f"the {value.kind} came too late: no {value.kind} is awaited now"
+                    self._answer_input(exc=InputRefused(late))
                     continue
                 self._emit("input", t, None, {"kind": value.kind, "value": _jsonable_value(value.value),
                                               "source": value.source})

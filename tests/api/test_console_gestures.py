@@ -109,7 +109,8 @@ def test_a_click_over_the_websocket_needs_control_and_its_answer_reaches_every_p
         r = recv_until(a, lambda m: m["type"] == "input_result" and m["result"] == "plan")
         assert r["digest"]
         st = recv_until(a, lambda m: m["type"] == "state" and (m["snapshot"] or {}).get("plan"))
-        assert st["snapshot"]["plan"]["digest"] == r["digest"] and st["overlay"]["points"]["click"] == pytest.approx([u, v], abs=1e-3)
+        assert st["snapshot"]["plan"]["digest"] == r["digest"]
+        assert st["overlay"]["points"]["click"] == pytest.approx([u, v], abs=1e-3)
         a.send_text(json.dumps({"type": "input", "kind": "click", "uv": [u, v], "session_id": sid}))
         assert "no click is awaited" in recv_until(a, lambda m: m["type"] == "refused")["reason"]
 

@@ -69,7 +69,8 @@ def test_the_retraction_plan_view_names_its_marks_in_pixels_and_in_3d():
     np.testing.assert_allclose(view.get("bounds").uv[[0, 2]], plan.bounds_px.reshape(2, 2))
     np.testing.assert_allclose(view.get("direction").xyz_cam, [plan.T_cam_contact[:3, 3], plan.T_cam_final[:3, 3]])
     figs = {f.label: (f.value, f.unit) for f in view.figures}
-    assert figs["depth CT"] == (pytest.approx(90.0, abs=0.1), "mm") and figs["depth CB"][0] == pytest.approx(100, abs=0.1)
+    assert figs["depth CT"] == (pytest.approx(90.0, abs=0.1), "mm")
+    assert figs["depth CB"] == (pytest.approx(100.0, abs=0.1), "mm")
     assert figs["retraction length"][0] == pytest.approx(plan.retraction_length * 1e3, abs=0.06)
 
 
