@@ -24,7 +24,7 @@ from server.app import create_app
 from server.store import SessionStore, StoreError
 from tests.api.conftest import fake_settings, wait_for
 
-BODY = {"task": "retraction", "scene": "flap-left", "seed": 7}
+BODY = {"task": "reach", "scene": "reach-a", "seed": 7}
 
 
 def _pg_bin() -> Path:
@@ -135,8 +135,9 @@ def test_session_lifecycle_through_http_on_postgres(pg_client):
     r = c.post(url, json={"step_id": "retract", "digest": step["digest"]})
     assert r.status_code == 409 and "not awaiting" in r.json()["detail"]
     snap = live(c)["snapshot"]
-    assert {s["id"]: s["state"] for s in snap["steps"]} == {"approach": "awaiting_ack", "retract": "planned"}
-    assert snap["tool"]["x"] == 0.0
+    assert {s["id"]: s["state"] for s in snap["steps"]} == {"approach": "awaiting_ack", "descend": "planned",
+                                                              "retract": "planned"}
+    assert [row[3] for row in snap["tool"]["T_cam_tool_estimate"][:3]] == [0.0, 0.0, 0.06]  # where it started
     events_after = stored_until(c, sid, lambda evs: len(evs) >= len(events_before) + 2)
     assert events_after[: len(events_before)] == events_before
     assert [e["kind"] for e in events_after[len(events_before):]] == ["ack_refused", "ack_refused"]
@@ -152,8 +153,8 @@ def test_session_lifecycle_through_http_on_postgres(pg_client):
     assert store.write_errors == []
 
     s = c.get(f"/api/v1/sessions/{sid}").json()
-    assert (s["scene"], s["seed"], s["task"], s["outcome"]) == ("flap-left", 7, "retraction", "emergency_stop")
-    assert {st["id"]: st["state"] for st in s["steps"]} == {"approach": "done", "retract": "aborted"}
+    assert (s["scene"], s["seed"], s["task"], s["outcome"]) == ("reach-a", 7, "reach", "emergency_stop")
+    assert {st["id"]: st["state"] for st in s["steps"]} == {"approach": "done", "descend": "done", "retract": "aborted"}
     assert [a["source"] for a in s["acknowledgements"]] == ["button"] and s["acknowledgements"][0]["latency_s"] >= 0
     assert len(s["refused_acknowledgements"]) == 2
     assert s["ended_at"] >= s["created_at"]
@@ -163,7 +164,7 @@ def test_session_lifecycle_through_http_on_postgres(pg_client):
     assert [e["seq"] for e in events] == list(range(1, len(events) + 1))
     assert events[: len(events_after)] == events_after
     frames = c.get(f"/api/v1/sessions/{sid}/frames").json()["data"]
-    png = c.get(next(f["url"] for f in frames if f["name"] == "flap_mask"))
+    png = c.get(next(f["url"] for f in frames if f["name"] == "target_mask"))
     assert png.status_code == 200 and png.content[:4] == b"\x89PNG"
     listing = c.get("/api/v1/sessions").json()
     assert listing["count"] == count_before + 1 and listing["data"][0]["id"] == sid
