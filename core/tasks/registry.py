@@ -12,6 +12,7 @@ from typing import Any
 #: task name → "module:Class" of its gesture (``core.tasks.gesture.Gesture``)
 GESTURES: dict[str, str] = {
     "retraction": "core.tasks.retraction:RetractionGesture",
+    "thread-grasp": "core.tasks.thread_grasp:ThreadGraspGesture",
 }
 
 
