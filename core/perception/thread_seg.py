@@ -31,10 +31,53 @@ from pathlib import Path
 import cv2
 import numpy as np
 import torch
+import torch.nn.functional as F
+from torch import nn
 
 from core.perception.unet import UNet, fold_batchnorm, load_unet
 
 DEFAULT_MODEL = Path(__file__).resolve().parents[2] / "models" / "thread_unet.pt"
+#: The lean network of the fast path (a pixel-shuffle U-Net distilled from the shipped one; see its card).
+FAST_MODEL = Path(__file__).resolve().parents[2] / "models" / "thread_unet_fast.pt"
+
+
+class PixelShuffleUNet(nn.Module):
+    """A U-Net run on the image's r×r pixel blocks: ``pixel_unshuffle`` turns the H×W×3 input into
+    H/r×W/r×3r² (lossless: every pixel is still there, as a channel), the U-Net maps that to r²
+    logits per block, and ``pixel_shuffle`` lays them back out as one full-resolution logit per
+    pixel. No convolution runs at full resolution — on a CPU without AMX the few-channel
+    full-resolution layers of the plain U-Net take about half its time (memory-bound), which is
+    what this network saves."""
+
+    def __init__(self, net: UNet, factor: int = 2) -> None:
+        super().__init__()
+        if factor < 2:
+            raise ValueError(f"the block factor must be ≥ 2, got {factor}")
+        if net.config["in_channels"] != 3 * factor**2 or net.config["out_channels"] != factor**2:
+            raise ValueError(f"a factor-{factor} pixel-shuffle U-Net needs {3 * factor**2} input and "
+                             f"{factor**2} output channels, got {net.config}")
+        self.net = net
+        self.factor = factor
+
+    @property
+    def config(self) -> dict:
+        return {**self.net.config, "space_to_depth": self.factor}
+
+    @property
+    def multiple(self) -> int:
+        return self.factor * self.net.multiple
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return F.pixel_shuffle(self.net(F.pixel_unshuffle(x, self.factor)), self.factor)
+
+
+def build_thread_net(*, base: int = 8, depth: int = 4, space_to_depth: int = 1) -> nn.Module:
+    """The thread network of ``assent train thread``: the plain one-channel U-Net, or with
+    ``space_to_depth`` = r ≥ 2 its :class:`PixelShuffleUNet` on r×r blocks."""
+    if space_to_depth <= 1:
+        return UNet(3, 1, base=base, depth=depth, dropout=0.0)
+    r = space_to_depth
+    return PixelShuffleUNet(UNet(3 * r * r, r * r, base=base, depth=depth, dropout=0.0), r)
 
 
 def image_tensor(images: np.ndarray) -> torch.Tensor:
@@ -61,7 +104,7 @@ class ThreadSegmenter:
     """A thread U-Net (eval mode, BatchNorm folded, in ``dtype``), its decision (threshold, group
     filter) and the metadata saved with it."""
 
-    model: UNet
+    model: nn.Module
     threshold: float = 0.5
     min_component_px: int = 0
     link_px: int = 0
@@ -132,9 +175,13 @@ def load_thread_segmenter(path: str | Path = DEFAULT_MODEL, precision: str = "au
     if not path.exists():
         raise FileNotFoundError(f"no thread U-Net at {path} (train one with `assent train thread`)")
     model, meta = load_unet(path)
-    if model.config["out_channels"] != 1:
+    r = int(meta.get("space_to_depth", 1))
+    if model.config["out_channels"] != r * r or model.config["in_channels"] != 3 * r * r:
         raise ValueError(f"{path} is not a one-channel thread model")
-    model = fold_batchnorm(model).to(dtype=dtype, memory_format=torch.channels_last)
+    model = fold_batchnorm(model)
+    if r > 1:
+        model = PixelShuffleUNet(model, r).eval()
+    model = model.to(dtype=dtype, memory_format=torch.channels_last)
     return ThreadSegmenter(model=model, threshold=float(meta.get("threshold", 0.5)),
                            min_component_px=int(meta.get("min_component_px", 0)), link_px=int(meta.get("link_px", 0)),
                            dtype=dtype, metadata=meta)

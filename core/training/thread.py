@@ -46,11 +46,12 @@ import cv2
 import numpy as np
 import torch
 
+from core.perception.thread_seg import PixelShuffleUNet, build_thread_net
 from core.perception.thread_seg import image_tensor as to_tensor
 from core.perception.unet import UNet, load_unet, save_unet
 from core.training import thread_data
-from core.training.thread_losses import (consistency_loss, contour_loss, ema_decay, ema_update, sigmoid_rampup,
-                                         supervised_loss)
+from core.training.thread_losses import (consistency_loss, contour_loss, distillation_loss, ema_decay, ema_update,
+                                         sigmoid_rampup, supervised_loss)
 
 
 def add_arguments(parser) -> None:
@@ -93,6 +94,14 @@ def add_arguments(parser) -> None:
                              "and validation images (default: all; the unlabelled ones always have all) — for testing "
                              "on backgrounds no label showed, as paper 002's Table II")
     parser.add_argument("--init", default=None, help="start from these weights (fine-tuning) instead of random ones")
+    parser.add_argument("--space-to-depth", type=int, default=1, metavar="R",
+                        help="R ≥ 2: a pixel-shuffle U-Net on R×R pixel blocks (no full-resolution layer: the fast "
+                             "path's lean network); default 1, the plain U-Net")
+    parser.add_argument("--distill", default=None, metavar="TEACHER.pt",
+                        help="distil this trained thread network: its full-image probabilities are soft targets on "
+                             "every labelled and unlabelled crop (and its mask a pseudo-label on the unlabelled ones), "
+                             "in place of the mean-teacher consistency term")
+    parser.add_argument("--lambda-distill", type=float, default=1.0, help="weight of the distillation terms (default 1)")
     parser.add_argument("--save-student", action="store_true", help="also save the student as OUT.student.pt")
 
 
@@ -296,6 +305,143 @@ def train(labelled: list[tuple[np.ndarray, np.ndarray]], unlabelled: list[np.nda
     return teacher, student, log
 
 
+def teacher_probabilities(teacher_path: str | Path, images: list[np.ndarray], progress: bool = True
+                          ) -> tuple[list[np.ndarray], float]:
+    """The trained network's full-image thread probabilities (H×W uint8, p·255 rounded) of every
+    image, and its decision threshold: the targets of :func:`train_distilled`. Full images, so
+    that a crop's targets carry the context the network has at inference."""
+    from core.bench.common import progress as bar
+    from core.perception.thread_seg import load_thread_segmenter
+
+    seg = load_thread_segmenter(teacher_path, precision="float32")
+    it = bar(images, desc="teacher") if progress else images
+    return [np.round(seg.probabilities(im) * 255).astype(np.uint8) for im in it], seg.threshold
+
+
+def _window_crop(rng: np.random.Generator, arrays: list[np.ndarray], size: int, on: np.ndarray | None
+                 ) -> list[np.ndarray]:
+    """The same ``size`` window of every array, around a random pixel of the bool map ``on`` (as
+    :func:`_crop`'s centred crops) or, when None or empty, anywhere."""
+    H, W = arrays[0].shape[:2]
+    if on is not None and on.any():
+        rc = np.argwhere(on)
+        y0, x0 = _window(rng, arrays[0].shape, rc[rng.integers(0, len(rc))], size)
+    else:
+        y0, x0 = int(rng.integers(0, H - size + 1)), int(rng.integers(0, W - size + 1))
+    return [a[y0:y0 + size, x0:x0 + size] for a in arrays]
+
+
+def train_distilled(labelled: list[tuple[np.ndarray, np.ndarray]], unlabelled: list[np.ndarray],
+                    targets_l: list[np.ndarray], targets_u: list[np.ndarray], *, teacher_threshold: float,
+                    steps: int, batch: int, crop: int, base: int, depth: int, space_to_depth: int, lr: float,
+                    lambda_cont: float, lambda_distill: float, rampup: float, ema: float, seed: int,
+                    bn_labelled_only: bool = True, channel_shuffle: float = 0.0, student_shuffle: float = 1.0,
+                    init: torch.nn.Module | None = None, progress: bool = True
+                    ) -> tuple[torch.nn.Module, torch.nn.Module, dict]:
+    """Knowledge distillation of a trained thread network into a (leaner) student, within eq. (1)'s
+    data: labelled crops get L_S + λ1·L_cont against their masks plus λ_d·BCE against the trained
+    network's probabilities (``targets_l``); unlabelled crops (70 % centred on a pixel of the
+    trained network's mask, the rest anywhere; colours jittered, the student's permuted with
+    probability ``student_shuffle``, ζ-perturbed) get λ_d·(BCE against its probabilities + L_S
+    against its mask) — the trained network as a fixed teacher, in place of the mean teacher's
+    consistency term. The shipped network is, as in :func:`train`, the EMA of the student."""
+    if not labelled:
+        raise ValueError("at least one labelled image is needed")
+    if len(targets_l) != len(labelled) or len(targets_u) != len(unlabelled):
+        raise ValueError("one teacher probability map per labelled and per unlabelled image is needed")
+    student = build_thread_net(base=base, depth=depth, space_to_depth=space_to_depth)
+    if crop % student.multiple:
+        raise ValueError(f"crop {crop} must be a multiple of {student.multiple}")
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    gen = torch.Generator().manual_seed(seed)
+    if init is not None:
+        if init.config != student.config:
+            raise ValueError(f"--init model is {init.config}, this run builds {student.config}")
+        student.load_state_dict(init.state_dict())
+    teacher = copy.deepcopy(student)
+    for p in teacher.parameters():
+        p.requires_grad_(False)
+    opt = torch.optim.Adam(student.parameters(), lr=lr)
+    warm = max(steps // 20, 1)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda k: min((k + 1) / warm, 1.0) * (
+        0.02 + 0.98 * 0.5 * (1 + np.cos(np.pi * min(k / max(steps - 1, 1), 1.0)))))
+    ramp = int(rampup * steps)
+    cut = int(np.ceil(teacher_threshold * 255))
+    log = {"loss": [], "L_S": [], "L_cont": [], "L_distill": []}
+    from tqdm import tqdm
+
+    bar = tqdm(range(steps), desc="distil thread", unit="step", dynamic_ncols=True, disable=not progress)
+    t0 = time.time()
+    for step in bar:
+        student.train()
+        xs, ys, ts = [], [], []
+        for _ in range(batch):
+            k = int(rng.integers(0, len(labelled)))
+            img, msk = labelled[k]
+            c, m, t = _window_crop(rng, [img, msk, targets_l[k]], crop, msk if rng.random() < 0.7 else None)
+            c, m, t = _geometric(rng, c, m, t)
+            xs.append(_colour(rng, c.astype(np.float32) / 255.0, channel_shuffle))
+            ys.append(m)
+            ts.append(t)
+        x = to_tensor(np.stack(xs))
+        y = torch.from_numpy(np.stack(ys)[:, None].astype(np.float32))
+        tp = torch.from_numpy(np.stack(ts)[:, None].astype(np.float32) / 255.0)
+        logits = student(x)
+        l_s = supervised_loss(logits, y)
+        l_c = contour_loss(logits, y)
+        l_d = distillation_loss(logits, tp)
+        loss = l_s + sigmoid_rampup(step, ramp, lambda_cont) * l_c + lambda_distill * l_d
+        if unlabelled:
+            us, uts = [], []
+            for _ in range(batch):
+                k = int(rng.integers(0, len(unlabelled)))
+                t_full = targets_u[k]
+                c, t = _window_crop(rng, [unlabelled[k], t_full], crop, t_full >= cut if rng.random() < 0.7 else None)
+                c, t = _geometric(rng, c, t)
+                c = _colour(rng, c.astype(np.float32) / 255.0, channel_shuffle)
+                if student_shuffle > 0 and rng.random() < student_shuffle:
+                    c = c[..., rng.permutation(3)]
+                us.append(c)
+                uts.append(t)
+            u = _perturb(to_tensor(np.stack(us)), gen)
+            up = torch.from_numpy(np.stack(uts)[:, None].astype(np.float32) / 255.0)
+            with _running_stats_frozen(student, bn_labelled_only):
+                s_logits = student(u)
+            l_u = distillation_loss(s_logits, up) + supervised_loss(s_logits, (up >= cut / 255.0).float())
+            loss = loss + lambda_distill * l_u
+            l_d = l_d + l_u
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+        ema_update(teacher, student, ema_decay(step, ema))
+        for key, v in (("loss", loss), ("L_S", l_s), ("L_cont", l_c), ("L_distill", l_d)):
+            log[key].append(float(v.detach()))
+        if step % 10 == 0:
+            bar.set_postfix(L_S=f"{np.mean(log['L_S'][-50:]):.3f}", dist=f"{np.mean(log['L_distill'][-50:]):.3f}")
+    log["seconds"] = time.time() - t0
+    teacher.eval()
+    student.eval()
+    return teacher, student, log
+
+
+def save_thread_net(model: torch.nn.Module, path: Path, metadata: dict) -> None:
+    """``save_unet`` of the network (a pixel-shuffle U-Net as its inner U-Net, the block factor in
+    the metadata, which :func:`core.perception.thread_seg.load_thread_segmenter` reads)."""
+    if isinstance(model, PixelShuffleUNet):
+        save_unet(model.net, path, metadata={**metadata, "space_to_depth": model.factor})
+    else:
+        save_unet(model, path, metadata=metadata)
+
+
+def load_thread_net(path: str | Path) -> torch.nn.Module:
+    """Weights written by :func:`save_thread_net`, in eval mode (BatchNorm not folded: for --init)."""
+    net, meta = load_unet(path)
+    r = int(meta.get("space_to_depth", 1))
+    return PixelShuffleUNet(net, r).eval() if r > 1 else net
+
+
 def sha256(path: Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
@@ -323,12 +469,30 @@ def run(args) -> int:
     un_seeds = thread_data.seeds("unlabelled", args.unlabelled)
     unlabelled = [thread_data.load_image(s, labelled=False, cache=cache)[0] for s in un_seeds]
     print(f"labelled: {len(labelled)} ({lab_desc}); unlabelled: {len(unlabelled)}", file=sys.stderr)
-    model, student, log = train(labelled, unlabelled, steps=args.steps, batch=args.batch, crop=args.crop,
-                                base=args.base, depth=args.depth, lr=args.lr, lambda_cont=args.lambda_cont,
-                                lambda_cons=args.lambda_cons, rampup=args.rampup, ema=args.ema, seed=args.seed,
-                                bn_labelled_only=args.bn_labelled_only, channel_shuffle=args.channel_shuffle,
-                                student_shuffle=args.student_shuffle, ridge_crops=args.ridge_crops,
-                                init=load_unet(args.init)[0] if args.init else None)
+    if args.space_to_depth < 1:
+        raise ValueError("--space-to-depth must be ≥ 1")
+    init = load_thread_net(args.init) if args.init else None
+    distill = {}
+    if args.distill:
+        probs, t_thr = teacher_probabilities(args.distill, [im for im, _ in labelled] + unlabelled)
+        distill = {"distill": args.distill, "distill_sha256": sha256(Path(args.distill)),
+                   "distill_threshold": t_thr, "lambda_distill": args.lambda_distill}
+        model, student, log = train_distilled(
+            labelled, unlabelled, probs[:len(labelled)], probs[len(labelled):], teacher_threshold=t_thr,
+            steps=args.steps, batch=args.batch, crop=args.crop, base=args.base, depth=args.depth,
+            space_to_depth=args.space_to_depth, lr=args.lr, lambda_cont=args.lambda_cont,
+            lambda_distill=args.lambda_distill, rampup=args.rampup, ema=args.ema, seed=args.seed,
+            bn_labelled_only=args.bn_labelled_only, channel_shuffle=args.channel_shuffle,
+            student_shuffle=args.student_shuffle, init=init)
+    elif args.space_to_depth > 1:
+        raise ValueError("--space-to-depth is trained by distillation: give --distill TEACHER.pt")
+    else:
+        model, student, log = train(labelled, unlabelled, steps=args.steps, batch=args.batch, crop=args.crop,
+                                    base=args.base, depth=args.depth, lr=args.lr, lambda_cont=args.lambda_cont,
+                                    lambda_cons=args.lambda_cons, rampup=args.rampup, ema=args.ema, seed=args.seed,
+                                    bn_labelled_only=args.bn_labelled_only, channel_shuffle=args.channel_shuffle,
+                                    student_shuffle=args.student_shuffle, ridge_crops=args.ridge_crops,
+                                    init=init)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     command = "assent train thread " + " ".join(shlex.quote(a) for a in sys.argv[3:]) if len(sys.argv) > 2 else ""
@@ -341,16 +505,16 @@ def run(args) -> int:
             "channel_shuffle": args.channel_shuffle, "student_shuffle": args.student_shuffle,
             "ridge_crops": args.ridge_crops, "low_contrast": args.low_contrast,
             "labelled_tissues": list(tissues) if tissues else "all", "init": args.init,
-            "weights": "EMA teacher", "threshold": 0.5,
+            "weights": "EMA teacher", "threshold": 0.5, "space_to_depth": args.space_to_depth, **distill,
             "train_seconds": round(log["seconds"], 1), "command": command}
     if args.validation > 0:
         from core.training.thread_eval import select_postprocessing
 
         meta.update(select_postprocessing(model, thread_data.seeds("validation", args.validation), cache,
                                           tissues=tissues))
-    save_unet(model, out, metadata=meta)
+    save_thread_net(model, out, meta)
     if args.save_student:
-        save_unet(student, out.with_suffix(".student.pt"), metadata={**meta, "weights": "student"})
+        save_thread_net(student, out.with_suffix(".student.pt"), {**meta, "weights": "student"})
     k = max(len(log["loss"]) // 10, 1)
     summary = {key: float(np.mean(v[-k:])) for key, v in log.items() if isinstance(v, list) and v}
     first = {key: float(np.mean(v[:k])) for key, v in log.items() if isinstance(v, list) and v}

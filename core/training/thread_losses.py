@@ -113,6 +113,15 @@ def consistency_loss(student_logits: torch.Tensor, teacher_logits: torch.Tensor)
     return F.mse_loss(torch.sigmoid(student_logits), torch.sigmoid(teacher_logits.detach()))
 
 
+def distillation_loss(student_logits: torch.Tensor, teacher_probability: torch.Tensor) -> torch.Tensor:
+    """Knowledge distillation (Hinton et al. 2015, one sigmoid channel): binary cross-entropy of the
+    student's logits against a trained network's probabilities as soft targets."""
+    if student_logits.shape != teacher_probability.shape:
+        raise ValueError(f"student outputs and teacher probabilities differ in shape: {tuple(student_logits.shape)} "
+                         f"vs {tuple(teacher_probability.shape)}")
+    return F.binary_cross_entropy_with_logits(student_logits, teacher_probability.detach())
+
+
 def sigmoid_rampup(step: int, rampup_steps: int, value: float = 1.0) -> float:
     """λ(t) = value·exp(−5 (1 − t/T)²) for t < T, value afterwards (T = ``rampup_steps``)."""
     if rampup_steps < 0 or step < 0:
