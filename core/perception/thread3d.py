@@ -188,15 +188,24 @@ def align_sequences(L: np.ndarray, R: np.ndarray, band: int = 40, stride: int = 
     back = np.zeros((K, B), dtype=np.int64)
     acc[0] = cost[0] + 0.02 * np.abs(cols[0])                  # start near ψ = 0
     idx = np.arange(B)
+    # ψ_i = cols[i, b], ψ_{i−1} = ψ_i − step = cols[i−1, b + shift − step]; the gather indices and
+    # step costs depend only on (shift, nominal), a handful of pairs: computed once each, with
+    # acc[i − 1] padded by ∞ so that out-of-band predecessors need no mask
+    pad = 2 * int(np.max(np.diff(phi), initial=1)) + int(np.max(np.abs(np.diff(centre)), initial=0)) + 1
+    prev = np.full(B + 2 * pad, np.inf)
+    tables: dict[tuple[int, int], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
     for i in range(1, K):
-        shift = centre[i] - centre[i - 1]
-        nominal = phi[i] - phi[i - 1]
-        steps = np.arange(0, 2 * nominal + 1)
-        # ψ_i = cols[i, b], ψ_{i−1} = ψ_i − step = cols[i−1, b + shift − step]
-        j = idx[None, :] + shift - steps[:, None]              # steps × B
-        ok = (j >= 0) & (j < B)
-        cand = np.where(ok, acc[i - 1][np.minimum(np.maximum(j, 0), B - 1)], np.inf) \
-            + 0.05 * np.abs(steps - nominal * ratio)[:, None]
+        key = (int(centre[i] - centre[i - 1]), int(phi[i] - phi[i - 1]))
+        tab = tables.get(key)
+        if tab is None:
+            shift, nominal = key
+            steps = np.arange(0, 2 * nominal + 1)
+            j = idx[None, :] + shift - steps[:, None]              # steps × B
+            step_cost = np.broadcast_to((0.05 * np.abs(steps - nominal * ratio))[:, None], j.shape)
+            tab = tables[key] = (j + pad, np.ascontiguousarray(step_cost), j)
+        jp, step_cost, j = tab
+        prev[pad:pad + B] = acc[i - 1]
+        cand = prev[jp] + step_cost
         a = np.argmin(cand, axis=0)
         acc[i] = cand[a, idx] + cost[i]
         back[i] = j[a, idx]

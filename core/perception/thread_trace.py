@@ -4,7 +4,10 @@ Paper 002 obtains ``ˡX_{1∼S_l}`` and ``ʳX_{1∼S_r}`` with the search of its
 the sequence off the mask's skeleton:
 
 1. skeletonise the mask (scikit-image) and build the 8-connected pixel graph, dropping diagonal
-   links that duplicate a 4-connected two-step path (so staircases are not junctions);
+   links that duplicate a 4-connected two-step path (so staircases are not junctions); a mask
+   broken into dashes (a 1–2 px thread at the resolution limit) is first cut at sharp corners
+   (two strands of a crossing left touching) and its dashes joined where two ends face each other
+   across a short gap with nothing else near it (:func:`_link_dashes`);
 2. cut the graph into *branches* between end points and junctions; junction pixels closer than
    ``merge_px`` (the two Y-junctions a shallow crossing leaves) are one junction; short spurs
    are pruned;
@@ -21,7 +24,9 @@ the sequence off the mask's skeleton:
    no end does, into a branch, split there (a crossing where both strands broke on one side and
    joined on the other: of that bend's two arms, the walk takes the one the better pairing of the
    two loose ends with the two arms gives it); failing both, up to ``long_gap_px`` to a branch
-   end straight on, within ``long_gap_turn`` (a strand lost where it crosses a dark vessel);
+   end straight on, within ``long_gap_turn`` (a strand lost where it crosses a dark vessel); back
+   at a crossing it passed before, to the one unused end there whatever the turn (a tight loop's
+   way out, broken);
 5. resample the walked polyline at ``step_px`` (1 px) arc length, smooth it along the sequence
    (Gaussian, ``smooth_px``), move every point across the thread to the centroid of the
    (bilinearly sampled) mask for a sub-pixel centre line (away from junctions), and extend both
@@ -29,12 +34,15 @@ the sequence off the mask's skeleton:
 
 Pixels are (u, v) floats, u to the right, v down, tip first. The right image has no click: its
 tip is the skeleton end point on (nearly) the same row as the left tip with a plausible
-disparity whose first branch points the same way (:func:`trace_stereo`).
+disparity whose first branch points the same way (:func:`trace_stereo`). When the two sequences
+then disagree in length, the masks are read again other ways and the longest pair that agrees is
+kept (:func:`trace_stereo`).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import itertools
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -52,7 +60,7 @@ class ThreadTrace:
     tip: (u, v) px of the skeleton end point the walk started from.
     junction_indices: indices into ``pixels`` where the walk passed a junction (crossings
         appear twice, once per strand).
-    n_gaps: gaps bridged at dead ends.
+    n_gaps: gaps bridged at dead ends, or joined in the mask (a thread segmented in dashes), on the way.
     """
 
     pixels: np.ndarray
@@ -86,6 +94,13 @@ class TraceConfig:
     cross_gap_px: float = 20.0   #: a loose end this close to a three-arm junction, heading for it, is its
                                  #: broken fourth arm (11–19 px on the bench's U-Net masks)
     max_hole_px: int = 12        #: holes in the mask up to this area (px) are filled first
+    link_px: float = 14.0        #: skeleton ends of two pieces this close that face each other are joined
+                                 #: in the mask before tracing (a thread segmented in dashes); 0: off
+    link_turn: float = np.deg2rad(40.0)  #: each end's direction within this of the gap between them
+    link_rounds: int = 3         #: joining passes (a dash too short for a direction joins once a neighbour has)
+    corner_px: int = 4           #: a broken mask's skeleton turning by more than corner_turn over ±corner_px …
+    corner_turn: float = np.deg2rad(70.0)  #: … is cut there (two strands of a crossing touching: a V)
+    corner_min_ends: int = 8     #: … when its skeleton has this many ends or more (a mask broken into dashes)
     step_px: float = 1.0         #: resampling step along the sequence
     smooth_px: float = 2.0       #: Gaussian σ of the smoothing along the sequence (in steps)
     refine: bool = True          #: move each point to the mask's centroid across the thread
@@ -102,8 +117,10 @@ class _Branch:
     used: bool = False
 
 
-def _pixel_graph(sk: np.ndarray) -> tuple[np.ndarray, list[list[int]], np.ndarray]:
-    """Skeleton pixels (N×2 row, col), their neighbour lists, and the index map."""
+def _pixel_neighbours(sk: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Skeleton pixels (N×2 row, col), their N×8 neighbour indices (−1: none) and the index map;
+    a diagonal link that duplicates a 4-connected two-step path is dropped (so staircases are not
+    junctions)."""
     rc = np.argwhere(sk)
     H, W = sk.shape
     index = -np.ones((H + 2, W + 2), dtype=np.int64)
@@ -117,6 +134,12 @@ def _pixel_graph(sk: np.ndarray) -> tuple[np.ndarray, list[list[int]], np.ndarra
         if dr != 0 and dc != 0:  # a diagonal that duplicates a 4-connected two-step path is dropped
             present &= ~(pad[r + dr, c] | pad[r, c + dc])
         nb[present, k] = index[r[present] + dr, c[present] + dc]
+    return rc, nb, index
+
+
+def _pixel_graph(sk: np.ndarray) -> tuple[np.ndarray, list[list[int]], np.ndarray]:
+    """Skeleton pixels (N×2 row, col), their neighbour lists, and the index map."""
+    rc, nb, index = _pixel_neighbours(sk)
     nbrs = [[x for x in row if x >= 0] for row in nb.tolist()]
     return rc, nbrs, index
 
@@ -210,6 +233,132 @@ def _clean(mask: np.ndarray, cfg: TraceConfig) -> np.ndarray:
 def _half_width(mask: np.ndarray) -> np.ndarray:
     """Distance of every mask pixel to the background (px): the local half width on the skeleton."""
     return cv2.distanceTransform(mask.astype(np.uint8), cv2.DIST_L2, 5)
+
+
+def _end_directions(sk: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The skeleton's end pixels (N×2 row, col), the unit direction pointing out of each end (from
+    the pixel up to ``k`` steps inside its piece; zero for a lone pixel) and the number of steps
+    actually walked (a dash shorter than ``k`` has fewer)."""
+    rc, nb, _ = _pixel_neighbours(sk)
+    ends = np.flatnonzero((nb >= 0).sum(axis=1) <= 1)
+    dirs = np.zeros((len(ends), 2))
+    walked = np.zeros(len(ends), dtype=int)
+    for e, i in enumerate(ends):
+        prev, cur, steps = -1, int(i), 0
+        while steps < k:
+            row = nb[cur]
+            nxt = row[(row >= 0) & (row != prev)]
+            if len(nxt) != 1:
+                break
+            prev, cur = cur, int(nxt[0])
+            steps += 1
+        v = (rc[i] - rc[cur]).astype(float)
+        n = np.linalg.norm(v)
+        if n > 0:
+            dirs[e] = v / n
+        walked[e] = steps
+    return rc[ends], dirs, walked
+
+
+def _cut_corners(mask: np.ndarray, sk: np.ndarray, cfg: TraceConfig) -> tuple[np.ndarray, bool]:
+    """Cut the mask at the skeleton's sharp corners: a thread bends smoothly (its tightest loops
+    turn by under ~50° over ±``corner_px`` px at 150 mm), so a piece that turns by more than
+    ``corner_turn`` is two strands of a crossing that the segmentation broke apart on one side and
+    left touching on the other (a V). Cut there, it gives the crossing its four loose ends back."""
+    k = cfg.corner_px
+    _, branches, _, _ = _branches(sk, cfg.merge_px)
+    dist = None
+    cut = False
+    out = mask
+    c_max = np.cos(cfg.corner_turn)
+    for br in branches:
+        pts = br.pts.astype(float)
+        if len(pts) < 2 * k + 1:
+            continue
+        a = pts[k:-k] - pts[:-2 * k]
+        b = pts[2 * k:] - pts[k:-k]
+        c = (a * b).sum(axis=1) / np.maximum(np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1), 1e-9)
+        sharp = np.flatnonzero(c < c_max)
+        if len(sharp) == 0:
+            continue
+        if dist is None:
+            dist = _half_width(mask)
+            out = mask.astype(np.uint8)
+        # one cut per run of sharp pixels, at its sharpest
+        runs = np.split(sharp, np.flatnonzero(np.diff(sharp) > 1) + 1)
+        for run in runs:
+            i = int(run[np.argmin(c[run])]) + k
+            r, q = int(pts[i, 0]), int(pts[i, 1])
+            cv2.circle(out, (q, r), int(np.ceil(dist[r, q])) + 1, 0, -1)
+            cut = True
+    return (out.astype(bool) if cut else mask), cut
+
+
+def _link_dashes(mask: np.ndarray, sk: np.ndarray, cfg: TraceConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Join the pieces of a thread segmented in dashes (a 1–2 px thread at the resolution limit),
+    in the mask, before it is traced; returns the mask, its skeleton (``sk`` as it was when
+    nothing is joined) and the joins' midpoints (K×2 row, col). First a mask broken into dashes
+    (``corner_min_ends`` skeleton ends or more) is cut at sharp corners
+    (:func:`_cut_corners`). Then skeleton ends of two different pieces within ``link_px`` whose
+    outward directions both lie within ``link_turn`` of the gap between them are joined by a line
+    as wide as the mask there, best pairs (d / (cos·cos)², each end once) first. An end whose piece
+    is too short for a direction (under 3 px) is joined only to an end that points at it; a gap
+    with a third piece near it (a crossing, a vessel) is left to the walk's crossing rules.
+    Repeated ``link_rounds`` times, as joined pieces give their short neighbours a direction. Ends
+    of one piece are never joined (that would close a loop)."""
+    joins: list[np.ndarray] = []
+    if cfg.link_px <= 0:
+        return mask, sk, np.zeros((0, 2))
+    from scipy.spatial import cKDTree
+
+    c_min = np.cos(cfg.link_turn)
+    out = mask
+    for rnd in range(cfg.link_rounds):
+        ends, dirs, walked = _end_directions(sk, cfg.dir_px)
+        if len(ends) <= 2:
+            break
+        if rnd == 0 and cfg.corner_turn < np.pi and len(ends) >= cfg.corner_min_ends:
+            out, cut = _cut_corners(out, sk, cfg)
+            if cut:
+                sk = skeletonize(out)
+                ends, dirs, walked = _end_directions(sk, cfg.dir_px)
+        _, piece = cv2.connectedComponents(sk.astype(np.uint8), connectivity=8)
+        pid = piece[ends[:, 0], ends[:, 1]]
+        known = walked >= 3
+        pairs = cKDTree(ends).query_pairs(cfg.link_px, output_type="ndarray")
+        sk_rc = np.argwhere(sk)
+        sk_tree = cKDTree(sk_rc)
+        scored = []
+        for i, j in pairs:
+            if pid[i] == pid[j] or not (known[i] or known[j]):
+                continue
+            g = (ends[j] - ends[i]).astype(float)
+            d = float(np.hypot(*g))
+            ci = float(dirs[i] @ g) / d if known[i] else 1.0
+            cj = float(dirs[j] @ -g) / d if known[j] else 1.0
+            if ci < c_min or cj < c_min:
+                continue
+            # a third piece near the gap: a crossing (or a vessel) — left to the walk's crossing rules
+            mid = 0.5 * (ends[i] + ends[j])
+            near = sk_rc[sk_tree.query_ball_point(mid, max(0.5 * d + 3.0, 5.0))]
+            if np.any((piece[near[:, 0], near[:, 1]] != pid[i]) & (piece[near[:, 0], near[:, 1]] != pid[j])):
+                continue
+            scored.append((d / (ci * cj) ** 2, int(i), int(j)))
+        if not scored:
+            break
+        dist = cv2.distanceTransform(out.astype(np.uint8), cv2.DIST_L2, 3)
+        used: set[int] = set()
+        canvas = out.astype(np.uint8)
+        for _, i, j in sorted(scored):
+            if i in used or j in used:
+                continue
+            used.update((i, j))
+            joins.append(0.5 * (ends[i] + ends[j]))
+            w = max(int(round(2 * min(dist[tuple(ends[i])], dist[tuple(ends[j])]) - 1)), 1)
+            cv2.line(canvas, (int(ends[i, 1]), int(ends[i, 0])), (int(ends[j, 1]), int(ends[j, 0])), 1, w)
+        out = _clean(canvas.astype(bool), cfg)
+        sk = skeletonize(out)
+    return out, sk, np.array(joins, dtype=float).reshape(-1, 2)
 
 
 def _prune(dist: np.ndarray, sk: np.ndarray, cfg: TraceConfig):
@@ -307,6 +456,8 @@ def _walk(branches: list[_Branch], start_node: int, cfg: TraceConfig) -> tuple[l
         # landing pixel then splits that branch into two arms of a new node)
         landing = _gap_landing(branches, pts[-1].astype(float), incoming, cfg)
         if landing is None:
+            landing = _loop_exit(branches, pieces, pts[-1].astype(float), cfg)
+        if landing is None:
             return pieces, junction_pieces, gaps
         b, k, r = landing
         if 0 < k < len(b.pts) - 1:
@@ -365,12 +516,22 @@ def _join_broken_crossings(incident: dict, out_dir: dict, start_node: int, cfg: 
         if n not in incident:
             continue
         group = [m for m in loose() if np.hypot(*(end_px(m) - end_px(n))) <= cfg.cross_gap_px]
-        if len(group) != 4:
+        if len(group) < 4 or len(group) > 8:
             continue
-        centre = np.mean([end_px(m) for m in group], axis=0)
-        if all(np.hypot(*(end_px(m) - centre)) <= cfg.cross_gap_px and heads_for(m, centre) for m in group):
+        # exactly four: those; more (the dash ends of a thread segmented in dashes near its
+        # crossing): the tightest four of different branches with n among them that qualify
+        best, best_spread = None, np.inf
+        for four in ([group] if len(group) == 4 else
+                     [[n, *c] for c in itertools.combinations([m for m in group if m != n], 3)]):
+            if len(four) == 4 and len(group) > 4 and len({id(incident[m][0][0]) for m in four}) < 4:
+                continue
+            centre = np.mean([end_px(m) for m in four], axis=0)
+            spread = max(np.hypot(*(end_px(m) - centre)) for m in four)
+            if spread <= cfg.cross_gap_px and spread < best_spread and all(heads_for(m, centre) for m in four):
+                best, best_spread = four, spread
+        if best is not None:
             node = max(incident) + 1
-            for m in group:
+            for m in best:
                 attach(m, node)
     # one strand broken at the crossing; a loose end facing another one (the two sides of a
     # plain break, which the walk bridges) is not that strand
@@ -434,6 +595,25 @@ def _gap_landing(branches: list[_Branch], tail: np.ndarray, incoming: np.ndarray
         if best is not None:
             return best
     return None
+
+
+def _loop_exit(branches: list[_Branch], pieces: list[np.ndarray], tail: np.ndarray, cfg: TraceConfig
+               ) -> tuple[_Branch, int, bool] | None:
+    """A dead end back at a crossing the walk has passed before (earlier pieces within
+    ``cross_gap_px``), whose strand broke there: a tight loop's way out, which turns more than
+    any bridge allows. Its one unused branch end within ``cross_gap_px`` is taken whatever the
+    turn (as the last unused arm of a whole crossing is); with none, or several, the walk stops."""
+    earlier = np.concatenate(pieces[:-1]) if len(pieces) > 1 else np.zeros((0, 2))
+    if len(earlier) == 0 or np.min(np.hypot(*(earlier - tail).T)) > cfg.cross_gap_px:
+        return None
+    found = []
+    for b in branches:
+        if b.used:
+            continue
+        for k, r in ((0, False), (len(b.pts) - 1, True)):
+            if np.hypot(*(b.pts[k] - tail)) <= cfg.cross_gap_px:
+                found.append((b, k, r))
+    return found[0] if len(found) == 1 else None
 
 
 def _resolve_broken_crossing(b: _Branch, k: int, r: bool, incoming: np.ndarray, tail: np.ndarray,
@@ -547,8 +727,48 @@ def _refine_centre(mask: np.ndarray, dist: np.ndarray, pts: np.ndarray, junction
     return pts + off[:, None] * nrm
 
 
-def trace_thread(mask: np.ndarray, start_uv, cfg: TraceConfig | None = None) -> ThreadTrace:
-    """The thread's ordered pixel sequence from the skeleton end point nearest ``start_uv`` (u, v)."""
+@dataclass(frozen=True, kw_only=True)
+class PreparedMask:
+    """A mask's skeleton graph, computed once for every walk on it (:func:`prepare_mask`): the box
+    around the mask (+ 4 px) cleaned of pinholes, its half widths, the pruned skeleton and its
+    branches; ``offset`` (u, v) of the box in the image, ``shape`` the image's."""
+
+    shape: tuple[int, int]
+    offset: np.ndarray
+    mask: np.ndarray
+    dist: np.ndarray
+    skeleton: np.ndarray
+    rc: np.ndarray
+    branches: list
+    node_of: np.ndarray
+    deg: np.ndarray
+    joins: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))   #: dash joins' midpoints (row, col, box)
+
+
+def prepare_mask(mask: np.ndarray, cfg: TraceConfig | None = None) -> PreparedMask:
+    """Steps 1–2 of the module doc on a non-empty H×W mask: crop, clean, skeletonise, prune."""
+    cfg = cfg or TraceConfig()
+    mask = np.asarray(mask).astype(bool)
+    if mask.ndim != 2:
+        raise ValueError(f"mask must be H×W, got shape {mask.shape}")
+    if not mask.any():
+        raise ValueError("the thread mask is empty")
+    H, W = mask.shape
+    # work in the box around the mask (+ a margin), shift back at the end
+    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+    r0, c0 = max(rows[0] - 4, 0), max(cols[0] - 4, 0)
+    crop = _clean(mask[r0:min(rows[-1] + 5, H), c0:min(cols[-1] + 5, W)], cfg)
+    crop, sk, joins = _link_dashes(crop, skeletonize(crop), cfg)
+    dist = _half_width(crop)
+    sk, (rc, branches, node_of, deg) = _prune(dist, sk, cfg)
+    return PreparedMask(shape=(H, W), offset=np.array([c0, r0], dtype=float), mask=crop, dist=dist, skeleton=sk,
+                        rc=rc, branches=branches, node_of=node_of, deg=deg, joins=joins)
+
+
+def trace_thread(mask: np.ndarray, start_uv, cfg: TraceConfig | None = None, *,
+                 prepared: PreparedMask | None = None) -> ThreadTrace:
+    """The thread's ordered pixel sequence from the skeleton end point nearest ``start_uv`` (u, v).
+    ``prepared``: :func:`prepare_mask` of this mask with this ``cfg``, when several walks share it."""
     cfg = cfg or TraceConfig()
     mask = np.asarray(mask)
     if mask.ndim != 2:
@@ -563,18 +783,14 @@ def trace_thread(mask: np.ndarray, start_uv, cfg: TraceConfig | None = None) -> 
     if not (0 <= start[0] < W and 0 <= start[1] < H):
         raise ValueError(f"the start point {tuple(start)} lies outside the {W}×{H} image")
 
-    # work in the box around the mask (+ a margin), shift back at the end
-    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
-    r0, c0 = max(rows[0] - 4, 0), max(cols[0] - 4, 0)
-    mask = mask[r0:min(rows[-1] + 5, H), c0:min(cols[-1] + 5, W)]
-    offset = np.array([c0, r0], dtype=float)
+    prep = prepared if prepared is not None else prepare_mask(mask, cfg)
+    if prep.shape != mask.shape:
+        raise ValueError(f"the prepared mask is {prep.shape}, the mask {mask.shape}")
+    c0, r0 = int(prep.offset[0]), int(prep.offset[1])
+    offset = prep.offset
     start = start - offset
+    mask, dist, rc, branches, node_of, deg = prep.mask, prep.dist, prep.rc, prep.branches, prep.node_of, prep.deg
     H, W = mask.shape
-
-    mask = _clean(mask, cfg)
-    sk = skeletonize(mask)
-    dist = _half_width(mask)
-    sk, (rc, branches, node_of, deg) = _prune(dist, sk, cfg)
     end_px = np.flatnonzero(deg <= 1)
     if len(end_px) == 0:
         raise ValueError("the thread skeleton has no free end (a closed loop?)")
@@ -638,12 +854,17 @@ def trace_thread(mask: np.ndarray, start_uv, cfg: TraceConfig | None = None) -> 
             head = ext_len if end == 0 else head
     out = _resample(out, cfg.step_px)
     j = [min(int(round((arc[a] + head) / cfg.step_px)), len(out) - 1) for a in junction_at]
+    if len(prep.joins):   # dashes joined in the mask that this walk went through count as gaps too
+        from scipy.spatial import cKDTree
+
+        gaps += int(np.sum(cKDTree(out).query(prep.joins[:, ::-1])[0] <= 2.0))
     return ThreadTrace(pixels=out + offset, tip=tip_rc[::-1].astype(float) + offset,
                        junction_indices=np.array(j, dtype=int), n_gaps=gaps)
 
 
 def find_right_tips(right_mask: np.ndarray, left_trace: ThreadTrace, *, max_row_px: float = 6.0,
-                    min_disparity: float = 0.0, max_disparity: float = 200.0) -> list[np.ndarray]:
+                    min_disparity: float = 0.0, max_disparity: float = 200.0,
+                    prepared: PreparedMask | None = None) -> list[np.ndarray]:
     """Candidate thread tips in the right image of a rectified pair, best first.
 
     The right skeleton's end points within ``max_row_px`` rows of the left tip and at a disparity
@@ -653,12 +874,9 @@ def find_right_tips(right_mask: np.ndarray, left_trace: ThreadTrace, *, max_row_
     m = np.asarray(right_mask).astype(bool)
     if m.ndim != 2 or not m.any():
         raise ValueError("the right thread mask is empty" if m.ndim == 2 else f"mask must be H×W, got {m.shape}")
-    rows, cols = np.flatnonzero(m.any(axis=1)), np.flatnonzero(m.any(axis=0))
-    r0, c0 = max(rows[0] - 2, 0), max(cols[0] - 2, 0)
-    crop = _clean(m[r0:rows[-1] + 3, c0:cols[-1] + 3], TraceConfig())
-    sk, _ = _prune(_half_width(crop), skeletonize(crop), TraceConfig())
-    rc, nbrs, _ = _pixel_graph(sk)
-    rc = rc + np.array([r0, c0])
+    prep = prepared if prepared is not None else prepare_mask(m)
+    rc, nbrs, _ = _pixel_graph(prep.skeleton)
+    rc = rc + prep.offset[::-1].astype(int)
     tip = left_trace.pixels[0]
     out_dir = left_trace.pixels[min(10, left_trace.S - 1)] - tip
     out_dir = out_dir / max(np.linalg.norm(out_dir), 1e-9)
@@ -686,25 +904,20 @@ def find_right_tips(right_mask: np.ndarray, left_trace: ThreadTrace, *, max_row_
     return [uv for _, uv in sorted(found, key=lambda x: x[0])]
 
 
-def trace_stereo(left_mask: np.ndarray, right_mask: np.ndarray, click_uv, *, camera=None,
-                 depth_range: tuple[float, float] = (0.02, 0.5),
-                 cfg: TraceConfig | None = None, n_candidates: int = 3) -> tuple[ThreadTrace, ThreadTrace]:
-    """Both sequences of eq. (4), tip first, from a click near the tip in the left image.
+#: other readings of a broken (dashed) mask, tried when the two sequences disagree in length: no
+#: joining of dashes; joining without cutting corners; cutting gentler corners
+def _fallbacks(cfg: TraceConfig) -> tuple[TraceConfig, ...]:
+    return (replace(cfg, link_px=0.0), replace(cfg, corner_turn=np.pi), replace(cfg, corner_turn=np.deg2rad(50.0)))
 
-    ``camera`` (a :class:`~core.geometry.camera.StereoCameraModel`) bounds the right tip's
-    disparity by ``depth_range`` (m); without it any disparity in [0, 200] px is accepted. Of the
-    ``n_candidates`` best-ranked right tips (:func:`find_right_tips`), the one whose trace is
-    closest in length to the left one is kept (a stray blob's end on the same row loses).
-    """
-    left = trace_thread(left_mask, click_uv, cfg)
-    lo, hi = 0.0, 200.0
-    if camera is not None:
-        lo, hi = (float(camera.disparity_from_depth(z)) for z in (depth_range[1], depth_range[0]))
-    tips = find_right_tips(right_mask, left, min_disparity=lo - 2.0, max_disparity=hi + 2.0)
+
+def _right_trace(right_mask, left: ThreadTrace, cfg: TraceConfig, lo: float, hi: float, n_candidates: int,
+                 prep: PreparedMask | None = None) -> ThreadTrace:
+    prep = prep if prep is not None else prepare_mask(right_mask, cfg)
+    tips = find_right_tips(right_mask, left, min_disparity=lo - 2.0, max_disparity=hi + 2.0, prepared=prep)
     best, err = None, None
     for tip in tips[:n_candidates]:
         try:
-            right = trace_thread(right_mask, tip, cfg)
+            right = trace_thread(right_mask, tip, cfg, prepared=prep)
         except ValueError as e:
             err = e
             continue
@@ -714,4 +927,66 @@ def trace_stereo(left_mask: np.ndarray, right_mask: np.ndarray, click_uv, *, cam
             break
     if best is None:
         raise err
-    return left, best
+    return best
+
+
+def sequences_agree(S_l: int, S_r: int, max_mismatch: int = 20, max_mismatch_frac: float = 0.04) -> bool:
+    """Alg. 1 line 2: |S_l − S_r| within max(max_mismatch, max_mismatch_frac·min(S_l, S_r)) px (the
+    bound of :class:`~core.perception.thread3d.SSPConfig`)."""
+    return abs(S_l - S_r) <= max(max_mismatch, int(max_mismatch_frac * min(S_l, S_r)))
+
+
+def trace_stereo(left_mask: np.ndarray, right_mask: np.ndarray, click_uv, *, camera=None,
+                 depth_range: tuple[float, float] = (0.02, 0.5),
+                 cfg: TraceConfig | None = None, n_candidates: int = 3,
+                 left: ThreadTrace | None = None) -> tuple[ThreadTrace, ThreadTrace]:
+    """Both sequences of eq. (4), tip first, from a click near the tip in the left image.
+
+    ``camera`` (a :class:`~core.geometry.camera.StereoCameraModel`) bounds the right tip's
+    disparity by ``depth_range`` (m); without it any disparity in [0, 200] px is accepted. Of the
+    ``n_candidates`` best-ranked right tips (:func:`find_right_tips`), the one whose trace is
+    closest in length to the left one is kept (a stray blob's end on the same row loses).
+    ``left``: the left sequence when already traced from this click (it is not traced again).
+
+    When the two disagree in length (:func:`sequences_agree`) — on a mask broken into dashes, a
+    crossing whose strands the segmentation broke is read one way in one image and another way in
+    the other — each image is read again the other ways (:func:`_fallbacks`) and, of the pairs
+    that agree, the longest is kept (a wrong turn at a crossing skips a loop: the shorter reading is
+    the suspect one) unless it is shorter than 85 % of the first left reading (then both images
+    were cut short: the first pair is returned, and Alg. 1 refuses it); when none agrees, the
+    closest pair (which Alg. 1 then refuses).
+    """
+    cfg = cfg or TraceConfig()
+    if left is None:
+        left = trace_thread(left_mask, click_uv, cfg)
+    lo, hi = 0.0, 200.0
+    if camera is not None:
+        lo, hi = (float(camera.disparity_from_depth(z)) for z in (depth_range[1], depth_range[0]))
+    try:
+        right = _right_trace(right_mask, left, cfg, lo, hi, n_candidates)
+        if sequences_agree(left.S, right.S):
+            return left, right
+        first_err = None
+    except ValueError as e:
+        right, first_err = None, e
+    lefts, rights = [left], [right] if right is not None else []
+    for alt in _fallbacks(cfg):
+        try:
+            lefts.append(trace_thread(left_mask, click_uv, alt))
+        except ValueError:
+            pass
+    for alt in (cfg, *_fallbacks(cfg)):
+        for lt in lefts:
+            try:
+                rights.append(_right_trace(right_mask, lt, alt, lo, hi, n_candidates))
+            except ValueError:
+                pass
+    if not rights:
+        raise first_err
+    pairs = [(not sequences_agree(lt.S, rt.S), -min(lt.S, rt.S) if sequences_agree(lt.S, rt.S) else abs(lt.S - rt.S),
+              i, j) for i, lt in enumerate(lefts) for j, rt in enumerate(rights)]
+    _, _, i, j = min(pairs)
+    if sequences_agree(lefts[i].S, rights[j].S) and min(lefts[i].S, rights[j].S) < 0.85 * left.S and right is not None:
+        # both other readings cut the thread short of the first left one: no reading to trust
+        return left, right
+    return lefts[i], rights[j]

@@ -566,7 +566,7 @@ def _needle(rng, surface: _Surface, thread_xy: np.ndarray, view_xy: tuple[np.nda
 
 def render_thread_sample(seed: int, *, shape: str = "curved", length: float = 0.11,
                          diameter: float | None = None, distractors: bool = True, low_contrast: bool = False,
-                         tissues: tuple[str, ...] | None = None,
+                         tissues: tuple[str, ...] | None = None, grey: bool = False,
                          camera: StereoCameraModel = DEFAULT_CAMERA) -> ThreadSample:
     """Render one stereo thread scene, deterministic in (seed, shape, length, options).
 
@@ -585,6 +585,11 @@ def render_thread_sample(seed: int, *, shape: str = "curved", length: float = 0.
             the curve, surface and masks are the seed's and the texture (and, where the fibres
             of muscle come or go, the draws after it: light, thread colour, distractors) differ.
             For training on some backgrounds and testing on unseen ones (paper 002, Table II).
+        grey: grey on grey: the tissue nearly grey (saturation 0.05–0.15) and the thread grey, its
+            brightness 15–35 % above or below the tissue's mean albedo (a draw of its own, seed only);
+            with a small ``diameter`` (0.1–0.15 mm) the thread is 1–2 px wide and faint — at the
+            image's resolution limit, where a segmentation finds it in dashes. Every other draw is
+            as without it, so the masks are the same; not together with ``low_contrast``.
     """
     if shape not in SHAPES:
         raise ValueError(f"shape must be one of {SHAPES}, got {shape!r}")
@@ -593,6 +598,8 @@ def render_thread_sample(seed: int, *, shape: str = "curved", length: float = 0.
     if diameter is not None and not (0.0001 <= diameter <= 0.0005):
         raise ValueError(f"diameter must be in [0.1, 0.5] mm (given in m), got {diameter!r}")
     tissues = check_tissues(tissues)
+    if grey and low_contrast:
+        raise ValueError("grey and low_contrast are two different tissue colourings: choose one")
     length = float(length)
     rng = _seed_rng(seed, shape, length)
     dia = float(diameter) if diameter is not None else float(rng.uniform(*DIAMETER_RANGE))
@@ -621,10 +628,12 @@ def render_thread_sample(seed: int, *, shape: str = "curved", length: float = 0.
     # low contrast: the thread's colour from a draw of its own, the tissue's next to it
     thread_hsv = (_THREAD_COLOURS[int(np.random.default_rng([int(seed), 11]).integers(len(_THREAD_COLOURS)))]
                   if low_contrast else None)
+    near = None if thread_hsv is None else (thread_hsv[0], thread_hsv[1])
+    if grey:  # a phantom of saturation 0.05–0.15 (the `near` fold around saturation 0)
+        near = (0.0, 0.0)
     tex, tissue = _random_texture(rng, allP[:, 0].min() - 0.002, allP[:, 1].min() - 0.002,
                                   allP[:, 0].max() + 0.002, allP[:, 1].max() + 0.002,
-                                  near=None if thread_hsv is None else (thread_hsv[0], thread_hsv[1]),
-                                  tissues=tissues)
+                                  near=near, tissues=tissues)
     light = _Lighting(light=np.array([camera.baseline / 2 + rng.uniform(-0.004, 0.004), rng.uniform(-0.004, 0.004), 0.0]),
                       gain=rng.uniform(0.75, 1.25), ambient=rng.uniform(0.15, 0.4), shininess=rng.uniform(30, 150),
                       specular=rng.uniform(0.1, 0.5), tint=np.array([1.0, rng.uniform(0.92, 1.02), rng.uniform(0.85, 1.05)]),
@@ -634,6 +643,10 @@ def render_thread_sample(seed: int, *, shape: str = "curved", length: float = 0.
     thread_rgb = _hsv_to_rgb(*(drawn if thread_hsv is None else thread_hsv))
     thread_rgb = np.clip(thread_rgb * rng.uniform(0.8, 1.2), 0, 1)
     thread_spec = rng.uniform(0.05, 0.4)
+    if grey:  # grey on grey, from a draw of its own: the later draws stay the same
+        g_rng = np.random.default_rng([int(seed), 17])
+        contrast = g_rng.uniform(0.15, 0.35) * g_rng.choice([-1.0, 1.0])
+        thread_rgb = np.full(3, float(np.clip(tex.rgb.mean() * (1.0 + contrast), 0.02, 1.0)))
 
     # distractors, in the surface's lateral coordinates
     lo = allP[:, :2].min(0)
@@ -774,6 +787,39 @@ def _composite_shaft(img, camera, shaft, right, eye, light, z_ref):
     spec = np.where(steel, 0.8, 0.25) * np.exp(-((q - 0.3) / 0.15) ** 2)
     out = img.copy()
     out[inside] = diff + spec[:, None] * light.gain
+    return out
+
+
+def dashed_mask(mask: np.ndarray, index: np.ndarray, curve: np.ndarray, camera: StereoCameraModel, *,
+                right: bool = False, rng: np.random.Generator | int = 0, gap_px: tuple[float, float] = (2.0, 8.0),
+                period_px: tuple[float, float] = (10.0, 30.0)) -> np.ndarray:
+    """A ground-truth thread mask cut into dashes, as a 1–2 px thread at the image's resolution
+    limit is segmented: along the thread's projected arc length (from ``index``, the curve vertex
+    of each mask pixel, e.g. ``ThreadSample.index_left``), gaps of ``gap_px`` (uniform) start every
+    ``period_px`` (uniform, gap included) and every mask pixel in a gap is dropped. At a crossing
+    each strand is cut on its own arc length (the visible strand's pixels carry its index)."""
+    mask = np.asarray(mask, dtype=bool)
+    index = np.asarray(index)
+    if mask.shape != index.shape:
+        raise ValueError(f"mask {mask.shape} and index {index.shape} differ in shape")
+    if not (0 < gap_px[0] <= gap_px[1] < period_px[0] <= period_px[1]):
+        raise ValueError(f"need 0 < gap ≤ gap_max < period ≤ period_max, got gap {gap_px}, period {period_px}")
+    rng = np.random.default_rng(rng)
+    uv = camera.project(curve, right=right)
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(uv, axis=0), axis=1))])
+    starts, gaps, s = [], [], float(rng.uniform(0.0, period_px[1]))
+    while s < arc[-1]:
+        starts.append(s)
+        gaps.append(float(rng.uniform(*gap_px)))
+        s += float(rng.uniform(*period_px))
+    starts, gaps = np.array(starts), np.array(gaps)
+    out = mask.copy()
+    on = mask & (index >= 0)
+    a = arc[np.clip(index[on], 0, len(arc) - 1)]
+    k = np.searchsorted(starts, a, side="right") - 1
+    in_gap = (k >= 0) & (a - starts[np.maximum(k, 0)] < gaps[np.maximum(k, 0)])
+    rr, cc = np.nonzero(on)
+    out[rr[in_gap], cc[in_gap]] = False
     return out
 
 

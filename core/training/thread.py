@@ -101,7 +101,8 @@ def add_arguments(parser) -> None:
                         help="distil this trained thread network: its full-image probabilities are soft targets on "
                              "every labelled and unlabelled crop (and its mask a pseudo-label on the unlabelled ones), "
                              "in place of the mean-teacher consistency term")
-    parser.add_argument("--lambda-distill", type=float, default=1.0, help="weight of the distillation terms (default 1)")
+    parser.add_argument("--lambda-distill", type=float, default=1.0,
+                        help="weight of the distillation terms (default 1)")
     parser.add_argument("--save-student", action="store_true", help="also save the student as OUT.student.pt")
 
 

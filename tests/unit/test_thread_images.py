@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from core.sim.thread_images import (CURVE_STEP, DEPTH_RANGE, N_CROSSINGS, SHAPES, TISSUE_P, TISSUES, _tissue_kind,
-                                    render_random_thread_sample, render_thread_sample)
+                                    dashed_mask, render_random_thread_sample, render_thread_sample)
 
 CASES = [(shape, length) for shape in SHAPES for length in (0.11, 0.19)]
 
@@ -152,3 +152,36 @@ def test_tissues_option_changes_the_background_only():
     for bad in (("bone",), ()):
         with pytest.raises(ValueError, match="tissues must be"):
             render_thread_sample(1, tissues=bad)
+
+
+def test_grey_option_renders_a_faint_grey_thread_on_grey_tissue_and_nothing_else_changes():
+    """``grey=True`` (issue 11 part 5's renders): same curve and masks as the plain scene; the thread
+    and the tissue around it nearly grey, the thread within 15–40 % of the tissue's brightness — a
+    low contrast that a 0.1–0.15 mm thread (1–2 px) makes fainter still."""
+    for seed in (3, 4, 5):
+        a = render_random_thread_sample(seed, diameter=0.00012)
+        b = render_random_thread_sample(seed, diameter=0.00012, grey=True)
+        assert np.array_equal(a.mask_left, b.mask_left) and np.array_equal(a.curve, b.curve)
+        m = b.mask_left.astype(np.uint8)
+        ring = (cv2.dilate(m, np.ones((13, 13), np.uint8)) > 0) & (cv2.dilate(m, np.ones((5, 5), np.uint8)) == 0)
+        hsv = cv2.cvtColor(b.left, cv2.COLOR_RGB2HSV).astype(float)
+        assert np.median(hsv[ring][:, 1]) / 255 < 0.25                      # grey tissue (vessels aside)
+        thread, tissue = np.median(hsv[b.mask_left][:, 2]), np.median(hsv[ring][:, 2])
+        assert 0.02 < abs(thread - tissue) / tissue < 0.4                    # a faint line, but there
+        assert b.mask_left.sum() / (np.linalg.norm(np.diff(b.camera.project(b.curve), axis=0), axis=1).sum()) < 1.6
+    with pytest.raises(ValueError, match="choose one"):
+        render_random_thread_sample(3, grey=True, low_contrast=True)
+
+
+def test_dashed_mask_cuts_gaps_of_the_asked_size_along_the_thread():
+    s = render_thread_sample(7, shape="one_crossing", length=0.11, diameter=0.00012)
+    d = dashed_mask(s.mask_left, s.index_left, s.curve, s.camera, rng=1)
+    assert not (d & ~s.mask_left).any()                                     # only removes
+    kept = d.sum() / s.mask_left.sum()
+    assert 0.6 < kept < 0.95                                                 # 2–8 px of every 10–30 px
+    n, _ = cv2.connectedComponents(d.astype(np.uint8), connectivity=8)
+    arc_px = np.linalg.norm(np.diff(s.camera.project(s.curve), axis=0), axis=1).sum()
+    assert arc_px / 30 < n - 1 < arc_px / 8                                  # one dash per 10–30 px
+    assert np.array_equal(d, dashed_mask(s.mask_left, s.index_left, s.curve, s.camera, rng=1))
+    with pytest.raises(ValueError, match="gap"):
+        dashed_mask(s.mask_left, s.index_left, s.curve, s.camera, gap_px=(8.0, 12.0))

@@ -143,7 +143,7 @@ def test_a_crossing_broken_on_both_strands_is_walked_through_the_loop():
     trace = trace_thread(mask, truth[0] + 5.0)
     true_len = arc[-1]
     idx, dist = _follow(trace.pixels, truth)
-    assert trace.n_gaps == 2
+    assert trace.n_gaps in (1, 2)        # the holes lie 5 px apart: the dash join of one may close both
     assert abs(trace.length_px - true_len) < 0.02 * true_len
     assert idx[-1] >= len(truth) - 40 and np.median(dist) < 0.6
     assert np.diff(arc[np.unique(idx)]).max() < 10.0                # no stretch skipped: the loop is in it
@@ -246,3 +246,42 @@ def test_a_long_break_where_the_thread_turns_is_not_bridged(turn_deg):
     full = trace_thread(full_mask, tip)
     t = trace_thread(broken, tip)
     assert t.n_gaps == 0 and t.length_px < 0.6 * full.length_px
+
+
+def _dashed(P: np.ndarray, thick: float, right: bool, seed: int) -> np.ndarray:
+    """The thread's mask cut into dashes: gaps of 2–8 px every 10–30 px of projected arc length
+    (what a 1–2 px thread at the resolution limit gives), each strand on its own arc length."""
+    truth = CAMERA.project(P, right=right)
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(truth, axis=0), axis=1))])
+    rng = np.random.default_rng(seed)
+    keep = np.ones(len(P), bool)
+    s = rng.uniform(0, 30)
+    while s < arc[-1]:
+        g = rng.uniform(2.0, 8.0)
+        keep[(arc >= s) & (arc < s + g)] = False
+        s += rng.uniform(10.0, 30.0)
+    runs = np.split(np.arange(len(P)), np.flatnonzero(np.diff(keep.astype(int))) + 1)
+    mask = np.zeros((CAMERA.height, CAMERA.width), bool)
+    for r in runs:
+        if keep[r[0]] and len(r) > 1:
+            mask |= draw_mask(P[r], thick, right=right)
+    return mask
+
+
+@pytest.mark.parametrize("shape,length,seed", CASES)
+def test_a_thread_segmented_in_dashes_is_followed_through_its_crossings(shape, length, seed):
+    """Issue 11 part 5: a mask broken into dashes (gaps of 2–8 px every 10–30 px, independently in
+    the two images) is joined and walked as the whole thread, tip to end, through its crossings."""
+    P, thick, _ = synth_curve(seed, shape, length)
+    thin = min(thick, 0.00015)                                        # a 1–2 px thread
+    ml, mr = _dashed(P, thin, False, seed), _dashed(P, thin, True, seed + 100)
+    click = CAMERA.project(P[:1])[0] + np.array([6.0, -6.0])
+    left, right = trace_stereo(ml, mr, click, camera=CAMERA)
+    for trace, right_image in ((left, False), (right, True)):
+        truth = CAMERA.project(P, right=right_image)
+        idx, dist = _follow(trace.pixels, truth)
+        true_len = np.linalg.norm(np.diff(truth, axis=0), axis=1).sum()
+        assert np.linalg.norm(trace.pixels[0] - truth[0]) < 9.0           # the tip (or its first dash)
+        assert idx[-1] >= len(truth) - 80 and np.all(np.diff(idx) >= 0)    # the whole thread, in order
+        assert abs(trace.length_px - true_len) < 0.03 * true_len
+        assert trace.n_gaps >= 10                                         # the dashes were joined

@@ -1,0 +1,149 @@
+"""detect_thread (frame + click → thread, 3D curve, grasp, plan, or a refusal with its reason) and
+the vision check's inputs (eq. 20), on generated stereo pairs with a fake segmenter that returns
+the render's exact masks (the U-Net itself is tested in tests/sim/test_thread_model.py)."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from core.geometry.camera import StereoFrame
+from core.perception.thread_pipeline import (ThreadDetection, ThreadRefusal, detect_thread, simi_observe,
+                                             simi_reference)
+from core.planning.thread_grasp import grasped
+from core.sim.thread_images import render_thread_sample
+
+
+class ExactMasks:
+    """A fake segmenter: the render's ground-truth mask of whichever of its two images it is given."""
+
+    def __init__(self, sample, left=None, right=None):
+        self.by_image = {sample.left.tobytes(): sample.mask_left if left is None else left,
+                         sample.right.tobytes(): sample.mask_right if right is None else right}
+
+    def __call__(self, image):
+        return self.by_image[np.ascontiguousarray(image).tobytes()]
+
+
+@pytest.fixture(scope="module")
+def sample():
+    return render_thread_sample(2_000_500, shape="one_crossing", length=0.11)
+
+
+def _frame(s) -> StereoFrame:
+    return StereoFrame(left=s.left, right=s.right, camera=s.camera)
+
+
+def test_detect_thread_returns_the_thread_its_3d_curve_grasp_and_plan(sample):
+    s = sample
+    d = detect_thread(_frame(s), s.tip_left + np.array([5.0, -5.0]), ExactMasks(s))
+    assert isinstance(d, ThreadDetection)
+    assert abs(d.thread.length - s.length) < 0.002                               # 3D length within 2 mm
+    assert np.linalg.norm(d.left.pixels[0] - s.tip_left) < 2.0
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(s.curve, axis=0), axis=1))])
+    g_true = s.curve[int(np.searchsorted(arc, 0.025))]
+    assert np.linalg.norm(d.grasp.X_g - g_true) < 0.0015                           # 25 mm from the tip
+    assert len(d.plan.trials) == 25
+    k = d.pixels_tip_to_grasp
+    assert np.linalg.norm(k[0] - d.left.pixels[0]) < 1e-9
+    assert np.linalg.norm(k[-1] - s.camera.project(d.grasp.X_g[None])[0]) < 3.0    # ends at the grasp point
+    assert {"segment", "trace", "reconstruct", "grasp", "total"} <= set(d.timings_ms)
+
+
+@pytest.mark.parametrize("click,stage,words", [
+    ((700.0, 100.0), "input", "outside"),
+    ((np.nan, 3.0), "input", "finite"),
+    ("here", "input", "pixels"),
+])
+def test_bad_clicks_are_refused_with_the_reason(sample, click, stage, words):
+    r = detect_thread(_frame(sample), click, ExactMasks(sample))
+    assert isinstance(r, ThreadRefusal) and r.stage == stage and words in r.reason
+
+
+def test_a_click_far_from_the_thread_or_a_lost_thread_is_refused_with_the_reason(sample):
+    s = sample
+    far = np.array([5.0, 5.0]) if np.hypot(*(s.tip_left - 5)) > 100 else np.array([630.0, 470.0])
+    r = detect_thread(_frame(s), far, ExactMasks(s))
+    assert isinstance(r, ThreadRefusal) and r.stage == "trace_left" and "no thread end within" in r.reason
+    empty = np.zeros_like(s.mask_left)
+    r = detect_thread(_frame(s), s.tip_left, ExactMasks(s, right=empty))
+    assert isinstance(r, ThreadRefusal) and r.stage == "segmentation" and "right image" in r.reason
+    half = s.mask_right & (np.arange(s.mask_right.shape[1])[None] < s.tip_right[0] + 40)   # the right thread cut short
+    r = detect_thread(_frame(s), s.tip_left, ExactMasks(s, right=half))
+    assert isinstance(r, ThreadRefusal) and r.stage == "reconstruct" and "differ too much" in r.reason
+
+
+# ----------------------------------------------------------------------------- SIMI inputs
+
+class BlueThread:
+    """A fake segmenter of the scene below: the thread is the saturated blue pixels."""
+
+    def __call__(self, image):
+        im = image.astype(int)
+        return (im[..., 2] > 150) & (im[..., 0] < 90) & (im[..., 1] < 90)
+
+
+def _scene(thread_shift: float = 0.0, tool: tuple[int, int, int] | None = None, seed: int = 0) -> np.ndarray:
+    """Textured pink tissue with a blue thread along a gentle arc; the thread moved across by
+    ``thread_shift`` px (carried away when large), a grey tool disc (centre u, v, radius) on top."""
+    rng = np.random.default_rng(seed)
+    tex = cv2.GaussianBlur(rng.uniform(0, 1, (480, 640)).astype(np.float32), (0, 0), 3.0)
+    img = np.stack([200 + 40 * tex, 120 + 30 * tex, 130 + 30 * tex], axis=-1)
+    u = np.arange(150, 450, dtype=float)
+    v = 240 + 30 * np.sin(u / 60.0) + thread_shift
+    pts = np.round(np.stack([u, v], axis=1) * 16).astype(np.int32)
+    img = np.clip(img, 0, 255).astype(np.uint8)
+    cv2.polylines(img, [pts], False, (40, 40, 220), 3, cv2.LINE_AA, shift=4)
+    if tool is not None:
+        cv2.circle(img, tool[:2], tool[2], (150, 150, 155), -1)
+    return img
+
+
+def _frame_of(img):
+    s = render_thread_sample(2_000_501)     # only its camera
+    return StereoFrame(left=img, right=img, camera=s.camera)
+
+
+def _reference():
+    u = np.arange(150, 300, dtype=float)                       # the tip (u = 150) to the grasp point
+    return np.stack([u, 240 + 30 * np.sin(u / 60.0)], axis=1)
+
+
+def test_simi_reads_a_thread_that_stayed_as_not_grasped_and_one_carried_away_as_grasped():
+    seg = BlueThread()
+    ref = simi_reference(_frame_of(_scene()), _reference(), seg)
+    stayed = simi_observe(ref, _frame_of(_scene(seed=0)), seg)
+    nudged = simi_observe(ref, _frame_of(_scene(thread_shift=1.5)), seg)      # the jaws touched it
+    carried = simi_observe(ref, _frame_of(_scene(thread_shift=60.0)), seg)
+    assert stayed.simi > 0.95 and not grasped(stayed.simi)
+    assert nudged.simi > 0.8 and not grasped(nudged.simi)
+    assert carried.simi < 0.0 and grasped(carried.simi)
+    assert stayed.occluded == 0.0 and not stayed.undetermined
+
+
+def test_a_tool_entering_the_patch_does_not_read_as_a_grasp():
+    seg = BlueThread()
+    ref = simi_reference(_frame_of(_scene()), _reference(), seg)
+    # the empty jaws over the grasp end of the patch: the thread under them is hidden, not gone
+    tool = simi_observe(ref, _frame_of(_scene(tool=(280, 250, 45))), seg)
+    assert tool.occluded > 0.15 and not tool.undetermined
+    assert tool.simi > 0.8 and not grasped(tool.simi)
+    # the image-patch SIMI the plan had before (simi_patch) reads that as a move
+    from core.planning.thread_grasp import simi_patch
+    assert simi_patch(_scene(), _scene(tool=(280, 250, 45)), _reference()) < 0.9
+    # the tool over the whole patch: nothing to judge, never a grasp
+    covered = simi_observe(ref, _frame_of(_scene(tool=(225, 245, 140))), seg)
+    assert covered.undetermined and covered.simi == 1.0 and not grasped(covered.simi)
+    # carried away with the tool still in the patch: a grasp
+    both = simi_observe(ref, _frame_of(_scene(thread_shift=60.0, tool=(280, 250, 45))), seg)
+    assert grasped(both.simi)
+
+
+def test_simi_inputs_refuse_what_they_cannot_use():
+    seg = BlueThread()
+    with pytest.raises(ValueError, match="two finite"):
+        simi_reference(_frame_of(_scene()), np.array([[1.0, np.nan]]), seg)
+    ref = simi_reference(_frame_of(_scene()), _reference(), seg)
+    with pytest.raises(ValueError, match="does not contain"):
+        simi_observe(ref, _frame_of(_scene()[:200, :200]), seg)
