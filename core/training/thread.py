@@ -89,6 +89,10 @@ def add_arguments(parser) -> None:
     parser.add_argument("--low-contrast", type=float, default=0.0,
                         help="fraction of the labelled seeds rendered on a tissue of nearly the thread's colour "
                              "(the generator's low_contrast option; the same seeds, a harder scene; default 0)")
+    parser.add_argument("--grey", type=float, default=0.0,
+                        help="fraction of the labelled seeds also rendered grey on grey with a 0.10–0.15 mm thread "
+                             "(1–2 px: the resolution limit), as extra labelled images (default 0); with --distill "
+                             "their soft targets are their masks (the trained network does not see such threads)")
     parser.add_argument("--labelled-tissues", default=None,
                         help="comma-separated background kinds (mucosa, muscle, fat, phantom) of the generated labelled "
                              "and validation images (default: all; the unlabelled ones always have all) — for testing "
@@ -453,6 +457,8 @@ def run(args) -> int:
     tissues = thread_data.parse_tissues(args.labelled_tissues)
     if tissues and args.images:
         raise ValueError("--labelled-tissues chooses generated images; it does not apply to --images")
+    if args.grey and args.images:
+        raise ValueError("--grey renders generated images; it does not apply to --images")
     if args.images:
         labelled = _folder_pairs(Path(args.images))
         lab_desc = f"folder {args.images} ({len(labelled)} pairs)"
@@ -465,6 +471,11 @@ def run(args) -> int:
                     for s in lab_seeds]
         lab_desc = f"generated seeds {lab_seeds[0]}…{lab_seeds[-1]}" + (f", {len(hard)} of them low-contrast"
                                                                          if hard else "")
+        greys = [s for s in lab_seeds if thread_data.is_grey(s, args.grey)] if args.grey > 0 else []
+        if greys:
+            labelled += [thread_data.load_image(s, labelled=True, cache=cache, grey=True, tissues=tissues)
+                         for s in greys]
+            lab_desc += f", plus {len(greys)} of them grey on grey with a 1–2 px thread"
         if tissues:
             lab_desc += f", on {'/'.join(tissues)} only"
     un_seeds = thread_data.seeds("unlabelled", args.unlabelled)
@@ -475,7 +486,12 @@ def run(args) -> int:
     init = load_thread_net(args.init) if args.init else None
     distill = {}
     if args.distill:
-        probs, t_thr = teacher_probabilities(args.distill, [im for im, _ in labelled] + unlabelled)
+        n_grey = len(greys) if not args.images and args.grey > 0 else 0
+        probs, t_thr = teacher_probabilities(args.distill, [im for im, _ in labelled[:len(labelled) - n_grey]]
+                                             + unlabelled)
+        # the grey renders' soft targets: their own masks (the trained network does not see such threads)
+        n_plain = len(labelled) - n_grey
+        probs = (probs[:n_plain] + [m.astype(np.uint8) * 255 for _, m in labelled[n_plain:]] + probs[n_plain:])
         distill = {"distill": args.distill, "distill_sha256": sha256(Path(args.distill)),
                    "distill_threshold": t_thr, "lambda_distill": args.lambda_distill}
         model, student, log = train_distilled(
@@ -504,7 +520,7 @@ def run(args) -> int:
             "lambda_cont": args.lambda_cont, "lambda_cons": args.lambda_cons, "rampup": args.rampup, "ema": args.ema,
             "seed": args.seed, "bn_labelled_only": args.bn_labelled_only,
             "channel_shuffle": args.channel_shuffle, "student_shuffle": args.student_shuffle,
-            "ridge_crops": args.ridge_crops, "low_contrast": args.low_contrast,
+            "ridge_crops": args.ridge_crops, "low_contrast": args.low_contrast, "grey": args.grey,
             "labelled_tissues": list(tissues) if tissues else "all", "init": args.init,
             "weights": "EMA teacher", "threshold": 0.5, "space_to_depth": args.space_to_depth, **distill,
             "train_seconds": round(log["seconds"], 1), "command": command}

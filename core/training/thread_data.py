@@ -30,14 +30,25 @@ VALIDATION_END = 2 * HELD_OUT_SEED_START  # the model test's seeds start here
 DEFAULT_CACHE = Path(os.environ.get("ASSENT_DATASETS", "datasets")) / "thread"
 
 
+GREY_DIAMETER = (0.0001, 0.00015)   # m: a grey render's thread, 1–2 px wide (at the resolution limit)
+
+
+def grey_diameter(seed: int) -> float:
+    """The thread diameter of seed ``seed``'s grey render (a fixed draw in :data:`GREY_DIAMETER`)."""
+    return float(np.random.default_rng([int(seed), 3]).uniform(*GREY_DIAMETER))
+
+
 def load_image(seed: int, *, labelled: bool, cache: Path = DEFAULT_CACHE, low_contrast: bool = False,
-               tissues: tuple[str, ...] | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+               tissues: tuple[str, ...] | None = None, grey: bool = False) -> tuple[np.ndarray, np.ndarray | None]:
     """(H×W×3 uint8 left image, H×W bool mask or None for an unlabelled image), rendered once.
     ``low_contrast``: the seed's scene on a tissue of nearly the thread's colour (the generator's
     training-data option); ``tissues``: the seed's scene on one of those background kinds (the
-    generator's option); each cached apart."""
+    generator's option); ``grey``: the seed's scene grey on grey with a 0.10–0.15 mm thread
+    (:func:`grey_diameter`: 1–2 px, at the resolution limit); each cached apart."""
     cache = Path(cache)
     name = f"{seed}.lc" if low_contrast else f"{seed}"
+    if grey:
+        name += ".grey"
     if tissues is not None:
         name += ".t-" + "-".join(k for k in TISSUES if k in tissues)
     path = cache / f"{name}.npz"
@@ -47,7 +58,8 @@ def load_image(seed: int, *, labelled: bool, cache: Path = DEFAULT_CACHE, low_co
             mask = z["mask"] if (labelled and "mask" in z.files) else None
         if not labelled or mask is not None:
             return image, mask
-    s = render_random_thread_sample(int(seed), low_contrast=low_contrast, tissues=tissues)
+    s = render_random_thread_sample(int(seed), low_contrast=low_contrast, tissues=tissues, grey=grey,
+                                    diameter=grey_diameter(seed) if grey else None)
     cache.mkdir(parents=True, exist_ok=True)
     tmp = cache / f".{name}.{os.getpid()}.npz"
     if labelled:
@@ -71,6 +83,14 @@ def is_low_contrast(seed: int, fraction: float) -> bool:
     if not 0.0 <= fraction <= 1.0:
         raise ValueError(f"the low-contrast fraction is a probability in [0, 1], got {fraction}")
     return bool(np.random.default_rng([int(seed), 13]).random() < fraction)
+
+
+def is_grey(seed: int, fraction: float) -> bool:
+    """Whether training seed ``seed`` also has a grey render when a ``fraction`` of them do (a fixed
+    draw per seed, as :func:`is_low_contrast`)."""
+    if not 0.0 <= fraction <= 1.0:
+        raise ValueError(f"the grey fraction is a probability in [0, 1], got {fraction}")
+    return bool(np.random.default_rng([int(seed), 19]).random() < fraction)
 
 
 def seeds(kind: str, n: int) -> list[int]:

@@ -38,6 +38,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--tissues", default=None,
                         help="comma-separated background kinds (mucosa, muscle, fat, phantom) of the held-out images "
                              "(default: all, as drawn)")
+    parser.add_argument("--grey", action="store_true",
+                        help="the same seeds grey on grey with a 0.10–0.15 mm thread (1–2 px, the resolution limit)")
     parser.add_argument("--frangi", action="store_true", help="also evaluate the Frangi-filter baseline")
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     parser.add_argument("--cache", default=str(thread_data.DEFAULT_CACHE), help="rendered-image cache folder")
@@ -132,11 +134,11 @@ def select_postprocessing(model, seeds: list[int], cache: Path, tissues: tuple[s
             "validation_seeds": f"{seeds[0]}…{seeds[-1]}" + (f" on {'/'.join(tissues)}" if tissues else "")}
 
 
-def evaluate(segment, seeds: list[int], cache: Path, desc: str, tissues: tuple[str, ...] | None = None
-             ) -> tuple[dict[str, float], list[dict]]:
+def evaluate(segment, seeds: list[int], cache: Path, desc: str, tissues: tuple[str, ...] | None = None,
+             grey: bool = False) -> tuple[dict[str, float], list[dict]]:
     scores = []
     for seed in progress(seeds, desc=desc):
-        img, gt = thread_data.load_image(seed, labelled=True, cache=cache, tissues=tissues)
+        img, gt = thread_data.load_image(seed, labelled=True, cache=cache, tissues=tissues, grey=grey)
         s = mask_scores(segment(img), gt)
         s["seed"] = seed
         scores.append(s)
@@ -157,13 +159,14 @@ def run(args) -> int:
     cache = Path(args.cache)
     seeds = list(range(args.seed, args.seed + args.images))
     seg = load_thread_segmenter(args.model)
-    summary, per_image = evaluate(seg, seeds, cache, "eval thread", tissues)
+    summary, per_image = evaluate(seg, seeds, cache, "eval thread", tissues, grey=args.grey)
     details = {"model": str(args.model), "metadata": seg.metadata, "seeds": f"{seeds[0]}…{seeds[-1]}",
-               "tissues": list(tissues) if tissues else "all",
+               "tissues": list(tissues) if tissues else "all", "grey": args.grey,
                "resolution": "640×480 (full)", "per_image": per_image}
     if args.frangi:
         t = calibrate_frangi(cache)
-        f_summary, f_per_image = evaluate(lambda im: frangi_response(im) >= t, seeds, cache, "eval frangi", tissues)
+        f_summary, f_per_image = evaluate(lambda im: frangi_response(im) >= t, seeds, cache, "eval frangi", tissues,
+                                          grey=args.grey)
         for k, v in f_summary.items():
             if k != "images" and "1px" not in k:
                 summary["frangi_" + k] = v
