@@ -29,7 +29,8 @@ from core.sim.scenes import FlapSpec, SceneSpec
 from core.sim.textures import background_texture, tissue_texture
 
 #: segmentation ids of the labels (0 = nothing)
-LABEL_IDS: Mapping[str, int] = MappingProxyType({"none": 0, "background": 1, "flap": 2, "tool": 3, "ecm": 4})
+LABEL_IDS: Mapping[str, int] = MappingProxyType({"none": 0, "background": 1, "flap": 2, "tool": 3, "ecm": 4,
+                                                "thread": 5})
 
 
 def _frozen(a) -> np.ndarray:
@@ -42,10 +43,10 @@ def _frozen(a) -> np.ndarray:
 class BodyVisual:
     """A shape on a link. ``kind`` ∈ {"box", "cylinder", "mesh"}; sizes in metres."""
 
-    name: str                          # body: "background", "flap", "psm", "ecm"
-    link: str                          # link within the body: "plane", "seg3", "shaft", "jaw1", …
+    name: str                          # body: "background", "flap", "tissue", "thread", "psm", "ecm"
+    link: str                          # link within the body: "plane", "seg3", "surface", "link7", "jaw1", …
     kind: str
-    label: str                         # segmentation label: "background", "flap", "tool", "ecm"
+    label: str                         # segmentation label: "background", "flap", "thread", "tool", "ecm"
     rgba: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)
     T_link_shape: np.ndarray = field(default_factory=lambda: _frozen(np.eye(4)))
     half_extents: tuple[float, float, float] | None = None   # box
@@ -320,7 +321,10 @@ def ecm_placement(spec: SceneSpec) -> tuple[np.ndarray, np.ndarray]:
 
 
 def scene_visuals(spec: SceneSpec) -> list[BodyVisual]:
-    """Background plane and flap segments (textured meshes) of a scene."""
+    """The scene's objects: background plane and flap segments (textured meshes), or the
+    tissue surface (textured mesh, label "background") and the thread's links (cylinders)."""
+    if spec.thread is not None:
+        return thread_scene_visuals(spec)
     half = spec.background_size / 2
     bg_tex = background_texture(spec.seed * 2 + 1, spec.background_rgb, vessels=spec.vessels, fat=spec.fat)
     V = np.array([[-half, -half, 0.0], [half, -half, 0.0], [half, half, 0.0], [-half, half, 0.0]])
@@ -335,6 +339,41 @@ def scene_visuals(spec: SceneSpec) -> list[BodyVisual]:
     return out
 
 
+def thread_scene_visuals(spec: SceneSpec) -> list[BodyVisual]:
+    """Tissue mesh (its own texture, see :mod:`core.sim.thread_body`) and one cylinder per thread
+    link, on the link's frame (middle of the link, z along it), ``diameter/2`` longer than the
+    link so that the joints show no gap."""
+    from core.sim.thread_body import thread_rest_points, tissue_mesh, tissue_texture_image
+
+    m = tissue_mesh(spec.tissue)
+    out = [BodyVisual(name="tissue", link="surface", kind="mesh", label="background", vertices=m.vertices,
+                      faces=m.faces, uvs=m.uvs, normals=m.normals, texture=tissue_texture_image(spec.tissue))]
+    th = spec.thread
+    n = len(thread_rest_points(th, spec.tissue)) - 1
+    rgba = tuple(c / 255.0 for c in th.rgb) + (1.0,)
+    V, F, N = tube_mesh(th.diameter / 2, th.length / n + th.diameter / 2)
+    for k in range(n):
+        out.append(BodyVisual(name="thread", link=f"link{k}", kind="mesh", label="thread", rgba=rgba, vertices=V,
+                              faces=F, uvs=np.zeros((len(V), 2)), normals=N))
+    return out
+
+
+def tube_mesh(radius: float, length: float, sides: int = 12) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A closed cylinder along z, centred at the origin, as a mesh with radial normals (pybullet's
+    own visual cylinders are drawn about 1 mm fatter than asked, which a 0.3 mm thread cannot
+    afford)."""
+    a = np.linspace(0.0, 2 * np.pi, sides, endpoint=False)
+    ring = np.stack([radius * np.cos(a), radius * np.sin(a)], axis=1)
+    side = np.concatenate([np.c_[ring, np.full(sides, -length / 2)], np.c_[ring, np.full(sides, length / 2)]])
+    V = np.concatenate([side, [[0.0, 0.0, -length / 2], [0.0, 0.0, length / 2]]])
+    N = np.concatenate([np.c_[np.cos(a), np.sin(a), np.zeros(sides)]] * 2 + [[[0.0, 0.0, -1.0], [0.0, 0.0, 1.0]]])
+    F = []
+    for i in range(sides):
+        j = (i + 1) % sides
+        F += [(i, j, sides + j), (i, sides + j, sides + i), (2 * sides, j, i), (2 * sides + 1, sides + i, sides + j)]
+    return V, np.array(F, dtype=np.int64), N
+
+
 def all_visuals(spec: SceneSpec) -> list[BodyVisual]:
     """Every visual of a scene's world: background, flap, PSM and ECM. (A state without PSM
     poses — ``rest_state`` of a scene whose tool is not in view — renders without the tool.)"""
@@ -342,11 +381,19 @@ def all_visuals(spec: SceneSpec) -> list[BodyVisual]:
 
 
 def rest_state(spec: SceneSpec) -> WorldState:
-    """The scene as built, before any physics step: flap flat on the background, PSM at home."""
-    poses: dict[str, np.ndarray] = {"background/plane": np.eye(4)}
-    Tf = T_world_flap(spec.flap)
-    for seg in flap_segments(spec.flap):
-        poses[f"flap/seg{seg.index}"] = Tf @ seg.T_flap_link
+    """The scene as built, before any physics step: flap flat on the background (or the thread
+    in its rest shape on the tissue), PSM at home."""
+    if spec.thread is not None:
+        from core.sim.thread_body import link_poses_from_points, thread_rest_points
+
+        poses: dict[str, np.ndarray] = {"tissue/surface": np.eye(4)}
+        for k, T in enumerate(link_poses_from_points(thread_rest_points(spec.thread, spec.tissue))):
+            poses[f"thread/link{k}"] = T
+    else:
+        poses = {"background/plane": np.eye(4)}
+        Tf = T_world_flap(spec.flap)
+        for seg in flap_segments(spec.flap):
+            poses[f"flap/seg{seg.index}"] = Tf @ seg.T_flap_link
     q = np.asarray(spec.psm.q_home, dtype=float)
     if spec.psm.in_view:
         poses.update(psm_link_poses(spec.psm.T_world_base(), q, spec.psm.jaw_home))

@@ -3,8 +3,15 @@
 ``StereoRenderer(spec)`` owns its own pybullet DIRECT client, in which every
 :class:`~core.sim.bodies.BodyVisual` of the scene is one visual-only body (no collision, no
 mass). ``render(state)`` moves those bodies to ``state.link_poses`` and renders the left and the
-right camera: 640×480, f = 863 px, baseline 5 mm (paper 003), left/right RGB, ground-truth
-z-depth (m) and segmentation (``frame.labels``: none, background, flap, tool, ecm).
+right camera: 640×480, f = 863 px (860 in the thread scenes), baseline 5 mm (paper 003), left/right
+RGB, ground-truth z-depth (m) and segmentation (``frame.labels``: none, background, flap, tool,
+ecm, thread). :meth:`StereoRenderer.render_labelled` adds the right image's segmentation and,
+per pixel, which body (visual key) is seen — e.g. which thread link.
+
+Camera models: the images are rendered with the scene's true camera (:func:`camera_model`);
+the frame carries the model the perception is given (:func:`perceived_camera_model`), which
+differs from the true one by the scene's stereo calibration error (``spec.calibration``, drawn
+for the trial; the retraction scenes have none, so there both are the same).
 
 Threading rule: a pybullet client (and the EGL context behind it) belongs to one thread. The
 renderer connects lazily, on its first ``render``, in the calling thread, and refuses calls from
@@ -21,7 +28,8 @@ Endoscope lighting is partly the renderer's (light direction, ambient/diffuse/sp
 partly applied to the image, the same for both eyes: a gain, a colour tint and a vignette
 (brightness falls by ``vignette`` toward the image corners as cos⁴-like falloff of a scope
 light), then mild sensor noise (σ = 1.5 grey levels, seeded by scene seed and frame time, so a
-scene + seed + time renders bit for bit the same).
+scene + seed + time renders bit for bit the same; the thread scenes add an optics blur and
+their own noise level, ``lighting.blur`` and ``lighting.noise``).
 """
 
 from __future__ import annotations
@@ -34,6 +42,7 @@ import sys
 import tempfile
 import threading
 import weakref
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -49,9 +58,20 @@ _HIDDEN = np.array([[1.0, 0, 0, 0], [0, 1.0, 0, 0], [0, 0, 1.0, -10.0], [0, 0, 0
 
 
 def camera_model(spec: SceneSpec) -> StereoCameraModel:
+    """The true camera (what the renderer images with)."""
     c = spec.camera
     return StereoCameraModel(width=c.width, height=c.height, fx=c.fx, fy=c.fx, cx=(c.width - 1) / 2.0,
                              cy=(c.height - 1) / 2.0, baseline=c.baseline)
+
+
+def perceived_camera_model(spec: SceneSpec) -> StereoCameraModel:
+    """The camera model the perception is given: the true one with the trial's stereo
+    calibration error (:func:`core.sim.calibration.draw_calibration_error`), or the true one."""
+    if spec.calibration is None:
+        return camera_model(spec)
+    from core.sim.calibration import draw_calibration_error
+
+    return draw_calibration_error(spec).perceived_camera(camera_model(spec))
 
 
 def _silenced(fn):
@@ -96,6 +116,7 @@ class StereoRenderer:
             raise ValueError(f"renderer backend must be auto, egl or tiny, got {backend!r}")
         self.spec = spec
         self.camera = camera_model(spec)
+        self.perceived_camera = perceived_camera_model(spec)
         self._visuals = list(visuals) if visuals is not None else all_visuals(spec)
         self._want = backend
         self.backend: str | None = None      # "egl" or "tiny", known after the first render
@@ -129,6 +150,7 @@ class StereoRenderer:
         self._finalizer()
         self.spec = spec
         self.camera = camera_model(spec)
+        self.perceived_camera = perceived_camera_model(spec)
         self._visuals = list(visuals) if visuals is not None else all_visuals(spec)
         self._exposure = None
         self._lut = None
@@ -192,6 +214,16 @@ class StereoRenderer:
     # ------------------------------------------------------------------ rendering
     def render(self, state: WorldState | None = None) -> StereoFrame:
         """Render ``state`` (default: the scene at rest) from the state's true camera pose."""
+        return self._render(state, right_labels=False)[0]
+
+    def render_labelled(self, state: WorldState | None = None) -> "LabelledFrame":
+        """:meth:`render` plus the right image's segmentation and, in both images, which body is
+        seen at each pixel (an index into ``keys``, −1 for none) — ground truth only."""
+        frame, extra = self._render(state, right_labels=True)
+        return LabelledFrame(frame=frame, segmentation_right=extra[0], body_left=extra[1], body_right=extra[2],
+                             keys=tuple(self._uids))
+
+    def _render(self, state: WorldState | None, right_labels: bool):
         if self._client is None:
             self._connect()
         elif threading.get_ident() != self._thread:
@@ -213,24 +245,33 @@ class StereoRenderer:
         T_right = T_wc.copy()
         T_right[:3, 3] += T_wc[:3, 0] * self.camera.baseline
         if self._rendered:
-            left, depth, seg = self._render_one(T_wc, with_depth=True)
-            right, _, _ = self._render_one(T_right, with_depth=False)
+            left, depth, seg, uid_l = self._render_one(T_wc, with_depth=True)
+            right, _, seg_r, uid_r = self._render_one(T_right, with_depth=False, with_seg=right_labels)
         else:                                  # the EGL plugin prints its GL vendor on first use
-            left, depth, seg = _silenced(lambda: self._render_one(T_wc, with_depth=True))
-            right, _, _ = _silenced(lambda: self._render_one(T_right, with_depth=False))
+            left, depth, seg, uid_l = _silenced(lambda: self._render_one(T_wc, with_depth=True))
+            right, _, seg_r, uid_r = _silenced(lambda: self._render_one(T_right, with_depth=False,
+                                                                        with_seg=right_labels))
             self._rendered = True
         left, right = self._expose(left, state.t, 0), self._expose(right, state.t, 1)
         labels = {k: v for k, v in LABEL_IDS.items()}
-        return StereoFrame(left=left, right=right, camera=self.camera, T_world_cam=T_wc.copy(), t=float(state.t),
-                           depth=depth, segmentation=seg, labels=labels)
+        frame = StereoFrame(left=left, right=right, camera=self.perceived_camera, T_world_cam=T_wc.copy(),
+                            t=float(state.t), depth=depth, segmentation=seg, labels=labels)
+        if not right_labels:
+            return frame, None
+        index = {uid: i for i, uid in enumerate(self._uids.values())}
+        lut = np.full(max(index, default=0) + 2, -1, dtype=np.int32)
+        for uid, i in index.items():
+            lut[uid] = i
+        body_l, body_r = (lut[np.clip(u, -1, len(lut) - 2)] for u in (uid_l, uid_r))
+        return frame, (seg_r, body_l, body_r)
 
-    def _render_one(self, T_world_cam: np.ndarray, with_depth: bool):
+    def _render_one(self, T_world_cam: np.ndarray, with_depth: bool, with_seg: bool = False):
         cam, cs = self.camera, self.spec.camera
         view = np.linalg.inv(T_world_cam @ _GL_FROM_CV)
         fov = float(np.degrees(2 * np.arctan(cam.height / 2 / cam.fy)))
         proj = pb.computeProjectionMatrixFOV(fov, cam.width / cam.height, cs.near, cs.far)
         L = self.spec.lighting
-        flags = 0 if with_depth else pb.ER_NO_SEGMENTATION_MASK
+        flags = 0 if (with_depth or with_seg) else pb.ER_NO_SEGMENTATION_MASK
         renderer = pb.ER_BULLET_HARDWARE_OPENGL if self.backend == "egl" else pb.ER_TINY_RENDERER
         _, _, rgba, zbuf, seg = pb.getCameraImage(
             cam.width, cam.height, viewMatrix=view.T.reshape(-1).tolist(), projectionMatrix=proj,
@@ -238,11 +279,8 @@ class StereoRenderer:
             lightDiffuseCoeff=L.diffuse, lightSpecularCoeff=L.specular, shadow=0, flags=flags, renderer=renderer,
             physicsClientId=self._client)
         rgb = np.asarray(rgba, dtype=np.uint8).reshape(cam.height, cam.width, 4)[..., :3]
-        if not with_depth:
-            return rgb, None, None
-        zb = np.asarray(zbuf, dtype=np.float64).reshape(cam.height, cam.width)
-        near, far = cs.near, cs.far
-        depth = far * near / (far - (far - near) * zb)
+        if not (with_depth or with_seg):
+            return rgb, None, None, None
         seg_uid = np.asarray(seg, dtype=np.int64).reshape(cam.height, cam.width)
         if self._lut is None:
             self._lut = np.zeros(max(self._label_of_uid, default=0) + 2, dtype=np.int32)
@@ -250,8 +288,13 @@ class StereoRenderer:
                 self._lut[uid] = lab
         lut = self._lut
         segm = lut[np.clip(seg_uid, -1, len(lut) - 2)]          # −1 (nothing) → lut[−1] = 0
+        if not with_depth:
+            return rgb, None, segm, seg_uid
+        zb = np.asarray(zbuf, dtype=np.float64).reshape(cam.height, cam.width)
+        near, far = cs.near, cs.far
+        depth = far * near / (far - (far - near) * zb)
         depth = np.where(segm > 0, depth, np.inf)
-        return rgb, depth, segm
+        return rgb, depth, segm, seg_uid
 
     def _expose(self, rgb: np.ndarray, t: float, eye: int) -> np.ndarray:
         if self._exposure is None:
@@ -261,13 +304,27 @@ class StereoRenderer:
             r2 = ((xx - (w - 1) / 2) ** 2 + (yy - (h - 1) / 2) ** 2) / ((w / 2) ** 2 + (h / 2) ** 2)
             self._exposure = ((1.0 - L.vignette * r2)[..., None] * np.asarray(L.tint, np.float32) * L.gain
                               ).astype(np.float32)
+        L = self.spec.lighting
         noise_rng = np.random.default_rng([self.spec.seed & 0x7FFFFFFF, int(round(t * 1e4)), eye])
         out = rgb.astype(np.float32)
         out *= self._exposure
-        out += noise_rng.standard_normal(rgb.shape, dtype=np.float32) * np.float32(1.5)
+        if L.blur > 0:
+            out = cv2.GaussianBlur(out, (0, 0), L.blur)
+        out += noise_rng.standard_normal(rgb.shape, dtype=np.float32) * np.float32(L.noise)
         np.rint(out, out=out)
         np.clip(out, 0, 255, out=out)
         return out.astype(np.uint8)
+
+
+@dataclass(frozen=True)
+class LabelledFrame:
+    """A rendered frame with the ground truth of both images (see ``render_labelled``)."""
+
+    frame: StereoFrame
+    segmentation_right: np.ndarray     # H×W label ids of the right image (frame.labels)
+    body_left: np.ndarray              # H×W index into ``keys`` of the body seen, −1 for none
+    body_right: np.ndarray
+    keys: tuple[str, ...]              # visual keys ("thread/link3", …)
 
 
 def render_scene(spec: SceneSpec, backend: str | None = None) -> StereoFrame:

@@ -1,10 +1,20 @@
-"""Retraction scenes: a frozen, JSON-backed description of what the simulator builds.
+"""Scenes (rigs): a frozen, JSON-backed description of what the simulator builds.
 
-A :class:`SceneSpec` says everything needed to rebuild a scene bit for bit: the flap's shape and
-placement on the background, the seeds of the procedural textures, colours, the lighting, the
-endoscope (left-camera) pose and the PSM's RCM placement. Files live in ``scenes/<name>.json``;
-:func:`load_scene` reads one, :func:`list_scenes` lists them, :func:`sample_flap_scene` draws a
-domain-randomised scene for training the flap U-Net (paper 003 §II-B).
+A :class:`SceneSpec` says everything needed to rebuild a scene bit for bit:
+
+* ``task`` — the gesture kind it is built for (``retraction``, ``thread-grasp``, …);
+* ``robots`` — the rig's robots by name (:data:`ROBOT_NAMES`; the simulator builds ``psm1`` and
+  ``ecm`` today), each placed by its own section (``psm`` for psm1, ``ecm_rcm_distance``);
+* its objects — ``flap`` (retraction: the flap's shape and placement on a textured background
+  plane) or ``thread`` on ``tissue`` (thread grasping: a suture lying on a smooth textured
+  surface, see :class:`ThreadSpec`, :class:`TissueSpec` and :mod:`core.sim.thread_body`);
+* the seeds of the procedural textures, colours, the lighting, the endoscope (left-camera) pose;
+* ``calibration`` — the calibration error model of the rig (:class:`CalibrationSpec`; None: the
+  PSM's default hand-eye error and an exact stereo model, as the retraction scenes have).
+
+Files live in ``scenes/<name>.json``; :func:`load_scene` reads one, :func:`list_scenes` lists
+them, :func:`sample_flap_scene` draws a domain-randomised scene for training the flap U-Net
+(paper 003 §II-B); :func:`core.sim.thread_scenes.sample_thread_scene` draws thread scenes.
 
 Frames (metres): world z up, the background's top surface is z = 0. The camera looks down at
 the scene like the endoscope in paper 003 Fig. 1/9. The flap frame has its origin at the middle
@@ -27,6 +37,14 @@ import numpy as np
 
 SCENES_DIR = Path(__file__).resolve().parents[2] / "scenes"
 PLACEMENTS = ("left", "right", "bottom", "top", "oblique")
+#: gesture kinds a scene may name, and the object each needs
+TASKS = {"retraction": "flap", "thread-grasp": "thread", "suturing": None}
+#: robot names a rig may have (the simulated rig builds :data:`BUILT_ROBOTS` today)
+ROBOT_NAMES = ("psm1", "psm2", "ecm", "raven_left", "raven_right")
+BUILT_ROBOTS = ("psm1", "ecm")
+#: the thread U-Net's tissue kinds (core.sim.thread_images.TISSUES) and thread shapes
+TISSUE_KINDS = ("mucosa", "muscle", "fat", "phantom")
+THREAD_SHAPES = ("curved", "one_crossing", "two_crossings")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -76,6 +94,12 @@ class LightingSpec:
     gain: float = 1.0
     vignette: float = 0.3            # brightness loss at the image corners (fraction)
     tint: tuple[float, float, float] = (1.0, 0.97, 0.95)
+    blur: float = 0.0                # Gaussian blur of the optics, σ in pixels (0: none)
+    noise: float = 1.5               # sensor noise, σ in grey levels
+
+    def __post_init__(self) -> None:
+        if not (self.blur >= 0 and self.noise >= 0):
+            raise ValueError(f"lighting.blur and lighting.noise must be non-negative, got {self.blur!r}, {self.noise!r}")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -139,14 +163,148 @@ class PSMPlacement:
 
 
 @dataclass(frozen=True, kw_only=True)
+class TissueSpec:
+    """The smooth surface a thread lies on (m): a height field over world (x, y),
+
+        z = h(x, y) = gx·x + gy·y + Σ A·sin(kx·x + ky·y + φ) + Σ B·exp(−|(x, y) − (bx, by)|² / 2σ²)
+
+    meshed on a ``grid``-spaced lattice over ``extent`` around ``centre_xy`` (that mesh is both
+    the rendered and the colliding surface), textured with the thread generator's procedural
+    texture of ``kind`` (:mod:`core.sim.thread_images`, the kinds the thread U-Net knows) drawn
+    from ``texture_seed``.
+    """
+
+    kind: str = "mucosa"
+    texture_seed: int = 0
+    centre_xy: tuple[float, float] = (0.0, 0.0)
+    extent: tuple[float, float] = (0.16, 0.13)             # side lengths along world x, y
+    grid: float = 0.004                                     # lattice spacing
+    tilt: tuple[float, float] = (0.0, 0.0)                  # gx, gy (slopes)
+    waves: tuple[tuple[float, float, float, float], ...] = ()   # (A, kx, ky, φ): m, rad/m, rad/m, rad
+    bumps: tuple[tuple[float, float, float, float], ...] = ()   # (B, bx, by, σ): m, m, m, m
+    friction: float = 0.8
+
+    def __post_init__(self) -> None:
+        if self.kind not in TISSUE_KINDS:
+            raise ValueError(f"tissue.kind must be one of {TISSUE_KINDS}, got {self.kind!r}")
+        if not (min(self.extent) > 0 and 0.0005 <= self.grid <= 0.01):
+            raise ValueError(f"tissue.extent must be positive and tissue.grid within 0.5–10 mm, got "
+                             f"{self.extent!r}, {self.grid!r}")
+        for w in self.waves:
+            if len(w) != 4:
+                raise ValueError(f"tissue.waves entries are (A, kx, ky, phi), got {w!r}")
+        for b in self.bumps:
+            if len(b) != 4 or not b[3] > 0:
+                raise ValueError(f"tissue.bumps entries are (B, bx, by, sigma > 0), got {b!r}")
+
+
+@dataclass(frozen=True, kw_only=True)
+class ThreadSpec:
+    """A suture thread lying on the tissue (m, kg, N), built as a chain of rigid links.
+
+    ``path_xy`` is the planar design curve, cut tip first, in world (x, y); the thread is draped
+    on the tissue along it (its centre one radius above the surface, the upper pass lifted by one
+    diameter where the curve crosses itself — ``over[k]`` = 0 puts the pass nearer the tip on top
+    at the k-th crossing in order along the curve) and cut into links of equal chord
+    ``length / n`` (n = round(length / link_length)), so the chain is exactly ``length`` long.
+    Physical parameters: see :mod:`core.sim.thread_body`.
+    """
+
+    length: float                                   # 3D length of the chain
+    diameter: float = 0.0003
+    shape: str = "curved"                           # curved | one_crossing | two_crossings
+    path_xy: tuple[tuple[float, float], ...]
+    over: tuple[int, ...] = ()
+    rgb: tuple[int, int, int] = (90, 40, 150)
+    link_length: float = 0.002
+    mass_per_length: float = 0.02                   # kg/m (scaled up from ≈ 1e-4 for the solver)
+    friction: float = 0.8
+    rolling_friction: float = 0.0001                # m (resists rolling about the thread's axis)
+    damping: float = 0.5                            # linear and angular velocity damping (1/s)
+    anchored: bool = True                           # the far end is stitched into the tissue
+    anchor_force: float = 3.0                       # N, the most the stitch holds
+    grip_force: float = 2.0                         # N, the most a closed jaw holds before it slips
+    solver_iterations: int = 15                     # the thread world's solver iterations
+
+    def __post_init__(self) -> None:
+        if not 0.05 <= self.length <= 0.25:
+            raise ValueError(f"thread.length must be 0.05–0.25 m, got {self.length!r}")
+        if not 0.0001 <= self.diameter <= 0.0005:
+            raise ValueError(f"thread.diameter must be 0.1–0.5 mm (given in m), got {self.diameter!r}")
+        if self.shape not in THREAD_SHAPES:
+            raise ValueError(f"thread.shape must be one of {THREAD_SHAPES}, got {self.shape!r}")
+        if not 0.001 <= self.link_length <= 0.005:
+            raise ValueError(f"thread.link_length must be 1–5 mm (given in m), got {self.link_length!r}")
+        P = np.asarray(self.path_xy, dtype=float)
+        if P.ndim != 2 or P.shape[1] != 2 or len(P) < 2 or not np.all(np.isfinite(P)):
+            raise ValueError("thread.path_xy must be a list of at least two finite (x, y) points")
+        if np.linalg.norm(np.diff(P, axis=0), axis=1).sum() < self.length:
+            raise ValueError("thread.path_xy is shorter than thread.length")
+        if any(o not in (0, 1) for o in self.over):
+            raise ValueError(f"thread.over entries must be 0 or 1, got {self.over!r}")
+        for name in ("mass_per_length", "friction", "anchor_force", "grip_force"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"thread.{name} must be positive, got {getattr(self, name)!r}")
+        if not 1 <= int(self.solver_iterations) <= 100:
+            raise ValueError(f"thread.solver_iterations must be 1–100, got {self.solver_iterations!r}")
+
+
+@dataclass(frozen=True, kw_only=True)
+class CalibrationSpec:
+    """The rig's calibration error model (drawn once per trial from the World's seed).
+
+    Hand-eye: the registration a robot plans with is ``T_cam_base_estimate = Δ·T_cam_base_true``,
+    Δ a rigid error in the camera frame: its translation has a component along the optical axis
+    of magnitude uniform in ``depth_mm`` (random sign) and Gaussian components across it (σ
+    ``lateral_mm`` each); its rotation is a rotation vector of Gaussian components (σ
+    ``rotation_deg`` each). Stereo: the camera model the perception is given differs from the
+    one the renderer uses by a relative focal-length error (σ ``focal_rel``, on fx and fy alike:
+    a pure depth error, Z scales and X, Y do not), a principal-point shift (σ ``principal_px``
+    on cx and on cy) and a relative baseline error (σ ``baseline_rel``: everything scales).
+    Gaussians are truncated at ``truncate`` σ.
+    Defaults reproduce paper 002's E3 (Table IV); see :mod:`core.sim.calibration`.
+    ``trial`` is the seed of this trial's draw (set by :func:`core.sim.world.trial_spec`).
+    """
+
+    depth_mm: tuple[float, float] = (2.0, 12.0)
+    lateral_mm: float = 0.8
+    rotation_deg: float = 0.2
+    focal_rel: float = 0.005
+    principal_px: float = 1.0
+    baseline_rel: float = 0.002
+    truncate: float = 2.0
+    trial: int | None = None
+
+    def __post_init__(self) -> None:
+        lo, hi = self.depth_mm
+        if not 0 <= lo <= hi:
+            raise ValueError(f"calibration.depth_mm must be (lo, hi) with 0 ≤ lo ≤ hi, got {self.depth_mm!r}")
+        for name in ("lateral_mm", "rotation_deg", "focal_rel", "principal_px", "baseline_rel"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"calibration.{name} must be non-negative, got {getattr(self, name)!r}")
+        if not self.truncate > 0:
+            raise ValueError(f"calibration.truncate must be positive, got {self.truncate!r}")
+
+    @staticmethod
+    def exact() -> "CalibrationSpec":
+        """No error at all (a perfectly calibrated rig)."""
+        return CalibrationSpec(depth_mm=(0.0, 0.0), lateral_mm=0.0, rotation_deg=0.0, focal_rel=0.0,
+                               principal_px=0.0, baseline_rel=0.0)
+
+
+@dataclass(frozen=True, kw_only=True)
 class SceneSpec:
-    """One retraction scene. ``seed`` drives the procedural textures (and nothing else)."""
+    """One scene (rig + objects). ``seed`` drives the procedural textures (and nothing else)."""
 
     name: str
     task: str = "retraction"         # the gesture kind the scene is built for (GET /api/v1/scenes)
     description: str = ""
     seed: int = 0
-    flap: FlapSpec
+    robots: tuple[str, ...] = BUILT_ROBOTS
+    flap: FlapSpec | None = None
+    thread: ThreadSpec | None = None
+    tissue: TissueSpec | None = None
+    calibration: CalibrationSpec | None = None
     flap_rgb: tuple[int, int, int] = (222, 160, 140)
     background_rgb: tuple[int, int, int] = (170, 60, 55)
     background_size: float = 0.20    # side of the square background (m)
@@ -156,6 +314,25 @@ class SceneSpec:
     camera: CameraSpec = CameraSpec()
     psm: PSMPlacement = PSMPlacement()
     ecm_rcm_distance: float = 0.06   # ECM RCM above the camera along −optical axis (m)
+
+    def __post_init__(self) -> None:
+        if self.task not in TASKS:
+            raise ValueError(f"scene task must be one of {sorted(TASKS)}, got {self.task!r}")
+        bad = [r for r in self.robots if r not in ROBOT_NAMES]
+        if bad or len(set(self.robots)) != len(self.robots) or not self.robots:
+            raise ValueError(f"scene robots must be distinct names from {ROBOT_NAMES}, got {list(self.robots)!r}")
+        need = TASKS[self.task]
+        if need is not None and getattr(self, need) is None:
+            raise ValueError(f"a {self.task!r} scene needs a {need!r} section")
+        if (self.flap is None) == (self.thread is None):
+            raise ValueError("a scene has exactly one of the objects 'flap' and 'thread'")
+        if self.thread is not None and self.tissue is None:
+            raise ValueError("a scene with a thread needs a 'tissue' section (the surface it lies on)")
+
+    @property
+    def kind(self) -> str:
+        """"flap" or "thread": which object world the scene builds."""
+        return "flap" if self.flap is not None else "thread"
 
     def T_world_cam(self) -> np.ndarray:
         return self.camera.T_world_cam()
@@ -168,12 +345,12 @@ class SceneSpec:
         if not isinstance(d, dict):
             raise ValueError("a scene must be a JSON object")
         d = dict(d)
-        try:
-            d["flap"] = _build(FlapSpec, d["flap"], "flap")
-        except KeyError:
-            raise ValueError("scene has no 'flap' section") from None
-        for key, typ in (("lighting", LightingSpec), ("camera", CameraSpec), ("psm", PSMPlacement)):
-            if key in d:
+        if "flap" not in d and "thread" not in d:
+            raise ValueError("scene has neither a 'flap' nor a 'thread' section")
+        for key, typ in (("flap", FlapSpec), ("thread", ThreadSpec), ("tissue", TissueSpec),
+                         ("calibration", CalibrationSpec), ("lighting", LightingSpec), ("camera", CameraSpec),
+                         ("psm", PSMPlacement)):
+            if d.get(key) is not None:
                 d[key] = _build(typ, d[key], key)
         return _build(cls, d, "scene")
 
@@ -185,16 +362,20 @@ def _build(cls, d: dict, where: str):
     unknown = set(d) - known
     if unknown:
         raise ValueError(f"unknown field(s) in {where}: {sorted(unknown)}; known: {sorted(known)}")
-    conv = {k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items()}
+    conv = {k: _tuples(v) for k, v in d.items()}
     try:
         return cls(**conv)
     except TypeError as e:
         raise ValueError(f"bad {where}: {e}") from None
 
 
+def _tuples(v):
+    return tuple(_tuples(x) for x in v) if isinstance(v, list) else v
+
+
 def _to_jsonable(x):
     if isinstance(x, dict):
-        return {k: _to_jsonable(v) for k, v in x.items()}
+        return {k: _to_jsonable(v) for k, v in x.items() if v is not None}
     if isinstance(x, (list, tuple)):
         return [_to_jsonable(v) for v in x]
     if isinstance(x, np.generic):
@@ -298,5 +479,6 @@ def sample_flap_scene(rng: np.random.Generator, name: str = "random") -> SceneSp
                      fat=u(0.0, 0.45), lighting=lighting, camera=camera, psm=psm)
 
 
-__all__ = ["SceneSpec", "FlapSpec", "LightingSpec", "CameraSpec", "PSMPlacement", "load_scene", "list_scenes",
-           "save_scene", "sample_flap_scene", "SCENES_DIR", "PLACEMENTS", "replace"]
+__all__ = ["SceneSpec", "FlapSpec", "ThreadSpec", "TissueSpec", "CalibrationSpec", "LightingSpec", "CameraSpec",
+           "PSMPlacement", "load_scene", "list_scenes", "save_scene", "sample_flap_scene", "SCENES_DIR", "PLACEMENTS",
+           "TASKS", "ROBOT_NAMES", "BUILT_ROBOTS", "TISSUE_KINDS", "THREAD_SHAPES", "replace"]

@@ -1,7 +1,11 @@
-"""The simulated dVRK retraction world (pybullet, DIRECT, one client per World).
+"""The simulated dVRK rig (pybullet, DIRECT, one client per World): a retraction or a thread world.
 
-Bodies
-------
+``World.from_scene`` builds the scene's objects — a flap on a background plane (retraction) or a
+thread on a tissue surface (thread grasping, :mod:`core.sim.thread_body`, grasped by the jaws
+through :mod:`core.sim.grasp`) — and its robots (``world.robots`` by name: ``psm1``, ``ecm``).
+
+Retraction bodies
+-----------------
 * **Background**: a static box whose top face is the plane z = 0 (friction 1.0; the flap's own
   friction coefficient then governs the contact).
 * **Flap**: a physical multibody, never teleported. The outline of the scene's
@@ -21,9 +25,23 @@ Bodies
 * **ECM**: holds the stereo endoscope; its base is placed so that the left camera is exactly at
   the scene's camera pose (:func:`core.sim.bodies.ecm_placement`), looking down at the scene.
 
+Thread bodies
+-------------
+* **Tissue**: a static textured height-field mesh (the thread U-Net's tissue kinds).
+* **Thread**: a chain of capsule links resting on it (one or two self-crossings possible), the
+  far end stitched; the tool passes through it, the jaws hold it by the grasp rule.
+* **PSM**, **ECM** as above; the PSM's workspace floor lies 1 mm below the tissue's lowest point
+  (the tissue itself stops the tool). Physics: the contact-breaking threshold is 1 mm (Bullet's
+  2 cm default makes every thread link a contact candidate of its neighbours) and the solver runs
+  ``thread.solver_iterations`` iterations.
+
 Error model: ``world.psm.T_cam_base_estimate`` is the hand-eye calibration the executor plans
-with; it differs from the truth by a seeded Δ (≈0.5°, 1–2 mm; see :class:`~core.sim.arms.SimPSM`).
-``world.T_world_cam()`` and ``world.T_cam_psm_base_true()`` give the truth, for metrics only.
+with; it differs from the truth by a seeded Δ (retraction: ≈0.5°, 1–2 mm, see
+:class:`~core.sim.arms.SimPSM`; a scene with a ``calibration`` section: that model, see
+:mod:`core.sim.calibration`, and the camera model ``world.camera`` the perception is given then
+differs from the renderer's ``world.camera_true``). ``world.T_world_cam()``,
+``world.T_cam_psm_base_true()``, ``world.thread_points()`` and ``world.true_grasp_point()`` give
+the truth, for metrics only.
 
 Threading rule: the World's client belongs to one thread — the first one that calls ``step``
 or ``snapshot`` (``bind_to_current_thread()`` hands it over explicitly); other threads get
@@ -46,13 +64,13 @@ import pybullet as pb
 from scipy.spatial.transform import Rotation
 
 from core.geometry.camera import StereoCameraModel, StereoFrame
-from core.geometry.se3 import inv_T, make_T
+from core.geometry.se3 import inv_T, make_T, transform_points
 from core.robots.ecm import T_tip_cam_left
 from core.sim.arms import SimECM, SimPSM
 from core.sim.bodies import (BodyVisual, WorldState, all_visuals, ecm_placement, flap_segments,
                              T_world_flap)
-from core.sim.render import StereoRenderer, camera_model
-from core.sim.scenes import SceneSpec, load_scene
+from core.sim.render import StereoRenderer, camera_model, perceived_camera_model
+from core.sim.scenes import BUILT_ROBOTS, SceneSpec, load_scene
 
 PSM_LINK_KEYS = {2: "psm/shaft", 3: "psm/housing", 4: "psm/clevis", 6: "psm/jaw1", 7: "psm/jaw2"}
 
@@ -66,11 +84,14 @@ TRIAL_TOOL_INSERTION = 0.005
 
 
 def trial_spec(spec: SceneSpec, seed: int) -> SceneSpec:
-    """The scene as laid out for one trial: the flap moved by ≤ 1.5 mm and turned by ≤ 2°, the
-    tool's start joints jittered (±0.05 rad outer yaw/pitch, ±5 mm insertion), all from ``seed``."""
+    """The scene as laid out for one trial: the flap (or the thread) moved by ≤ 1.5 mm and turned
+    by ≤ 2°, the tool's start joints jittered (±0.05 rad outer yaw/pitch, ±5 mm insertion), and
+    the calibration error's trial seed set, all from ``seed``."""
     from dataclasses import replace
 
     rng = np.random.default_rng([int(seed) & 0x7FFFFFFF, 0x5CE])
+    if spec.thread is not None:
+        return _thread_trial_spec(spec, seed, rng)
     r, a = TRIAL_FLAP_SHIFT * np.sqrt(rng.random()), rng.uniform(-np.pi, np.pi)
     root = (spec.flap.root_xy[0] + r * np.cos(a), spec.flap.root_xy[1] + r * np.sin(a))
     flap = replace(spec.flap, root_xy=(float(root[0]), float(root[1])),
@@ -82,6 +103,24 @@ def trial_spec(spec: SceneSpec, seed: int) -> SceneSpec:
     return replace(spec, flap=flap, psm=replace(spec.psm, q_home=q_home))
 
 
+def _thread_trial_spec(spec: SceneSpec, seed: int, rng: np.random.Generator) -> SceneSpec:
+    from dataclasses import replace
+
+    r, a = TRIAL_FLAP_SHIFT * np.sqrt(rng.random()), rng.uniform(-np.pi, np.pi)
+    turn = rng.uniform(-TRIAL_FLAP_TURN, TRIAL_FLAP_TURN)
+    P = np.asarray(spec.thread.path_xy, dtype=float)
+    c = P.mean(axis=0)
+    R = np.array([[np.cos(turn), -np.sin(turn)], [np.sin(turn), np.cos(turn)]])
+    P = (P - c) @ R.T + c + r * np.array([np.cos(a), np.sin(a)])
+    thread = replace(spec.thread, path_xy=tuple((float(x), float(y)) for x, y in P))
+    dq = np.zeros(6)
+    dq[:2] = rng.uniform(-TRIAL_TOOL_ANGLE, TRIAL_TOOL_ANGLE, 2)
+    dq[2] = rng.uniform(-TRIAL_TOOL_INSERTION, TRIAL_TOOL_INSERTION)
+    q_home = tuple(float(x) for x in np.asarray(spec.psm.q_home, float) + dq)
+    cal = None if spec.calibration is None else replace(spec.calibration, trial=int(seed))
+    return replace(spec, thread=thread, psm=replace(spec.psm, q_home=q_home), calibration=cal)
+
+
 def _T_from_pq(p, q) -> np.ndarray:
     return make_T(Rotation.from_quat(q).as_matrix(), p)
 
@@ -90,6 +129,17 @@ def _T_from_pq(p, q) -> np.ndarray:
 #: error-correcting impulses, which would fling a rigid flap squeezed between jaw and background
 FLAP_CONTACT_STIFFNESS = 3000.0
 FLAP_CONTACT_DAMPING = 20.0
+
+#: the thread's rest is checked every this many control periods (for sleeping)
+SLEEP_CHECK_PERIODS = 10
+
+#: collision margin of the thread worlds' tissue mesh (m): the triangles are inflated by it (a thin
+#: thread dragged over bare triangles tunnels under them) and the mesh is lowered by it, so that
+#: the colliding surface is the drawn one
+TISSUE_MARGIN = 0.0005
+
+#: inertia (kg·m²) given to the PSM's wrist-yaw link in the thread worlds (≈ m·l²/12 of its 20 g, 9 mm)
+WRIST_YAW_INERTIA = 1.4e-7
 
 #: Bullet inflates convex hulls by a collision margin of about 1 mm (measured: a hull rests
 #: 0.99 mm above a plane); the flap's hull is drawn in by that much top and bottom so that it
@@ -128,26 +178,114 @@ class World:
         self._renderer: StereoRenderer | None = None
         self._visuals: list[BodyVisual] | None = None
         spec = self.spec
+        missing = [r for r in spec.robots if r not in BUILT_ROBOTS]
+        if missing or set(BUILT_ROBOTS) - set(spec.robots):
+            raise ValueError(f"scene {spec.name!r} names robots {list(spec.robots)}; the simulated rig builds "
+                             f"exactly {list(BUILT_ROBOTS)} today")
+        self.thread = None
+        self.grasp = None
+        self.tissue_uid = None
+        self.background_uid = None
+        self.flap_uid = None
         c = self._c = pb.connect(pb.DIRECT)
         pb.resetSimulation(physicsClientId=c)
         pb.setGravity(0, 0, -9.81, physicsClientId=c)
-        pb.setPhysicsEngineParameter(fixedTimeStep=self.physics_dt, numSubSteps=1, numSolverIterations=30,
-                                     deterministicOverlappingPairs=1, physicsClientId=c)
-        half = max(spec.background_size / 2, 0.25)          # the table reaches beyond the drawn plane
-        col = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=[half, half, 0.005], physicsClientId=c)
-        self.background_uid = pb.createMultiBody(0, col, -1, basePosition=[0, 0, -0.005], physicsClientId=c)
-        pb.changeDynamics(self.background_uid, -1, lateralFriction=1.0, physicsClientId=c)
-        self._build_flap()
+        if spec.thread is None:
+            pb.setPhysicsEngineParameter(fixedTimeStep=self.physics_dt, numSubSteps=1, numSolverIterations=30,
+                                         deterministicOverlappingPairs=1, physicsClientId=c)
+            half = max(spec.background_size / 2, 0.25)          # the table reaches beyond the drawn plane
+            col = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=[half, half, 0.005], physicsClientId=c)
+            self.background_uid = pb.createMultiBody(0, col, -1, basePosition=[0, 0, -0.005], physicsClientId=c)
+            pb.changeDynamics(self.background_uid, -1, lateralFriction=1.0, physicsClientId=c)
+            self._build_flap()
+            floor_z = 0.0
+        else:
+            floor_z = self._build_thread_world()
         T_eb, q_ecm = ecm_placement(spec)
         self.ecm = SimECM(client=c, T_world_base=T_eb, q0=q_ecm, world=self)
         self.psm = SimPSM(client=c, T_world_base=spec.psm.T_world_base(), q0=np.asarray(spec.psm.q_home, float),
-                          jaw0=spec.psm.jaw_home, T_world_cam=self.T_world_cam(), seed=self.seed, world=self)
-        self.camera: StereoCameraModel = camera_model(spec)
+                          jaw0=spec.psm.jaw_home, T_world_cam=self.T_world_cam(), seed=self.seed, world=self,
+                          floor_z=floor_z)
+        self.camera_true: StereoCameraModel = camera_model(spec)
+        #: the camera model the perception is given (the true one unless the scene has a calibration error)
+        self.camera: StereoCameraModel = perceived_camera_model(spec)
+        self.calibration_error = None
+        if spec.calibration is not None:
+            from core.sim.calibration import draw_calibration_error
+
+            self.calibration_error = draw_calibration_error(spec)
+            self.psm.handeye_error = self.calibration_error.delta
+            self.psm.T_cam_base_estimate = self.calibration_error.delta @ self.psm._T_cam_base_true
+        if self.thread is not None:
+            from core.sim.grasp import JawGrasp
+
+            self.thread.ignore_collisions_with(self.psm.uid)
+            self.thread.ignore_collisions_with(self.ecm.uid)
+            # the jaw fingers sink into the tissue (they do not collide with it; the clevis and
+            # shaft do): a rigid static tissue clamps closing fingers open by its contacts, and a
+            # tool stopped dead at the surface slides sideways along its shaft
+            for j in (self.psm.n, self.psm.n + 1):
+                pb.setCollisionFilterPair(self.psm.uid, self.tissue_uid, j, -1, 0, physicsClientId=c)
+            # SimPSM's wrist-yaw link (DH frame 6) has no collision shape, so pybullet gives it zero
+            # inertia and q6 never moves; the thread grasp needs the wrist's yaw (the retraction
+            # worlds keep the arm as it was, for their recorded figures)
+            pb.changeDynamics(self.psm.uid, 5, localInertiaDiagonal=[WRIST_YAW_INERTIA] * 3, physicsClientId=c)
+            self.grasp = JawGrasp(c, self.psm, self.thread)
 
     @property
     def robots(self) -> dict:
         """The rig's robots by name (``psm1``, ``ecm``), each behind the CRTK robot protocol."""
         return {"psm1": self.psm, "ecm": self.ecm}
+
+    # -------------------------------------------------------------------------- thread
+    #: contact-breaking threshold of the thread worlds (m; Bullet's default is 0.02)
+    THREAD_CONTACT_BREAKING = 0.0003
+    #: error reduction of the thread worlds' joints (Bullet's default 0.2 lets a dragged chain stretch)
+    THREAD_ERP = 0.9
+
+    def _build_thread_world(self) -> float:
+        """Tissue (static mesh, zero margin) and thread; returns the PSM's workspace floor (m)."""
+        from core.sim.thread_body import ThreadBody, tissue_mesh
+
+        c, spec = self._c, self.spec
+        pb.setPhysicsEngineParameter(fixedTimeStep=self.physics_dt, numSubSteps=1,
+                                     numSolverIterations=int(spec.thread.solver_iterations),
+                                     deterministicOverlappingPairs=1,
+                                     contactBreakingThreshold=self.THREAD_CONTACT_BREAKING, erp=self.THREAD_ERP,
+                                     physicsClientId=c)
+        m = tissue_mesh(spec.tissue)
+        col = pb.createCollisionShape(pb.GEOM_MESH, vertices=m.vertices.tolist(), indices=m.faces.ravel().tolist(),
+                                      flags=pb.GEOM_FORCE_CONCAVE_TRIMESH, physicsClientId=c)
+        self.tissue_uid = pb.createMultiBody(0, col, -1, basePosition=[0.0, 0.0, -TISSUE_MARGIN], physicsClientId=c)
+        pb.changeDynamics(self.tissue_uid, -1, lateralFriction=spec.tissue.friction, collisionMargin=TISSUE_MARGIN,
+                          physicsClientId=c)
+        self.thread = ThreadBody(c, spec.thread, spec.tissue)
+        return float(m.vertices[:, 2].min()) - 0.001
+
+    def thread_points(self) -> np.ndarray:
+        """True thread centreline (n + 1)×3 through the links' joints, world frame, cut tip first."""
+        if self.thread is None:
+            raise ValueError(f"scene {self.spec.name!r} has no thread")
+        return self.thread.points()
+
+    def thread_points_cam(self) -> np.ndarray:
+        """:meth:`thread_points` in the true left-camera frame."""
+        return transform_points(inv_T(self.T_world_cam()), self.thread_points())
+
+    def true_grasp_point(self, distance: float = 0.025) -> np.ndarray:
+        """The thread's point ``distance`` (m) along it from the cut tip, true camera frame."""
+        from core.sim.calibration import point_along
+
+        return point_along(self.thread_points_cam(), distance)
+
+    def grasp_point_error(self, X_planned_cam: np.ndarray, distance: float = 0.025) -> float:
+        """E3 (m, paper 002 Table IV): where the PSM goes for a grasp point planned in the camera
+        frame — through its estimated hand-eye — against the true grasp point."""
+        T_est = inv_T(self.psm.T_cam_base_estimate)
+        T_true = inv_T(self.T_cam_psm_base_true())
+        p = transform_points(T_est, np.asarray(X_planned_cam, float).reshape(1, 3))[0]
+        q = transform_points(T_true, self.true_grasp_point(distance).reshape(1, 3))[0]
+        return float(np.linalg.norm(p - q))
 
     @property
     def task(self) -> str:
@@ -218,6 +356,10 @@ class World:
         for _ in range(int(n)):
             self.psm.update(self.control_period)
             self.ecm.update(self.control_period)
+            if self.grasp is not None:
+                self.grasp.update(self.time)
+                if self._steps % SLEEP_CHECK_PERIODS == 0:
+                    self.thread.update_sleep(SLEEP_CHECK_PERIODS * self.control_period, self.grasp.holding)
             for _ in range(self.substeps):
                 pb.stepSimulation(physicsClientId=self._c)
             self._steps += 1
@@ -250,8 +392,12 @@ class World:
     def snapshot(self) -> WorldState:
         """Frozen pure-data state: time, every link's world pose, joints, jaw (thread-safe to share)."""
         self._claim()
-        poses = {"background/plane": np.eye(4)}
-        poses.update(self.flap_link_poses())
+        if self.thread is None:
+            poses = {"background/plane": np.eye(4)}
+            poses.update(self.flap_link_poses())
+        else:
+            poses = {"tissue/surface": np.eye(4)}
+            poses.update({f"thread/link{k}": T for k, T in enumerate(self.thread.link_poses())})
         frames = self.psm.link_frames_world()
         for j, key in PSM_LINK_KEYS.items():
             poses[key] = frames[j]
