@@ -183,6 +183,7 @@ class StereoRenderer:
     def _build_bodies(self) -> None:
         c = self._client
         textures: dict[int, int] = {}
+        objs: dict[tuple[int, int], str] = {}      # meshes sharing their arrays (the thread's links) share a file
         for k, v in enumerate(self._visuals):
             if v.label == "ecm":
                 continue                       # the camera sits inside the scope: never in view
@@ -194,8 +195,10 @@ class StereoRenderer:
             elif v.kind == "cylinder":
                 vs = pb.createVisualShape(pb.GEOM_CYLINDER, radius=v.radius, length=v.length, **kw)
             elif v.kind == "mesh":
-                path = os.path.join(self._tmp, f"mesh{k}.obj")
-                _write_obj(path, v)
+                path = objs.get((id(v.vertices), id(v.faces)))
+                if path is None:
+                    path = objs[(id(v.vertices), id(v.faces))] = os.path.join(self._tmp, f"mesh{k}.obj")
+                    _write_obj(path, v)
                 vs = pb.createVisualShape(pb.GEOM_MESH, fileName=path, **kw)
             else:
                 raise ValueError(f"unknown visual kind {v.kind!r} for {v.key}")
