@@ -266,7 +266,7 @@ class CalibrationSpec:
     ``trial`` is the seed of this trial's draw (set by :func:`core.sim.world.trial_spec`).
     """
 
-    depth_mm: tuple[float, float] = (2.0, 12.0)
+    depth_mm: tuple[float, float] = (1.0, 12.5)
     lateral_mm: float = 0.8
     rotation_deg: float = 0.2
     focal_rel: float = 0.005

@@ -8,7 +8,7 @@ generator gives, so the thread U-Net's training and evaluation code reads either
 
 * ``curve``: the chain's centreline (link joints, cut tip first, from the links' poses after
   the physics), resampled every ``CURVE_STEP`` (0.25 mm), in the true left-camera frame (m);
-  ``length`` is that polyline's length;
+  ``length`` is the resampled polyline's length (as the generator's);
 * ``mask_left`` / ``mask_right``: the renderer's segmentation (pixels whose centre the thread's
   silhouette covers — the generator's definition of a thread pixel);
 * ``index_left`` / ``index_right``: for each thread pixel, the index into ``curve`` of the
@@ -119,7 +119,8 @@ def thread_ground_truth(spec, points_cam: np.ndarray, lab, *, seed: int) -> Thre
         tips.append(uv[0])
     crossings = _crossings_from_curve(cam, curve, s)
     tool = bool((f.segmentation == f.labels["tool"]).any())
-    return ThreadSample(seed=int(seed), shape=spec.thread.shape, length=float(s[-1]), diameter=spec.thread.diameter,
+    length = float(np.linalg.norm(np.diff(curve, axis=0), axis=1).sum())
+    return ThreadSample(seed=int(seed), shape=spec.thread.shape, length=length, diameter=spec.thread.diameter,
                         camera=cam, left=f.left, right=f.right, mask_left=masks[0], mask_right=masks[1], curve=curve,
                         normals=normals, tip_left=tips[0], tip_right=tips[1], index_left=indices[0],
                         index_right=indices[1], crossings=crossings, distractors=("tool_shaft",) if tool else (),
