@@ -90,9 +90,9 @@ class JawGrasp:
         rad = self.thread.radius
         T = inv_T(self.T_world_pivot())
         out = []
-        l = self.thread.link_length
+        seg = self.thread.link_length
         for k, L in enumerate(self.thread.link_poses()):
-            p = (L[:3, 3][None] + _SAMPLES[:, None] * l * L[:3, 2][None]) @ T[:3, :3].T + T[:3, 3]
+            p = (L[:3, 3][None] + _SAMPLES[:, None] * seg * L[:3, 2][None]) @ T[:3, :3].T + T[:3, 3]
             ok = ((p[:, 1] >= 0) & (p[:, 1] <= r.jaw_length) & (np.abs(p[:, 2]) <= r.finger_half_width + rad)
                   & (np.abs(p[:, 0]) <= p[:, 1] * np.tan(max(angle, 0.0) / 2) + rad))
             if ok.any():
@@ -107,7 +107,8 @@ class JawGrasp:
             if angle > r.release_above:
                 self._armed = True
                 pb.removeConstraint(self._cid, physicsClientId=self._c)
-                ev = GraspEvent(t=t, kind="release", link=self.held_link, detail=f"jaw opened to {np.degrees(angle):.1f}°")
+                ev = GraspEvent(t=t, kind="release", link=self.held_link,
+                                detail=f"jaw opened to {np.degrees(angle):.1f}°")
                 self._cid, self.held_link = None, None
                 self.events.append(ev)
                 return ev

@@ -99,7 +99,8 @@ class LightingSpec:
 
     def __post_init__(self) -> None:
         if not (self.blur >= 0 and self.noise >= 0):
-            raise ValueError(f"lighting.blur and lighting.noise must be non-negative, got {self.blur!r}, {self.noise!r}")
+            raise ValueError(f"lighting.blur and lighting.noise must be non-negative, got {self.blur!r}, "
+                             f"{self.noise!r}")
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -4,11 +4,12 @@ Tissue
 ------
 A static height field z = h(x, y) (:class:`~core.sim.scenes.TissueSpec`: a tilt, a few long
 waves and Gaussian bumps — the same family of surfaces as the thread generator's), meshed on a
-2 mm lattice. The one mesh is rendered (textured with :mod:`core.sim.thread_images`' procedural
-texture of the tissue kind, imported, at 0.1 mm per texel) and collides (a concave triangle mesh
-with zero collision margin, so that a thread rests on it at its visual surface: Bullet's default
-margin would float it ≈ 1 mm high). The mesh's chord error against h is below 0.02 mm for the
-lattice and the surfaces' curvature.
+4 mm lattice (chord error against h below 0.05 mm for these surfaces). The one mesh is rendered
+(textured with :mod:`core.sim.thread_images`' procedural texture of the tissue kind, imported,
+drawn at 0.1 mm per texel) and collides as a concave triangle mesh (the World inflates its
+triangles by a 0.5 mm margin and lowers it by as much, so that the colliding surface is the
+drawn one while a thin thread dragged over it cannot tunnel under a triangle). Why a 4 mm
+lattice: the cost of a capsule–mesh contact grows with the triangles under it (2 mm: ×2).
 
 Thread
 ------
@@ -20,19 +21,21 @@ scene's planar path draped on the tissue (centre one radius above h along the no
 pass of each self-crossing lifted by one diameter over ±3 mm, so it rests on the lower one),
 then cut into ``n`` equal chords — the chain's 3D length is the thread's length exactly.
 Neighbouring links do not collide with each other; any two others do (a crossing's upper strand
-lies on the lower one and stays there). The far end is stitched to the tissue by a
-point-to-point constraint to the world whose force is bounded (``anchor_force``) when
-``anchored``. The tool does not touch the thread except through a grasp
-(:mod:`core.sim.grasp`): the jaws pass through it (a 0.15 mm capsule swept by a motor-driven jaw
-is not stable in a 1 ms step, and a jaw sweep would widen the grasp's capture far beyond the
-±1 mm that paper 002's trial offsets imply).
+lies on the lower one and stays there). The far end is stitched to the tissue (a
+point-to-point constraint to a static point, its force bounded by ``anchor_force``) when
+``anchored``. The tool touches the thread only through a grasp (:mod:`core.sim.grasp`): the
+jaws pass through it — a jaw sweeping the thread aside or inward would widen the grasp's capture
+far beyond the ±1 mm that paper 002's trial offsets (1 mm apart) imply.
 
-Physical parameters (:class:`~core.sim.scenes.ThreadSpec`): mass per length 0.02 kg/m (real
-sutures ≈ 1e-4 kg/m; scaled up for the solver — quasi-static motion on tissue does not depend on
-it, friction and weight scale together), Coulomb friction 0.8 with the tissue, rolling friction
-0.1 mm (a capsule would otherwise roll down a 14° slope), velocity damping 0.5 /s. Sleeping:
-every link may sleep (Bullet's island deactivation after 2 s below ``SLEEP_THRESHOLD``); a
-resting thread then costs nothing to step, and a grasp wakes it.
+Physical parameters (:class:`~core.sim.scenes.ThreadSpec`): 2 mm links (55 for 110 mm, 95 for
+190 mm); mass per length 0.02 kg/m (real sutures ≈ 1e-4 kg/m: scaled up for the solver;
+quasi-static motion on tissue does not depend on it, friction and weight scale together);
+isotropic link inertia m·l²/12 (a capsule's own axial inertia, 10⁻⁴ of that, lets the links spin
+up in the solver); Coulomb friction 0.8 with the tissue; rolling friction 0.1 mm (a capsule
+would otherwise roll down a 14° slope); velocity damping 0.5 /s. The World solves the chain's
+joints with ERP 0.9 (at Bullet's 0.2 a dragged chain lags ≈ v·dt/ERP per joint: 5 % stretch at
+10 mm/s; at 0.9, 0.25 %) and 15 solver iterations. Sleeping (:meth:`ThreadBody.update_sleep`):
+a thread at rest and not held is deactivated, and then costs nothing to step; a grasp wakes it.
 """
 
 from __future__ import annotations
@@ -199,9 +202,9 @@ class ThreadBody:
         self.radius = thread.diameter / 2
         pts = thread_rest_points(thread, tissue)
         self.n = len(pts) - 1
-        self.link_length = l = thread.length / self.n
-        col = pb.createCollisionShape(pb.GEOM_CAPSULE, radius=self.radius, height=l, physicsClientId=c)
-        m = thread.mass_per_length * l
+        self.link_length = seg = thread.length / self.n
+        col = pb.createCollisionShape(pb.GEOM_CAPSULE, radius=self.radius, height=seg, physicsClientId=c)
+        m = thread.mass_per_length * seg
         self.uids: list[int] = []
         for T in link_poses_from_points(pts):
             uid = pb.createMultiBody(m, col, -1, basePosition=T[:3, 3].tolist(),
@@ -209,7 +212,7 @@ class ThreadBody:
                                      useMaximalCoordinates=True, physicsClientId=c)
             # isotropic inertia m·l²/12: a capsule's own axial inertia (m·r²/2, 10⁻⁴ of it) lets the
             # links spin up in the solver; mass and inertia together (inertia alone gives NaN)
-            pb.changeDynamics(uid, -1, mass=m, localInertiaDiagonal=[m * l * l / 12] * 3,
+            pb.changeDynamics(uid, -1, mass=m, localInertiaDiagonal=[m * seg * seg / 12] * 3,
                               lateralFriction=thread.friction, rollingFriction=thread.rolling_friction,
                               spinningFriction=thread.rolling_friction, linearDamping=thread.damping,
                               angularDamping=thread.damping, activationState=pb.ACTIVATION_STATE_ENABLE_SLEEPING,
@@ -217,15 +220,15 @@ class ThreadBody:
             self.uids.append(uid)
         self.joints = []
         for a, b in zip(self.uids[:-1], self.uids[1:]):
-            self.joints.append(pb.createConstraint(a, -1, b, -1, pb.JOINT_POINT2POINT, [0, 0, 0], [0, 0, l / 2],
-                                                   [0, 0, -l / 2], physicsClientId=c))
+            self.joints.append(pb.createConstraint(a, -1, b, -1, pb.JOINT_POINT2POINT, [0, 0, 0], [0, 0, seg / 2],
+                                                   [0, 0, -seg / 2], physicsClientId=c))
             pb.setCollisionFilterPair(a, b, -1, -1, 0, physicsClientId=c)
         self.anchor: int | None = None
-        if thread.anchored:                   # a static point in the tissue (pybullet joins rigid bodies, not the world)
+        if thread.anchored:                   # to a static point (pybullet joins rigid bodies, not the world)
             stitch = pb.createMultiBody(0, -1, -1, basePosition=pts[-1].tolist(), useMaximalCoordinates=True,
                                         physicsClientId=c)
             self.anchor = pb.createConstraint(self.uids[-1], -1, stitch, -1, pb.JOINT_POINT2POINT, [0, 0, 0],
-                                              [0, 0, l / 2], [0, 0, 0], physicsClientId=c)
+                                              [0, 0, seg / 2], [0, 0, 0], physicsClientId=c)
             pb.changeConstraint(self.anchor, maxForce=thread.anchor_force, physicsClientId=c)
         self.anchor_point = pts[-1].copy()
         self.asleep = False

@@ -29,11 +29,15 @@ Thread bodies
 -------------
 * **Tissue**: a static textured height-field mesh (the thread U-Net's tissue kinds).
 * **Thread**: a chain of capsule links resting on it (one or two self-crossings possible), the
-  far end stitched; the tool passes through it, the jaws hold it by the grasp rule.
-* **PSM**, **ECM** as above; the PSM's workspace floor lies 1 mm below the tissue's lowest point
-  (the tissue itself stops the tool). Physics: the contact-breaking threshold is 1 mm (Bullet's
-  2 cm default makes every thread link a contact candidate of its neighbours) and the solver runs
-  ``thread.solver_iterations`` iterations.
+  far end stitched; the tool passes through it, the jaws hold it by the grasp rule
+  (:mod:`core.sim.grasp`, applied every control period); it sleeps when at rest.
+* **PSM**, **ECM** as above; the PSM's workspace floor lies 1 mm below the tissue's lowest point.
+  The clevis and shaft collide with the tissue, the jaw fingers sink into it (no collision: a
+  rigid static tissue clamps closing fingers open, and a tool stopped dead at the surface slides
+  sideways along its shaft). The wrist-yaw link gets an inertia (SimPSM leaves it at zero, so q6
+  never moves; the retraction worlds keep the arm as it was, for their recorded figures).
+  Physics: contact-breaking threshold 0.3 mm (Bullet's 2 cm default makes every link a contact
+  candidate of many triangles), joint ERP 0.9 and ``thread.solver_iterations`` iterations.
 
 Error model: ``world.psm.T_cam_base_estimate`` is the hand-eye calibration the executor plans
 with; it differs from the truth by a seeded Δ (retraction: ≈0.5°, 1–2 mm, see

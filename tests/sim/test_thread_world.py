@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from core.geometry.se3 import inv_T, transform_points
+from core.geometry.se3 import inv_T
 from core.planning.thread_grasp import grasp_pose
 from core.sim.render import StereoRenderer
 from core.sim.thread_body import tissue_height
