@@ -1,17 +1,24 @@
 """The simulator (pybullet, DIRECT mode) — the embedded default behind the robot protocol.
 
-Retraction (paper 003) modules:
-
-* :mod:`core.sim.scenes` — frozen, JSON-backed :class:`SceneSpec` (``scenes/<name>.json``:
-  ``flap-left``, ``flap-right``, ``flap-bottom``) and ``sample_flap_scene(rng)`` for training.
+* :mod:`core.sim.scenes` — frozen, JSON-backed :class:`SceneSpec` (``scenes/<name>.json``): the
+  gesture kind (``task``), the rig's robots, its objects (a flap, or a thread on tissue), the
+  calibration error model; ``sample_flap_scene(rng)`` for training the flap U-Net.
 * :mod:`core.sim.textures` — procedural tissue and laparoscopic textures from a seed.
 * :mod:`core.sim.bodies` — pure data: ``BodyVisual``, ``WorldState``, the hinged-flap geometry,
-  the PSM/ECM visuals, ``rest_state(spec)``.
+  the thread and tissue visuals, the PSM/ECM visuals, ``rest_state(spec)``.
 * :mod:`core.sim.render` — ``StereoRenderer``: its own client; renders a spec or a snapshot
-  into a ``StereoFrame`` (RGB pair, z-depth, segmentation).
+  into a ``StereoFrame`` (RGB pair, z-depth, segmentation; ``render_labelled`` adds the right
+  image's labels and the body seen at each pixel).
 * :mod:`core.sim.arms` — ``SimPSM``/``SimECM``: DH-built arms behind ``core.robots.base.Robot``,
   velocity-limited, clamped, with the hand-eye error model.
-* :mod:`core.sim.world` — ``World``: physics, the flap as a physical body, stepping at 5 ms.
+* :mod:`core.sim.world` — ``World``: physics stepping at 5 ms, the flap or the thread as a
+  physical body, ``world.robots`` by name.
+* Thread grasping (paper 002): :mod:`core.sim.thread_body` (tissue height field, the thread as a
+  chain of links), :mod:`core.sim.grasp` (the jaws hold a link they enclose),
+  :mod:`core.sim.thread_scenes` (seeded scene sampler, the six scene files),
+  :mod:`core.sim.calibration` (hand-eye and stereo errors as Table IV's E3),
+  :mod:`core.sim.thread_world_frames` (frames with ground truth for the thread U-Net),
+  :mod:`core.sim.thread_images` (the image generator the U-Net was trained on).
 
 Threading rule, in one line: one pybullet client per object, used by one thread; what crosses
 threads is ``world.snapshot()`` (frozen data), rendered by a ``StereoRenderer`` of that thread.

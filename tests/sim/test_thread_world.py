@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from core.geometry.se3 import inv_T
+from core.geometry.se3 import inv_T, transform_points
 from core.planning.thread_grasp import grasp_pose
 from core.sim.render import StereoRenderer
 from core.sim.thread_body import tissue_height
@@ -167,3 +167,20 @@ def _moved(T: np.ndarray, d: np.ndarray) -> np.ndarray:
     out = T.copy()
     out[:3, 3] += d
     return out
+
+
+def test_world_calibration_error_is_the_scene_setting_and_e3_follows_from_the_bodies():
+    from core.sim.calibration import draw_calibration_error, perceived_point, perfect_perception_e3
+
+    with World.from_scene(SCENE, seed=6) as w:
+        err = draw_calibration_error(w.spec)
+        assert w.spec.calibration.trial == 6
+        np.testing.assert_allclose(w.psm.T_cam_base_estimate, err.delta @ w.T_cam_psm_base_true(), atol=1e-12)
+        assert w.camera != w.camera_true and w.camera == err.perceived_camera(w.camera_true)
+        w.step(60)
+        assert w.render().camera == w.camera                               # perception is given the estimate
+        X = w.true_grasp_point()
+        e3 = w.grasp_point_error(perceived_point(X, w.camera_true, w.camera)[0])
+        assert e3 == pytest.approx(perfect_perception_e3(w.spec, 6), abs=3e-4)   # from the bodies ≈ as laid out
+        assert w.grasp_point_error(X) == pytest.approx(np.linalg.norm(
+            transform_points(inv_T(err.delta), X[None])[0] - X), abs=1e-9)
