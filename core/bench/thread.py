@@ -10,9 +10,21 @@ Table III) of each of curved / one-crossing / two-crossing × 110 / 190 mm:
 * ``length_error_mm_mean``: |length − truth| of the SSP reconstruction (Alg. 1) from the
   ground-truth masks, traced from a click 7 px from the true tip; ``length_error_mm_max_class``
   its worst class mean; ``naive_length_error_mm_mean``: the same-index pairing (Table III w/o);
-* ``detect_plan_ms_median``: both images segmented, traced, reconstructed and the grasp pose +
-  trial plan computed (median over the timed samples); without a model it is ``null`` and
-  ``trace_plan_ms_median`` (everything but segmentation) is given.
+* ``detect_plan_ms_median``: the fast path — both images segmented by the lean network
+  (``models/thread_unet_fast.pt``, bfloat16 where the CPU has it natively), traced,
+  reconstructed and the grasp pose + trial plan computed
+  (:func:`core.perception.thread_pipeline.detect_thread`; median over the timed samples, which
+  are spread over the six classes); ``detect_plan_ms_median_float32``: the same with the
+  shipped U-Net in float32 (the plain path), timed in the same loop, sample by sample, so that
+  ``fast_over_float32`` (the median of the per-sample ratios) compares the two under the same
+  load; ``cpu_load_1min`` is the load average seen. Without a model its figure is ``null``;
+  ``trace_plan_ms_median`` (everything but segmentation) is given either way.
+* ``fast_iou`` / ``fast_dice`` / ``fast_recall`` and ``fast_seg_mask_length_error_mm_mean``: the
+  fast path's network on the same images, beside the shipped one's.
+
+The report's ``env`` block names the CPU (model, the flags that decide the fast path: AVX2, FMA,
+AVX-512, AVX-512 BF16, AMX, VNNI), torch's CPU capability and threads, and whether bfloat16 runs
+natively.
 
 Details: per-class means, every thread's errors, length errors from the U-Net's masks, the
 reconstruction without SSP sampling (aligned pairs only), and the grasp axes' angles to the true
@@ -38,6 +50,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--timed", type=int, default=12, help="samples timed for the latency figure")
     parser.add_argument("--repeats", type=int, default=3, help="timed repeats per sample")
     parser.add_argument("--model", default=None, help="thread U-Net weights (default models/thread_unet.pt)")
+    parser.add_argument("--fast-model", default=None,
+                        help="the fast path's network (default models/thread_unet_fast.pt)")
 
 
 def _scores(pred: np.ndarray, gt: np.ndarray) -> dict[str, float]:
@@ -46,6 +60,31 @@ def _scores(pred: np.ndarray, gt: np.ndarray) -> dict[str, float]:
     return {"iou": inter / union if union else 1.0,
             "dice": 2 * inter / (np.count_nonzero(pred) + np.count_nonzero(gt)) if union else 1.0,
             "recall": inter / np.count_nonzero(gt)}
+
+
+def cpu_environment() -> dict:
+    """The CPU facts the fast path depends on (Linux /proc/cpuinfo where readable)."""
+    import platform
+
+    import torch
+
+    from core.perception.thread_seg import native_bfloat16
+
+    model, flags = platform.processor(), set()
+    try:
+        for line in open("/proc/cpuinfo", encoding="utf-8"):
+            if line.startswith("model name") and model in ("", platform.processor()):
+                model = line.split(":", 1)[1].strip()
+            elif line.startswith("flags"):
+                flags = set(line.split(":", 1)[1].split())
+                break
+    except OSError:
+        pass
+    wanted = ("avx2", "fma", "f16c", "avx512f", "avx512_bf16", "avx512_vnni", "avx_vnni", "amx_bf16", "amx_int8",
+              "amx_tile")
+    return {"cpu_model": model, "cpu_flags": {f: f in flags for f in wanted},
+            "torch": torch.__version__, "torch_cpu_capability": torch.backends.cpu.get_cpu_capability(),
+            "torch_threads": torch.get_num_threads(), "native_bfloat16": native_bfloat16()}
 
 
 def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
@@ -61,16 +100,30 @@ def run(args) -> int:
     from core.sim.thread_images import HELD_OUT_SEED_START, render_thread_sample
     from core.tools.thread3d import detect_and_plan
 
+    import json
+    import os
+    from pathlib import Path
+
+    from core.bench.common import environment
+    from core.geometry.camera import StereoFrame
+    from core.perception.thread_pipeline import ThreadDetection, detect_thread
+
     torch.set_num_threads(2)
-    segmenter, missing = None, []
+    segmenter, fast, plain, missing = None, None, None, []
+    from core.perception.thread_seg import DEFAULT_MODEL, FAST_MODEL, load_thread_segmenter
     try:
-        from core.perception.thread_seg import DEFAULT_MODEL, load_thread_segmenter
         segmenter = load_thread_segmenter(args.model or DEFAULT_MODEL)
-    except (ImportError, FileNotFoundError) as e:
+        plain = load_thread_segmenter(args.model or DEFAULT_MODEL, precision="float32")
+    except FileNotFoundError as e:
         missing.append(f"thread U-Net: {e}")
+    try:
+        fast = load_thread_segmenter(args.fast_model or FAST_MODEL)
+    except FileNotFoundError as e:
+        missing.append(f"fast-path network: {e}")
+    load = [os.getloadavg()[0]]
 
     aligned_only = replace(SSPConfig(), n_samples=1, sigma=0.0, TS=0.006)
-    rows, seg_scores, timed = [], [], []
+    rows, seg_scores, fast_scores, samples = [], [], [], []
     jobs = [(shape, L, HELD_OUT_SEED_START + SEED_OFFSET + i) for shape, L in CLASSES for i in range(args.per_class)]
     for shape, L, seed in progress(jobs, desc="thread bench"):
         s = render_thread_sample(seed, shape=shape, length=L)
@@ -104,27 +157,48 @@ def run(args) -> int:
                 row["seg_error_mm"] = (d.thread.length - s.length) * 1e3
             except ValueError as e:
                 row["seg_failure"] = str(e)
+        if fast is not None:
+            fl, fr = fast(s.left), fast(s.right)
+            sc = [_scores(fl, s.mask_left), _scores(fr, s.mask_right)]
+            fast_scores += sc
+            row["fast_seg_iou"] = float(np.mean([x["iou"] for x in sc]))
+            try:
+                d = detect_and_plan(None, None, cam, click, masks=(fl, fr), seed=seed)
+                row["fast_seg_error_mm"] = (d.thread.length - s.length) * 1e3
+            except ValueError as e:
+                row["fast_seg_failure"] = str(e)
         rows.append(row)
-        if len(timed) < args.timed and "failure" not in row:
-            timed.append(s)
+        if "failure" not in row:
+            samples.append(s)
+    load.append(os.getloadavg()[0])
+    # the timed samples: spread evenly over the list (all six classes), not its first rows
+    step = max(len(samples) / max(args.timed, 1), 1.0)
+    timed = [samples[int(i * step)] for i in range(min(args.timed, len(samples)))]
 
-    # latency: the whole detect → plan on a stereo pair (both images segmented when a model exists)
-    lat, lat_noseg, stages = [], [], {}
+    # latency: the whole detect → plan on a stereo pair, the fast path and the plain float32 one
+    # interleaved sample by sample (the same load for both)
+    lat = {"fast": [], "float32": []}
+    ratios, lat_noseg, stages = [], [], {"fast": {}, "float32": {}}
+    paths = [(k, seg) for k, seg in (("fast", fast), ("float32", plain)) if seg is not None]
     for s in progress(timed, desc="timing"):
         click = s.tip_left + np.array([5.0, -5.0])
+        frame = StereoFrame(left=s.left, right=s.right, camera=s.camera)
         for _ in range(args.repeats):
             t0 = time.perf_counter()
-            d = detect_and_plan(None, None, s.camera, click, masks=(s.mask_left, s.mask_right), seed=0)
+            detect_and_plan(None, None, s.camera, click, masks=(s.mask_left, s.mask_right), seed=0)
             lat_noseg.append((time.perf_counter() - t0) * 1e3)
-            if segmenter is not None:
+            here = {}
+            for name, seg in paths:
                 t0 = time.perf_counter()
-                try:
-                    d = detect_and_plan(s.left, s.right, s.camera, click, segmenter=segmenter, seed=0)
-                except ValueError:
-                    d = None
-                lat.append((time.perf_counter() - t0) * 1e3)
-            for k, v in (d.timings_ms.items() if d is not None else ()):
-                stages.setdefault(k, []).append(v)
+                d = detect_thread(frame, click, seg)
+                here[name] = (time.perf_counter() - t0) * 1e3
+                lat[name].append(here[name])
+                if isinstance(d, ThreadDetection):
+                    for k, v in d.timings_ms.items():
+                        stages[name].setdefault(k, []).append(v)
+            if len(here) == 2:
+                ratios.append(here["fast"] / here["float32"])
+        load.append(os.getloadavg()[0])
 
     def mean_abs(key, sel=lambda r: True):
         v = [abs(r[key]) for r in rows if key in r and sel(r)]
@@ -145,15 +219,30 @@ def run(args) -> int:
         "length_error_mm_mean": mean_abs("error_mm"),
         "length_error_mm_max_class": max(class_means) if class_means else None,
         "naive_length_error_mm_mean": mean_abs("naive_error_mm"),
-        "detect_plan_ms_median": median(lat) if lat else None,
+        "detect_plan_ms_median": median(lat["fast"]) if lat["fast"] else None,
+        "detect_plan_ms_median_float32": median(lat["float32"]) if lat["float32"] else None,
+        "fast_over_float32": median(ratios) if ratios else None,
         "trace_plan_ms_median": median(lat_noseg) if lat_noseg else None,
+        "cpu_load_1min": float(np.median(load)),
+        "fast_iou": float(np.mean([x["iou"] for x in fast_scores])) if fast_scores else None,
+        "fast_dice": float(np.mean([x["dice"] for x in fast_scores])) if fast_scores else None,
+        "fast_recall": float(np.mean([x["recall"] for x in fast_scores])) if fast_scores else None,
+        "seg_mask_length_error_mm_mean": mean_abs("seg_error_mm"),
+        "fast_seg_mask_length_error_mm_mean": mean_abs("fast_seg_error_mm"),
         "threads": len(rows),
         "failures": n_fail,
     }
     details = {
         "per_class": per_class,
-        "stage_ms_median": {k: median(v) for k, v in stages.items()},
-        "cpu_load_1min": float(__import__("os").getloadavg()[0]),
+        "stage_ms_median": {name: {k: median(v) for k, v in st.items()} for name, st in stages.items()},
+        "cpu_load_1min_samples": load,
+        "timed_samples": [f"{s.shape} {s.length * 1e3:.0f} mm seed {s.seed}" for s in timed],
+        "repeats": args.repeats,
+        "fast_seg_mask_failures": sum(1 for r in rows if "fast_seg_failure" in r),
+        "float32_segmenter": None if plain is None else str(args.model or DEFAULT_MODEL),
+        "fast_segmenter": None if fast is None else {"path": str(args.fast_model or FAST_MODEL),
+                                                     "dtype": str(fast.dtype)},
+        "shipped_segmenter_dtype": None if segmenter is None else str(segmenter.dtype),
         "aligned_only_length_error_mm_mean": mean_abs("aligned_only_error_mm"),
         "seg_mask_length_error_mm_mean": mean_abs("seg_error_mm"),
         "seg_mask_failures": sum(1 for r in rows if "seg_failure" in r),
@@ -167,5 +256,10 @@ def run(args) -> int:
         "threads": rows,
         "units": "mm, degrees, ms (report units)",
     }
-    report("thread", summary, details, args.json)
+    out = report("thread", summary, details, None)
+    if args.json:
+        out["env"] = {**environment(), **cpu_environment()}
+        path = Path(args.json)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(out, indent=2, default=float))
     return 0

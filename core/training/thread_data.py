@@ -70,6 +70,39 @@ def load_image(seed: int, *, labelled: bool, cache: Path = DEFAULT_CACHE, low_co
     return s.left, (s.mask_left if labelled else None)
 
 
+_SAMPLE_ARRAYS = ("left", "right", "mask_left", "mask_right", "curve", "normals", "tip_left", "tip_right",
+                  "index_left", "index_right", "crossings")
+
+
+def load_sim_frame(seed: int, *, cache: Path = DEFAULT_CACHE):
+    """The pybullet thread world's frame of ``seed`` with its ground truth
+    (:func:`core.sim.thread_world_frames.render_thread_frame`: a
+    :class:`~core.sim.thread_images.ThreadSample`), rendered once and cached (``sim/SEED.npz``)."""
+    from core.geometry.camera import StereoCameraModel
+    from core.sim.thread_images import ThreadSample
+
+    path = Path(cache) / "sim" / f"{int(seed)}.npz"
+    if path.exists():
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in _SAMPLE_ARRAYS}
+            meta = {k: z[k].item() for k in ("seed", "shape", "length", "diameter", "tissue")}
+            cam = StereoCameraModel(**{k: z["camera_" + k].item() for k in
+                                       ("width", "height", "fx", "fy", "cx", "cy", "baseline")})
+            distractors = tuple(str(x) for x in z["distractors"])
+        return ThreadSample(camera=cam, distractors=distractors, **arrays, **meta)
+    from core.sim.thread_world_frames import render_thread_frame
+
+    s = render_thread_frame(int(seed))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{seed}.{os.getpid()}.npz")
+    np.savez_compressed(tmp, **{k: getattr(s, k) for k in _SAMPLE_ARRAYS},
+                        **{k: np.array(getattr(s, k)) for k in ("seed", "shape", "length", "diameter", "tissue")},
+                        **{"camera_" + k: np.array(v) for k, v in s.camera.to_dict().items()},
+                        distractors=np.array(s.distractors, dtype=str))
+    os.replace(tmp, path)
+    return s
+
+
 def parse_tissues(text: str | None) -> tuple[str, ...] | None:
     """``"mucosa,muscle"`` → ``("mucosa", "muscle")``; None or ``""`` → None (all kinds)."""
     if not text:

@@ -8,6 +8,15 @@ wide, sub-pixel boundary placement dominates IoU; ``precision_1px`` / ``recall_1
 also count a pixel as right when it lies within one pixel (8-neighbourhood) of the other mask —
 how usable a mask is for tracing, reported beside (never instead of) the strict figures.
 
+``--sim``: the images are frames of the pybullet thread world instead
+(:func:`core.sim.thread_world_frames.render_thread_frame`: the thread as a chain of links on the
+tissue, rendered by the world's endoscope, ground truth from the bodies; cached under
+``datasets/thread/sim/``), and besides the left views' IoU, Dice and recall the report gives the
+3D length error of the whole perception of the gesture on each frame
+(:func:`core.perception.thread_pipeline.detect_thread` with this model, from a click 7 px from the
+true tip): ``length_error_mm_mean`` / ``_max`` over the frames it did not refuse, and
+``refusals`` with each reason in the details.
+
 ``--frangi``: the baseline of Table I, scikit-image's Frangi vesselness on the grey image,
 both ridge polarities (threads are dark or light), σ ∈ {0.5, 1, 1.5, 2, 3} px, normalised by its
 maximum in each image and cut at a threshold chosen to maximise the mean IoU on 20 *training*
@@ -38,6 +47,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--tissues", default=None,
                         help="comma-separated background kinds (mucosa, muscle, fat, phantom) of the held-out images "
                              "(default: all, as drawn)")
+    parser.add_argument("--sim", action="store_true",
+                        help="score frames of the pybullet thread world (and the 3D length error of detect_thread "
+                             "on them) instead of the generator's images")
     parser.add_argument("--grey", action="store_true",
                         help="the same seeds grey on grey with a 0.10–0.15 mm thread (1–2 px, the resolution limit)")
     parser.add_argument("--frangi", action="store_true", help="also evaluate the Frangi-filter baseline")
@@ -145,6 +157,42 @@ def evaluate(segment, seeds: list[int], cache: Path, desc: str, tissues: tuple[s
     return summarise(scores), scores
 
 
+def evaluate_sim(seg, seeds: list[int], cache: Path) -> tuple[dict, list[dict]]:
+    """Left-view IoU / Dice / recall and the 3D length error of :func:`detect_thread` on
+    simulator frames (see the module docstring)."""
+    from core.geometry.camera import StereoFrame
+    from core.perception.thread_pipeline import ThreadRefusal, detect_thread
+
+    scores, rows = [], []
+    for seed in progress(seeds, desc="eval thread --sim"):
+        s = thread_data.load_sim_frame(seed, cache=cache)
+        sc = mask_scores(seg(s.left), s.mask_left)
+        right = mask_scores(seg(s.right), s.mask_right)
+        d = detect_thread(StereoFrame(left=s.left, right=s.right, camera=s.camera),
+                          s.tip_left + np.array([5.0, -5.0]), seg)
+        row = {"seed": seed, "shape": s.shape, "length_mm": s.length * 1e3, "tissue": s.tissue,
+               "right_iou": right["iou"], "right_dice": right["dice"], "right_recall": right["recall"], **sc}
+        if isinstance(d, ThreadRefusal):
+            row["refusal"] = f"{d.stage}: {d.reason}"
+        else:
+            row["length_error_mm"] = (d.thread.length - s.length) * 1e3
+            row["detect_plan_ms"] = d.timings_ms["total"]
+        scores.append(sc)
+        rows.append(row)
+    summary = summarise(scores)
+    err = np.abs([r["length_error_mm"] for r in rows if "length_error_mm" in r])
+    summary.update({
+        "right_iou": float(np.mean([r["right_iou"] for r in rows])),
+        "right_dice": float(np.mean([r["right_dice"] for r in rows])),
+        "right_recall": float(np.mean([r["right_recall"] for r in rows])),
+        "length_error_mm_mean": float(err.mean()) if len(err) else None,
+        "length_error_mm_median": float(np.median(err)) if len(err) else None,
+        "length_error_mm_max": float(err.max()) if len(err) else None,
+        "refusals": sum(1 for r in rows if "refusal" in r),
+    })
+    return summary, rows
+
+
 def run(args) -> int:
     import torch
 
@@ -159,6 +207,15 @@ def run(args) -> int:
     cache = Path(args.cache)
     seeds = list(range(args.seed, args.seed + args.images))
     seg = load_thread_segmenter(args.model)
+    if args.sim:
+        if tissues or args.grey or args.frangi:
+            raise ValueError("--sim frames come as the world renders them: no --tissues, --grey or --frangi")
+        summary, per_image = evaluate_sim(seg, seeds, cache)
+        report("thread segmentation (simulator frames)", summary,
+               {"model": str(args.model), "metadata": seg.metadata, "seeds": f"{seeds[0]}…{seeds[-1]}",
+                "frames": "core.sim.thread_world_frames.render_thread_frame(seed)", "click_offset_px": 7.07,
+                "units": "mm (report units)", "per_image": per_image}, args.json)
+        return 0
     summary, per_image = evaluate(seg, seeds, cache, "eval thread", tissues, grey=args.grey)
     details = {"model": str(args.model), "metadata": seg.metadata, "seeds": f"{seeds[0]}…{seeds[-1]}",
                "tissues": list(tissues) if tissues else "all", "grey": args.grey,

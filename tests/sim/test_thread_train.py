@@ -39,6 +39,29 @@ def test_a_tiny_run_fits_its_labelled_crops_and_chooses_postprocessing_on_valida
     assert log["final_losses"]["L_S"] < 0.9 * log["first_losses"]["L_S"]
 
 
+def test_a_tiny_distillation_of_a_pixel_shuffle_network_learns_its_teacher_and_loads(tmp_path):
+    """--distill + --space-to-depth 2: the lean network learns the teacher's masks (its distillation
+    loss falls), is saved with its block factor, and loads as a full-resolution segmenter."""
+    teacher = tmp_path / "teacher.pt"
+    base = ["train", "thread", "--labelled", "2", "--unlabelled", "2", "--batch", "2", "--crop", "64",
+            "--depth", "3", "--validation", "0", "--cache", str(tmp_path / "cache")]
+    assert main([*base, "--steps", "60", "--lr", "0.01", "--out", str(teacher)]) == 0
+    out = tmp_path / "fast.pt"
+    assert main([*base, "--steps", "150", "--lr", "0.01", "--distill", str(teacher), "--space-to-depth", "2",
+                 "--grey", "1", "--out", str(out)]) == 0
+    log = json.loads(out.with_suffix(".train.json").read_text())
+    meta = log["metadata"]
+    assert meta["space_to_depth"] == 2 and meta["distill"] == str(teacher) and len(meta["distill_sha256"]) == 64
+    assert meta["labelled"].endswith("plus 2 of them grey on grey with a 1–2 px thread")
+    assert log["final_losses"]["L_distill"] < 0.8 * log["first_losses"]["L_distill"]
+    seg = load_thread_segmenter(out)
+    assert type(seg.model).__name__ == "PixelShuffleUNet" and seg.model.multiple == 16
+    img = np.zeros((100, 130, 3), np.uint8)
+    assert seg(img).shape == (100, 130)
+    with pytest.raises(ValueError, match="trained by distillation"):
+        main([*base, "--steps", "1", "--space-to-depth", "2", "--out", str(tmp_path / "y.pt")])
+
+
 @pytest.mark.parametrize("argv, message", [
     (["--labelled", "0"], "--labelled must be ≥ 1"),
     (["--crop", "60", "--depth", "4"], "multiple of 2\\*\\*depth"),
