@@ -61,11 +61,36 @@ DEFAULT_GRASP = GraspConfig(l_res=0.017, n_depths=6, lateral_offsets=(0.0, 0.001
 TRIAL_ORDERS = ("lateral-major", "depth-major")
 
 
-def tip_pose(T_r_e: np.ndarray) -> np.ndarray:
-    """The PSM tip-frame pose of an end-effector pose ʳT_e of paper 002 (same origin)."""
+#: the jaws turned half a turn about their own axis (tip z): the same grasp, the two jaws swapped
+R_FLIP = np.diag([-1.0, -1.0, 1.0])
+
+
+def tip_pose(T_r_e: np.ndarray, flip: bool = False) -> np.ndarray:
+    """The PSM tip-frame pose of an end-effector pose ʳT_e of paper 002 (same origin), turned half
+    a turn about the jaws' axis when ``flip`` (the jaws are symmetric: the same grasp)."""
     T = np.array(T_r_e, dtype=float)
-    T[:3, :3] = T[:3, :3] @ R_E_TIP
+    T[:3, :3] = T[:3, :3] @ R_E_TIP @ (R_FLIP if flip else np.eye(3))
     return T
+
+
+def choose_jaw_flip(kin: Any, T_r_e: np.ndarray) -> bool:
+    """Whether to command the grasp pose turned half a turn about the jaws' axis: the one of the two
+    equivalent poses within the joint limits whose tool roll (PSM joint 4) is nearer 0, so that the
+    streamed motions stay clear of the roll's ±π wrap of the closed-form IK (near it successive
+    setpoints alternate between +π and −π and the roll joint chases them round). No kinematics:
+    no flip."""
+    if kin is None or not hasattr(kin, "solve"):
+        return False
+    best, key_best = False, None
+    for flip in (False, True):
+        try:
+            sol = kin.solve(tip_pose(T_r_e, flip))
+        except ValueError:
+            continue
+        key = (not sol.within_limits, abs(float(sol.q[3])))
+        if key_best is None or key < key_best:
+            best, key_best = flip, key
+    return best
 
 
 # ----------------------------------------------------------------------------- settings
@@ -81,7 +106,9 @@ class ExecutionConfig:
     target, or ``settle_timeout`` after the last setpoint (a descent stopped by the tissue goes
     on to close there). ``clamp_tolerance``: a command the joint limits move by more than this
     is out of reach. The pull-up stops ``min_camera_distance`` in front of the camera and inside
-    the left image cropped by ``crop`` on each side.
+    the left image cropped by ``crop`` on each side. A trial's descent that ends more than
+    ``blocked_tolerance`` short of its target was stopped by the tissue: the thread, which rests
+    on it, is not deeper, so the deeper trials at that lateral offset are skipped.
     """
 
     speed: float = 0.06
@@ -96,11 +123,12 @@ class ExecutionConfig:
     clamp_tolerance: float = 0.002
     min_camera_distance: float = 0.04
     crop: float = 0.05
+    blocked_tolerance: float = 0.002
 
     def __post_init__(self) -> None:
         for name in ("speed", "pull_speed", "angular_speed", "jaw_open", "jaw_tolerance", "jaw_timeout",
                      "position_tolerance", "angle_tolerance", "settle_timeout", "clamp_tolerance",
-                     "min_camera_distance"):
+                     "min_camera_distance", "blocked_tolerance"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)!r}")
         if not 0 <= self.crop < 0.5:
@@ -260,6 +288,7 @@ class ThreadGraspPlan:
     grasp: GraspConfig
     trial_order: str
     camera: dict                       #: the camera model perception used
+    jaw_flip: bool = False             #: command the poses turned half a turn about the jaws' axis
     digest: str = ""
 
     def __post_init__(self) -> None:
@@ -284,7 +313,7 @@ class ThreadGraspPlan:
             for T in (t.T_close, t.T_pulled, t.T_transverse):
                 h.update(np.round(np.asarray(T, dtype=np.float64), 9).tobytes())
         h.update(repr(sorted((k, repr(v)) for k, v in vars(self.grasp).items())).encode())
-        h.update(self.trial_order.encode())
+        h.update(self.trial_order.encode() + (b"flip" if self.jaw_flip else b"-"))
         h.update(repr(sorted(self.camera.items())).encode())
         return h.hexdigest()[:16]
 
@@ -299,6 +328,10 @@ class ThreadGraspPlan:
         T = np.asarray(T_r_e, dtype=float)
         p = T[:3, 3] + 0.5 * self.grasp.l_jaw * T[:3, 1]
         return transform_points(self.T_c_r, p[None])[0]
+
+    def tip(self, T_r_e: np.ndarray) -> np.ndarray:
+        """The tip pose the robot is commanded for an end-effector pose of the plan."""
+        return tip_pose(T_r_e, self.jaw_flip)
 
     @property
     def simi_threshold(self) -> float:
@@ -319,7 +352,7 @@ class ThreadGraspPlan:
                         "depth_m": round(t.depth, 6), "T_base_e_close": lst(t.T_close),
                         "T_base_e_pulled": lst(t.T_pulled), "T_base_e_transverse": lst(t.T_transverse)}
                        for t in self.trials],
-            "trial_order": self.trial_order, "simi_threshold": self.simi_threshold,
+            "trial_order": self.trial_order, "simi_threshold": self.simi_threshold, "jaw_flip": bool(self.jaw_flip),
             "T_cam_exit": lst(self.T_c_ex), "r_ex_m": round(float(self.r_ex), 6), "rho_rad": round(float(self.rho), 6),
             "deploy_cam_m": lst(self.deploy_cam), "deploy_base_m": lst(self.deploy_r),
             "deploy_radius_m": lst(self.deploy_radius), "thread_length_m": round(float(self.thread_length), 6),
@@ -395,8 +428,9 @@ class ThreadGraspPlan:
 
 
 def make_plan(detection: Any, click_uv: Any, camera: Any, *, grasp: GraspConfig, trial_order: str,
-              execution: ExecutionConfig) -> ThreadGraspPlan:
-    """The plan from a detection (its grasp pose and Alg. 2 trial plan through ʳT_c)."""
+              execution: ExecutionConfig, kin: Any = None) -> ThreadGraspPlan:
+    """The plan from a detection (its grasp pose and Alg. 2 trial plan through ʳT_c); ``kin``: the
+    robot's kinematics, for :func:`choose_jaw_flip`."""
     tp: GraspTrialPlan = detection.plan
     g = tp.grasp
     deploy_cam, radius = deployment_targets(tp.T_c_ex, tp.r_ex, tp.rho, camera, l_jaw=grasp.l_jaw,
@@ -410,7 +444,7 @@ def make_plan(detection: Any, click_uv: Any, camera: Any, *, grasp: GraspConfig,
         trials=order_trials(tp, trial_order), T_c_ex=tp.T_c_ex, r_ex=float(tp.r_ex), rho=float(tp.rho),
         deploy_cam=deploy_cam, deploy_r=deploy_r, deploy_radius=radius,
         thread_length=float(np.linalg.norm(np.diff(detection.thread.points, axis=0), axis=1).sum()),
-        grasp=grasp, trial_order=trial_order,
+        grasp=grasp, trial_order=trial_order, jaw_flip=choose_jaw_flip(kin, tp.T_r_pre),
         camera=camera.to_dict() if hasattr(camera, "to_dict") else {})
 
 
@@ -545,19 +579,19 @@ class Motions:
 
 def approach_executor(plan: ThreadGraspPlan, cfg: ExecutionConfig) -> Motions:
     """Alg. 2 line 5: to (ʳR_e, ʳP̄_e), opening the jaws on the way (line 9's opening for trial 1)."""
-    return Motions([("jaw_and_move", cfg.jaw_open, tip_pose(plan.T_r_pre))], cfg, "approach", strict=True)
+    return Motions([("jaw_and_move", cfg.jaw_open, plan.tip(plan.T_r_pre))], cfg, "approach", strict=True)
 
 
 def trial_executor(plan: ThreadGraspPlan, trial: Trial, cfg: ExecutionConfig) -> Motions:
     """Alg. 2 lines 9–10: jaws open → the trial's position → ACTION 1 (close) → 2 (pull up) → 3 (transverse)."""
-    return Motions([("jaw", cfg.jaw_open), ("move", tip_pose(trial.T_close)), ("jaw", 0.0),
-                    ("move", tip_pose(trial.T_pulled)), ("move", tip_pose(trial.T_transverse))], cfg,
+    return Motions([("jaw", cfg.jaw_open), ("move", plan.tip(trial.T_close)), ("jaw", 0.0),
+                    ("move", plan.tip(trial.T_pulled)), ("move", plan.tip(trial.T_transverse))], cfg,
                    f"trial {trial.index}")
 
 
 def return_executor(plan: ThreadGraspPlan, trial: Trial, cfg: ExecutionConfig) -> Motions:
     """ACTION 4: back to (ʳR_e, ʳP̄_e), the jaws opening on the way (the next trial's line 9)."""
-    return Motions([("jaw_and_move", cfg.jaw_open, tip_pose(plan.T_r_pre))], cfg, f"return {trial.index}")
+    return Motions([("jaw_and_move", cfg.jaw_open, plan.tip(plan.T_r_pre))], cfg, f"return {trial.index}")
 
 
 class PullUpExecutor:
@@ -663,7 +697,8 @@ class Detected:
 class ThreadGraspGesture:
     """Paper 002's suture-thread grasping on the dVRK PSM (``psm1``), as a program the supervisor drives.
 
-    ``model_path``: the thread U-Net (default ``models/thread_unet.pt``); ``perception``: a
+    ``model_path``: the thread U-Net (default ``models/thread_unet_fast.pt`` where it is shipped, else
+    ``models/thread_unet.pt``); ``perception``: a
     :class:`Perception` in its place (tests); ``grasp``: the plan's
     :class:`~core.planning.thread_grasp.GraspConfig` (default :data:`DEFAULT_GRASP`);
     ``trial_order``: :data:`TRIAL_ORDERS`; ``execution``: :class:`ExecutionConfig`.
@@ -680,9 +715,11 @@ class ThreadGraspGesture:
         self.grasp, self.trial_order, self.execution = grasp, trial_order, execution
         self.model_path: Path | None = None
         if perception is None:
-            from core.perception.thread_seg import DEFAULT_MODEL, load_thread_segmenter
+            from core.perception.thread_seg import DEFAULT_MODEL, FAST_MODEL, load_thread_segmenter
 
-            self.model_path = Path(model_path) if model_path is not None else DEFAULT_MODEL
+            if model_path is None:                             # the fast path's network where it is shipped
+                model_path = FAST_MODEL if FAST_MODEL.exists() else DEFAULT_MODEL
+            self.model_path = Path(model_path)
             perception = ThreadPerception(load_thread_segmenter(self.model_path), grasp, seed)
         self.perception = perception
 
@@ -691,7 +728,7 @@ class ThreadGraspGesture:
         return {} if self.model_path is None else {"thread_unet": model_version(self.model_path)}
 
     # jobs for the perception worker
-    def _detect_job(self, click: tuple[float, float], T_r_c: np.ndarray):
+    def _detect_job(self, click: tuple[float, float], T_r_c: np.ndarray, kin: Any = None):
         def job(ctx: PerceiveContext) -> Detected:
             t0 = time.perf_counter()
             frame = ctx.render()
@@ -704,7 +741,7 @@ class ThreadGraspGesture:
                 return Detected(plan=None, refusal=det, frame=frame, detection=None, reference=None, timings_ms=timings)
             try:
                 plan = make_plan(det, click, frame.camera, grasp=self.grasp, trial_order=self.trial_order,
-                                 execution=self.execution)
+                                 execution=self.execution, kin=kin)
             except ValueError as e:
                 return Detected(plan=None, refusal=Refusal(reason=f"no grasp plan: {e}", stage="plan"), frame=frame,
                                 detection=det, reference=None, timings_ms=timings)
@@ -735,7 +772,7 @@ class ThreadGraspGesture:
             inp = yield self._ask()
             click = (float(inp.value[0]), float(inp.value[1]))
             t_click = float(getattr(rig, "time", inp.t))
-            res: Detected = yield Perceive(self._detect_job(click, T_r_c),
+            res: Detected = yield Perceive(self._detect_job(click, T_r_c, getattr(robot, "kin", None)),
                                            "perceiving: rendering, thread U-Net on both images, tracing from the click, "
                                            "3D thread, grasp pose, trials")
             if res.plan is not None:
@@ -768,7 +805,10 @@ class ThreadGraspGesture:
         r = yield Run("approach", approach_executor(plan, ex))
         if not r.done:
             return Outcome("failed", f"step 'approach' failed: {r.reason}")
+        blocked: dict[float, int] = {}                         # lateral → the depth the tissue stopped
         for trial in plan.trials:
+            if trial.lateral in blocked and trial.n_inc > blocked[trial.lateral]:
+                continue                                       # below the tissue surface: cannot hold the thread
             motions = trial_executor(plan, trial, ex)
             r = yield Run(f"trial-{trial.index}", motions)
             if not r.done:
@@ -776,7 +816,8 @@ class ThreadGraspGesture:
             m["trials"] += 1
             data = {"index": trial.index, "n_inc": trial.n_inc, "depth_mm": trial.depth * 1e3,
                     "lateral_mm": trial.lateral * 1e3, "simi_threshold": plan.simi_threshold,
-                    "residual_mm": [round(e * 1e3, 3) for e in motions.reached]}
+                    "residual_mm": [round(e * 1e3, 3) for e in motions.reached],
+                    "blocked": bool(motions.reached and motions.reached[0] > ex.blocked_tolerance)}
             if motions.unreachable:                            # no grasp was tried: nothing to check
                 yield Record("trial", {**data, "grasped": False, "skipped": motions.unreachable,
                                        "truth": _truth(rig, plan.X_g, self.grasp.grasp_distance)})
@@ -794,12 +835,19 @@ class ThreadGraspGesture:
                              grasp_time_s=float(getattr(rig, "time", 0.0)) - t_click,
                              held_at_confirmation=truth.get("held"))
                     break
+            if motions.reached and motions.reached[0] > ex.blocked_tolerance:
+                blocked[trial.lateral] = trial.n_inc
+                yield Record("message", {"message": f"trial {trial.index}: the tissue stopped the descent "
+                                                    f"{motions.reached[0] * 1e3:.1f} mm short; the deeper trials at "
+                                                    f"{trial.lateral * 1e3:+.0f} mm are skipped"})
             r = yield Run(f"return-{trial.index}", return_executor(plan, trial, ex))
             if not r.done:
                 return Outcome("failed", f"step 'return {trial.index}' failed: {r.reason}")
         if not m["grasped"]:                                   # Alg. 2 line 22: "Grasping Fail"
-            return Outcome("failed", f"all {len(plan.trials)} trials failed: the thread was not grasped "
-                                     f"(SIMI above {plan.simi_threshold:.2f} after every trial)")
+            skipped = len(plan.trials) - m["trials"]
+            below = f"; {skipped} below the tissue surface were skipped" if skipped else ""
+            return Outcome("failed", f"all {len(plan.trials)} trials failed: the thread was not grasped (SIMI above "
+                                     f"{plan.simi_threshold:.2f} after each of the {m['trials']} tried{below})")
         pull = PullUpExecutor(plan, ex)
         r = yield Run("pull-up", pull)
         m.update(pull_up_target=pull.target_index + 1 if pull.target_index is not None else None,
@@ -825,4 +873,5 @@ class ThreadGraspGesture:
 __all__ = ["ThreadGraspGesture", "ThreadGraspPlan", "ThreadPerception", "Perception", "Refusal", "SimiCheck", "Trial",
            "ExecutionConfig", "DEFAULT_GRASP", "TRIAL_ORDERS", "order_trials", "deployment_targets", "make_plan",
            "steps", "Motions", "PullUpExecutor", "approach_executor", "trial_executor", "return_executor", "tip_pose",
+           "choose_jaw_flip", "R_FLIP",
            "R_E_TIP"]

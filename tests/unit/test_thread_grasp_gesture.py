@@ -198,7 +198,7 @@ def test_a_depth_error_costs_trials_and_a_lateral_one_moves_to_the_next_offset()
 def test_all_trials_failing_ends_the_session_failed_with_that_reason():
     sup, rig, _, events = session(error=(0.0, 0.005, 0.0), grasp=SMALL)     # 5 mm across: beyond every l_i
     snap = run(sup, rig)
-    assert snap.outcome == "failed" and snap.message.startswith("all 9 trials failed")
+    assert snap.outcome == "failed" and snap.message.startswith("all 9 trials failed"), snap.message
     assert len(trials(events)) == 9 and not any(t["grasped"] for t in trials(events))
     assert not any(t["truth"]["held"] for t in trials(events))
     steps = {s["id"]: s["state"] for s in snap.steps}
