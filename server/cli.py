@@ -24,6 +24,7 @@ COMMANDS: dict[tuple[str, ...], tuple[str, str]] = {
     ("bench", "needle-planner"): ("core.bench.needle_planner", "needle path optimiser vs brute force"),
     ("bench", "needle-pose"): ("core.bench.needle_pose", "marker-based needle pose RMSE"),
     ("bench", "thread"): ("core.bench.thread", "thread segmentation, 3D length error, latency"),
+    ("bench", "grasp"): ("core.bench.grasp", "whole thread grasps in simulation (paper 002 Table IV)"),
 }
 
 

@@ -73,7 +73,12 @@ def run_trial(gesture, seed: int, *, click_px: float = 10.0, clicks: int = 3, ma
             made.append(tip + click_offset(seed * 8 + len(made), click_px))
             return tuple(float(x) for x in made[-1])
 
-        snap = run_session(sup, ScriptedSurgeon(click=click), max_time=max_time)
+        def give_up(s):
+            snap = s.snapshot()
+            if len(made) >= clicks and snap.input is not None and not snap.input["pending"] and not snap.finished:
+                s.abort(f"bench: no plan after {clicks} clicks")
+
+        snap = run_session(sup, ScriptedSurgeon(click=click), max_time=max_time, on_tick=give_up)
         held = bool(world.grasp is not None and world.grasp.holding)
     finally:
         sup.close()

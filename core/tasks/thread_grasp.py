@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import hashlib
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, is_dataclass, replace
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -111,7 +111,7 @@ class ExecutionConfig:
     on it, is not deeper, so the deeper trials at that lateral offset are skipped.
     """
 
-    speed: float = 0.06
+    speed: float = 0.09
     pull_speed: float = 0.02
     angular_speed: float = 2.0
     jaw_open: float = np.radians(30.0)
@@ -174,6 +174,12 @@ class ThreadPerception:
 
     def __init__(self, segmenter: Any, grasp: GraspConfig = DEFAULT_GRASP, seed: int = 0) -> None:
         self.segmenter, self.grasp, self.seed = segmenter, grasp, int(seed)
+        # SIMI segments small boxes around the tip-to-grasp pixels: the whole-image decision's group
+        # filter (groups under ``min_component_px``, 400 px for the shipped network) would drop the
+        # thread's 150–350 px there and read an unchanged thread as gone — a grasp. The boxes are
+        # segmented with the same network and threshold, without that filter.
+        self.box_segmenter = (replace(segmenter, min_component_px=0)
+                              if is_dataclass(segmenter) and hasattr(segmenter, "min_component_px") else segmenter)
 
     def detect(self, frame: Any, click_uv: Any, T_r_c: np.ndarray) -> Any:
         """A detection (``left``/``thread``/``grasp``/``plan``/``pixels_tip_to_grasp``/``timings_ms``)
@@ -189,12 +195,12 @@ class ThreadPerception:
     def simi_reference(self, frame: Any, detection: Any) -> Any:
         from core.perception.thread_pipeline import simi_reference
 
-        return simi_reference(frame, detection.pixels_tip_to_grasp, self.segmenter)
+        return simi_reference(frame, detection.pixels_tip_to_grasp, self.box_segmenter)
 
     def simi_observe(self, reference: Any, frame: Any) -> SimiCheck:
         from core.perception.thread_pipeline import simi_observe
 
-        obs = simi_observe(reference, frame, self.segmenter)
+        obs = simi_observe(reference, frame, self.box_segmenter)
         return SimiCheck(simi=float(obs.simi), occluded=float(obs.occluded), undetermined=bool(obs.undetermined))
 
 

@@ -1,0 +1,171 @@
+"""Thread grasping in Debian's chromium (Playwright, headless), against the real server.
+
+Starts ``assent serve`` on a free loopback port, opens the console (the ``console`` fixture: the one
+place a login step goes when the console gets authentication), starts a thread scene, clicks the
+cut tip on the live image, sees the plan (its figures in mm; the 3D view receives the plan's
+nodes), acknowledges the approach with the key, watches the trials run and the grasp confirmed,
+then runs the pull-up by holding the key — the tool moves while it is held and stops when it is
+released — to the end of the session, which the store keeps as ``done``.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from tests.browser.test_console import ARGS, CHROMIUM, close_viser_notice, free_port, get_json
+
+pytestmark = pytest.mark.browser
+
+REPO = Path(__file__).resolve().parents[2]
+SCENE, SEED = "thread-110-curved", 3
+
+
+def true_tip_px(scene: str, seed: int) -> tuple[float, float]:
+    """Where the surgeon sees the thread's cut tip: the simulator's thread projected by the true camera
+    (the same world the server builds from the scene and seed)."""
+    from core.sim.world import World
+
+    world = World.from_scene(scene, seed)
+    try:
+        u, v = world.camera_true.project(world.thread_points_cam()[:1])[0]
+    finally:
+        world.close()
+    return float(u), float(v)
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    url = os.environ.get("ASSENT_CONSOLE_URL")
+    if url:
+        yield url
+        return
+    port = free_port()
+    data = tmp_path_factory.mktemp("thread-console")
+    log = open(data / "server.log", "w")
+    proc = subprocess.Popen([sys.executable, "-m", "server.cli", "serve", "--host", "127.0.0.1", "--port", str(port),
+                             "--data-dir", str(data)], cwd=REPO, stdout=log, stderr=subprocess.STDOUT)
+    url = f"http://127.0.0.1:{port}"
+    try:
+        for _ in range(300):
+            try:
+                if get_json(url + "/healthz")["status"] == "ok":
+                    break
+            except OSError:
+                if proc.poll() is not None:
+                    raise AssertionError((data / "server.log").read_text())
+                time.sleep(0.1)
+        yield url
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+        log.close()
+
+
+@pytest.fixture(scope="module")
+def console(server):
+    """A page on the console, ready to use (a login, once the console has one, goes here)."""
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=ARGS)
+        pg = browser.new_page(viewport={"width": 1600, "height": 900})
+        pg.errors, pg.viser_frames = [], []
+        pg.on("pageerror", lambda e: pg.errors.append(str(e)))
+
+        def on_ws(ws):
+            if "/viser" in ws.url:
+                ws.on("framereceived", lambda payload: pg.viser_frames.append(
+                    payload if isinstance(payload, bytes) else payload.encode()))
+
+        pg.on("websocket", on_ws)
+        pg.goto(server + "/")
+        yield pg
+        browser.close()
+
+
+def banner(pg) -> str:
+    return pg.inner_text("#banner-title").lower()
+
+
+def wait_banner(pg, word: str, timeout: float) -> None:
+    pg.wait_for_function(f"document.querySelector('#banner-title').textContent.toLowerCase().includes('{word}')",
+                         timeout=timeout)
+
+
+def test_thread_grasp_click_plan_acknowledge_trials_and_pull_up(console, server):
+    pg = console
+    pg.wait_for_function(f"[...document.querySelectorAll('#scene option')].some(o => o.value === '{SCENE}')")
+    pg.select_option("#scene", SCENE)
+    pg.fill("#seed", str(SEED))
+    pg.click("#start")
+    wait_banner(pg, "click", 180_000)
+    pg.wait_for_function("document.querySelector('#control-status').textContent === 'you hold control'")
+    assert "cut tip" in pg.inner_text("#banner-detail")
+
+    # click the tip on the live image (the canvas shows the 640×480 left image scaled)
+    u, v = true_tip_px(SCENE, SEED)
+    box = pg.locator("#cam").bounding_box()
+    pg.mouse.click(box["x"] + (u + 4) * box["width"] / 640, box["y"] + (v - 3) * box["height"] / 480)
+    wait_banner(pg, "acknowledge", 180_000)
+    figures = pg.inner_text("#figures")
+    assert "grasp point from the tip" in figures and "mm" in figures and "plan digest" in figures
+    status = get_json(server + "/api/v1/live/status")
+    assert {"click", "tip", "grasp_point", "pre_grasp", "trial_1", "pull_up_1"} <= set(status["overlay"]["points"])
+    click = status["snapshot"]["plan"]["click_px"]
+    assert abs(click[0] - (u + 4)) < 2 and abs(click[1] - (v - 3)) < 2
+    # the 3D view got the plan's nodes (viser's websocket messages name them)
+    close_viser_notice(pg)
+    for name in (b"/plan/grasp_point", b"/plan/jaw_frame", b"/plan/thread_3d", b"/plan/trial_1"):
+        for _ in range(100):
+            if any(name in f for f in pg.viser_frames):
+                break
+            pg.wait_for_timeout(100)
+        else:
+            raise AssertionError(f"the 3D view never received {name!r}")
+
+    # acknowledge the approach with the key; the trials run by themselves until the grasp is confirmed
+    pg.keyboard.press("Space")
+    wait_banner(pg, "hold", 240_000)                      # the pull-up awaits a fresh press
+    sid = status["session"]["id"]
+    for _ in range(100):                                  # the store writes on its own thread
+        trials = [e["data"] for e in get_json(f"{server}/api/v1/sessions/{sid}/events?kind=trial")["data"]]
+        if trials and trials[-1]["grasped"]:
+            break
+        time.sleep(0.1)
+    assert trials and trials[-1]["grasped"] and trials[-1]["truth"]["held"]
+
+    # pull-up while the key is held; releasing it halts the tool
+    before = pg.inner_text("[data-testid=tool-pos]")
+    pg.keyboard.down("Space")
+    pg.wait_for_function("document.querySelector('[data-testid=tool-state]').textContent === 'moving'", timeout=5000)
+    pg.wait_for_timeout(1200)
+    pg.keyboard.up("Space")
+    pg.wait_for_function("document.querySelector('[data-testid=tool-state]').textContent !== 'moving'", timeout=2000)
+    moved = pg.inner_text("[data-testid=tool-pos]")
+    assert moved != before, "the tool did not move while the key was held"
+    pg.wait_for_timeout(400)
+    stopped = pg.inner_text("[data-testid=tool-pos]")
+    pg.wait_for_timeout(1000)
+    assert pg.inner_text("[data-testid=tool-pos]") == stopped, "the tool kept moving after the release"
+    # hold to the end
+    pg.keyboard.down("Space")
+    wait_banner(pg, "complete", 60_000)
+    pg.keyboard.up("Space")
+    for _ in range(200):
+        s = get_json(f"{server}/api/v1/sessions/{sid}")
+        if s["status"] == "ended":
+            break
+        time.sleep(0.1)
+    assert s["outcome"] == "done"
+    states = {st["id"]: st["state"] for st in s["steps"]}
+    assert states["approach"] == "done" and states["pull-up"] == "done"
+    assert not pg.errors, pg.errors
