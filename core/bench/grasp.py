@@ -92,7 +92,8 @@ def run_trial(gesture, seed: int, *, click_px: float = 10.0, clicks: int = 3, ma
     perception_ms += sum(t.get("simi_ms", 0.0) for t in tr if confirmed_at is None or t["index"] <= confirmed_at)
     row = {"seed": seed, "scene": spec.description, "outcome": snap.outcome, "message": snap.message,
            "clicks": len(made), "refusals": [d["reason"] for d in det if not d.get("found")],
-           "confirmed": bool(m.get("grasped")), "held_at_end": held, "held_at_confirmation": m.get("held_at_confirmation"),
+           "confirmed": bool(m.get("grasped")), "held_at_end": held,
+           "held_at_confirmation": m.get("held_at_confirmation"),
            "trials": m.get("trials"), "grasp_trial": confirmed_at, "grasp_time_s": m.get("grasp_time_s"),
            "simi_grasped": m.get("simi_grasped"), "e3_mm": m.get("e3_mm"),
            "detect_plan_ms": found[-1]["timings_ms"].get("detect_plan") if found else None,

@@ -21,7 +21,7 @@ rig's stereo calibration error), and plans through the robot's estimated hand-ey
 truth (is the thread held, E3 = the computed grasp point against the true one, paper 002 Table IV)
 is recorded beside each trial for review and metrics only, never used to decide.
 
-Choices (see ``docs/thread_grasp.md``): the trials are Alg. 2's set — depths in 5 mm increments
+Choices (``docs/thread_grasp.md``): the trials are Alg. 2's set — depths in 5 mm increments
 from the pre-grasp pose ``l_res`` back, lateral offsets l_i of 0, ±1, ±2 mm, each trial ACTIONS
 1–4 and the SIMI test — ordered *lateral-major* (at l_i = 0 every depth from the top, then
 l_i = +1 mm, …): the calibration error is mostly in depth (the short stereo baseline) and small
@@ -230,7 +230,7 @@ def order_trials(plan: GraspTrialPlan, order: str) -> tuple[Trial, ...]:
     cfg = plan.config
     trials = list(plan.trials)
     if order == "lateral-major":
-        rank = {float(l): i for i, l in enumerate(cfg.lateral_offsets)}
+        rank = {float(off): i for i, off in enumerate(cfg.lateral_offsets)}
         trials.sort(key=lambda t: (rank[float(t.lateral)], t.n_inc))
     out = []
     for k, t in enumerate(trials):
@@ -353,7 +353,8 @@ class ThreadGraspPlan:
             "digest": self.digest, "click_px": lst(self.click_uv, 3), "thread_px": lst(self.thread_uv, 2),
             "thread_cam_m": lst(self.thread_cam), "tip_to_grasp_px": lst(self.tip_to_grasp_uv, 2),
             "X_g_cam_m": lst(self.X_g), "T_cam_jaw": lst(self.T_c_j), "theta_rad": round(float(self.theta), 6),
-            "T_base_cam_estimate": lst(self.T_r_c), "T_base_e_grasp": lst(self.T_r_e), "T_base_e_pre": lst(self.T_r_pre),
+            "T_base_cam_estimate": lst(self.T_r_c), "T_base_e_grasp": lst(self.T_r_e),
+            "T_base_e_pre": lst(self.T_r_pre),
             "trials": [{"index": t.index, "n_inc": t.n_inc, "lateral_m": round(t.lateral, 6),
                         "depth_m": round(t.depth, 6), "T_base_e_close": lst(t.T_close),
                         "T_base_e_pulled": lst(t.T_pulled), "T_base_e_transverse": lst(t.T_transverse)}
@@ -381,14 +382,16 @@ class ThreadGraspPlan:
             {"key": "depth_first_mm", "label": "first trial depth", "value": depths[0], "unit": "mm"},
             {"key": "depth_last_mm", "label": "last trial depth", "value": depths[-1], "unit": "mm"},
             {"key": "depth_step_mm", "label": "depth increment", "value": self.grasp.depth_step * 1e3, "unit": "mm"},
-            {"key": "lateral_max_mm", "label": "lateral offsets ±", "value": max(abs(v) for v in laterals), "unit": "mm"},
-            {"key": "trials", "label": "grasp trials planned", "value": float(len(self.trials)), "unit": "", "digits": 0},
+            {"key": "lateral_max_mm", "label": "lateral offsets ±", "value": max(abs(v) for v in laterals),
+             "unit": "mm"},
+            {"key": "trials", "label": "grasp trials planned", "value": float(len(self.trials)), "unit": "",
+             "digits": 0},
             {"key": "pull_up_mm", "label": "pull-up (ACTION 2)", "value": self.grasp.pull_up * 1e3, "unit": "mm"},
             {"key": "transverse_mm", "label": "transverse (ACTION 3)", "value": self.grasp.transverse * 1e3,
              "unit": "mm"},
             {"key": "r_ex_mm", "label": "r_ex (grasp → end)", "value": self.r_ex * 1e3, "unit": "mm"},
-            {"key": "deploy_radius_mm", "label": "pull-up radius (in view)", "value": float(self.deploy_radius.max()) * 1e3,
-             "unit": "mm"},
+            {"key": "deploy_radius_mm", "label": "pull-up radius (in view)",
+             "value": float(self.deploy_radius.max()) * 1e3, "unit": "mm"},
             {"key": "rho_deg", "label": "pull-up angle ρ", "value": float(np.degrees(self.rho)), "unit": "°"},
             {"key": "theta_deg", "label": "jaw roll θ (eq. 18)", "value": float(np.degrees(self.theta)), "unit": "°"},
         ]
@@ -754,7 +757,8 @@ class ThreadGraspGesture:
             t3 = time.perf_counter()
             reference = self.perception.simi_reference(frame, det)
             timings.update(plan=(t3 - t2) * 1e3, simi_reference=(time.perf_counter() - t3) * 1e3)
-            return Detected(plan=plan, refusal=None, frame=frame, detection=det, reference=reference, timings_ms=timings)
+            return Detected(plan=plan, refusal=None, frame=frame, detection=det, reference=reference,
+                            timings_ms=timings)
         return job
 
     def _simi_job(self, reference: Any):
@@ -779,8 +783,8 @@ class ThreadGraspGesture:
             click = (float(inp.value[0]), float(inp.value[1]))
             t_click = float(getattr(rig, "time", inp.t))
             res: Detected = yield Perceive(self._detect_job(click, T_r_c, getattr(robot, "kin", None)),
-                                           "perceiving: rendering, thread U-Net on both images, tracing from the click, "
-                                           "3D thread, grasp pose, trials")
+                                           "perceiving: rendering, thread U-Net on both images, tracing "
+                                           "from the click, 3D thread, grasp pose, trials")
             if res.plan is not None:
                 break
             yield Record("detection", {"found": False, "click_px": list(click), "stage": res.refusal.stage,

@@ -32,8 +32,8 @@ def grasp_session(gesture):
     tip = world.camera_true.project(world.thread_points_cam()[:1])[0]
     events: list = []
     sup.add_listener(events.append)
+    lift: dict = {"rest_z": [float(T[2, 3]) for T in world.thread.link_poses()]}
     surgeon = ScriptedSurgeon(click=lambda snap: (float(tip[0]) + 5.0, float(tip[1]) - 4.0))
-    lift: dict = {}
 
     def on_tick(s):
         snap = s.snapshot()
@@ -41,7 +41,6 @@ def grasp_session(gesture):
         if pull is not None and pull["state"] == "executing" and "t" not in lift:
             lift["t"] = snap.t
             lift["link"] = world.grasp.held_link
-            lift["z0"] = float(world.thread.link_poses()[lift["link"]][2, 3])
             surgeon.releases.append((snap.t + 0.4, snap.t + 0.7))
 
     snap = run_session(sup, surgeon, max_time=90.0, on_tick=on_tick)
@@ -56,9 +55,9 @@ def test_the_thread_is_grasped_for_real_and_pulled_up_toward_the_deployment_targ
     assert world.grasp.holding and world.grasp.held_link == lift["link"]      # the constraint holds it, still
     m = snap.metrics
     assert m["grasped"] and m["held_at_confirmation"] and m["held_at_end"]
-    # lifted: the held link rose above where it was when the pull-up began
+    # lifted: the held link is well above where it rested on the tissue
     z1 = float(world.thread.link_poses()[lift["link"]][2, 3])
-    assert z1 - lift["z0"] > 0.005
+    assert z1 - lift["rest_z"][lift["link"]] > 0.01
     # the jaws' middle reached the deployment target of eq. 21 (as the robot measures it)
     plan = sup.plan
     T = np.asarray(world.psm.measured_cp())

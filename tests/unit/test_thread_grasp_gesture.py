@@ -121,7 +121,8 @@ def test_the_plan_view_shows_the_thread_grasp_frame_trials_and_pull_up_in_mm():
         assert need in ids, need
     assert sum(1 for k in ids if k.startswith("trials_")) == DEFAULT_GRASP.n_depths
     figs = {f["label"]: f for f in view["figures"]}
-    assert figs["grasp point from the tip"]["value"] == pytest.approx(25.0) and figs["grasp point from the tip"]["unit"] == "mm"
+    g = figs["grasp point from the tip"]
+    assert g["value"] == pytest.approx(25.0) and g["unit"] == "mm"
     assert figs["grasp trials planned"]["value"] == 30
     # the grasp point is the thread's point 25 mm from the tip (the fake traces whole pixel columns: ±2 px)
     assert np.linalg.norm(np.asarray(ids["grasp_point"]["xyz_cam"]) - rig.true_grasp_point()) < 2e-3
@@ -271,7 +272,8 @@ def test_pull_up_moves_only_while_the_pedal_is_held_and_halts_on_release():
     halts = [e for e in events if e.kind == "halt" and e.step_id == "pull-up"]
     assert halts and halts[0].t == pytest.approx(held["t"] + 0.3, abs=0.02)
     traces = [e for e in events if e.kind == "trace" and e.step_id == "pull-up"]
-    still_part = [np.asarray(e.data["T_world_tool"])[:3, 3] for e in traces if held["t"] + 0.35 <= e.t <= held["t"] + 0.95]
+    still_part = [np.asarray(e.data["T_world_tool"])[:3, 3] for e in traces
+                  if held["t"] + 0.35 <= e.t <= held["t"] + 0.95]
     assert len(still_part) > 5 and np.ptp(np.array(still_part), axis=0).max() < 1e-4
 
 
