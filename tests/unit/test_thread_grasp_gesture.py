@@ -291,7 +291,7 @@ def test_pull_up_executor_goes_to_the_nearer_eq_21_target():
         assert ex.target_index == k
 
 
-def test_a_thread_scene_session_needs_the_thread_grasp_gesture():
+def test_a_thread_scene_needs_the_thread_grasp_gesture_and_it_refuses_a_flap_scene():
     from core.sim.scenes import list_scenes
 
     thread_scenes = [s for s in list_scenes() if s.startswith("thread-")]
@@ -299,3 +299,6 @@ def test_a_thread_scene_session_needs_the_thread_grasp_gesture():
         pytest.skip("no thread scenes in this checkout yet")
     with pytest.raises(ValueError, match="thread-grasp"):
         Supervisor.for_scene("retraction", thread_scenes[0], 0, config=CFG)
+    gesture = ThreadGraspGesture(perception=FakeThreadPerception(DEFAULT_GRASP))
+    with pytest.raises(ValueError, match="'retraction' scene"):
+        Supervisor.for_scene(gesture, "flap-left", 0, config=CFG)
