@@ -43,6 +43,7 @@ import numpy as np
 
 from core.geometry.se3 import inv_T, make_T, rotation_angle, transform_points
 from core.planning.thread_grasp import GraspConfig, GraspTrialPlan, grasped
+from core.robots.psm import SHAFT_RADIUS
 from core.tasks.gesture import (AskInput, ExecContext, Interrupted, Metrics, Outcome, Perceive, PerceiveContext,
                                 Propose, Record, Refuse, Run)
 from core.tasks.retraction import CartesianMove
@@ -221,10 +222,11 @@ class Trial:
     T_transverse: np.ndarray
 
 
-def order_trials(plan: GraspTrialPlan, order: str) -> tuple[Trial, ...]:
+def order_trials(plan: GraspTrialPlan, order: str, transverse_sign: int = -1) -> tuple[Trial, ...]:
     """Alg. 2's trials (from :func:`~core.planning.thread_grasp.plan_trials`, depth-major) in
     ``order``: "depth-major" (Alg. 2's nesting) or "lateral-major" (each l_i swept over the depths
-    from the top, in the order of ``lateral_offsets``)."""
+    from the top, in the order of ``lateral_offsets``); ACTION 3 moves ``transverse_sign``·30 mm
+    along eX (plan_trials: −1)."""
     if order not in TRIAL_ORDERS:
         raise ValueError(f"trial_order must be one of {TRIAL_ORDERS}, got {order!r}")
     cfg = plan.config
@@ -232,12 +234,52 @@ def order_trials(plan: GraspTrialPlan, order: str) -> tuple[Trial, ...]:
     if order == "lateral-major":
         rank = {float(off): i for i, off in enumerate(cfg.lateral_offsets)}
         trials.sort(key=lambda t: (rank[float(t.lateral)], t.n_inc))
+    if transverse_sign not in (-1, 1):
+        raise ValueError(f"transverse_sign must be −1 or +1, got {transverse_sign!r}")
+    r1 = np.asarray(plan.grasp.T_r_e, dtype=float)[:3, 0]
     out = []
     for k, t in enumerate(trials):
-        T1, T2, T3 = (w.T_r_e for w in t.waypoints[:3])
+        T1, T2, T3 = (np.array(w.T_r_e, dtype=float) for w in t.waypoints[:3])
+        T3[:3, 3] = T2[:3, 3] + transverse_sign * cfg.transverse * r1
         out.append(Trial(index=k + 1, n_inc=int(t.n_inc), lateral=float(t.lateral),
                          depth=float(cfg.depth_step * t.n_inc - cfg.l_res), T_close=T1, T_pulled=T2, T_transverse=T3))
     return tuple(out)
+
+
+def tool_cover(p_cam: np.ndarray, rcm_cam: np.ndarray, camera: Any, pixels: np.ndarray, *,
+               radius: float = SHAFT_RADIUS, reach: float = 0.08, step: float = 0.001) -> int:
+    """How many of ``pixels`` (K×2, left image) the tool would hide with its jaws' middle at
+    ``p_cam``: the tool as discs of its shaft's radius, projected, from the jaws' tips along the
+    line to the remote centre of motion ``rcm_cam`` for ``reach`` (camera frame, m)."""
+    p, rcm = np.asarray(p_cam, dtype=float), np.asarray(rcm_cam, dtype=float)
+    d = rcm - p
+    n = float(np.linalg.norm(d))
+    if n < 1e-9:
+        return 0
+    q = p[None] + np.arange(-0.005, min(reach, n), step)[:, None] * (d / n)[None]
+    q = q[q[:, 2] > 0.01]
+    if len(q) == 0:
+        return 0
+    uv = camera.project(q)
+    r_px = camera.fx * radius / q[:, 2]
+    px = np.asarray(pixels, dtype=float).reshape(-1, 2)
+    dist = np.linalg.norm(px[:, None, :] - uv[None, :, :], axis=2)
+    return int((dist <= r_px[None, :]).any(axis=1).sum())
+
+
+def transverse_side(tp: GraspTrialPlan, pixels: np.ndarray, camera: Any) -> int:
+    """ACTION 3's side (−1: plan_trials' −eX; +1: +eX) that leaves more of the SIMI pixels ˡX_{1∼g}
+    in view after the move (the first trial's pose; the RCM, the base frame's origin, through the
+    hand-eye estimate): eq. 20 can only judge the pixels the tool does not hide. A tie keeps −1."""
+    T_c_r = inv_T(tp.grasp.T_r_c)
+    T = tp.grasp.T_r_e
+    r1, r2 = T[:3, 0], T[:3, 1]
+    rcm = transform_points(T_c_r, np.zeros((1, 3)))[0]
+    p2 = T[:3, 3] - (tp.config.l_res - tp.config.depth_step) * r2 - tp.config.pull_up * r2
+    l_half = 0.5 * tp.config.l_jaw * r2
+    cover = {s: tool_cover(transform_points(T_c_r, (p2 + s * tp.config.transverse * r1 + l_half)[None])[0], rcm,
+                           camera, pixels) for s in (-1, 1)}
+    return 1 if cover[1] < cover[-1] else -1
 
 
 def deployment_targets(T_c_ex: np.ndarray, r_ex: float, rho: float, camera: Any, *, l_jaw: float,
@@ -295,6 +337,7 @@ class ThreadGraspPlan:
     trial_order: str
     camera: dict                       #: the camera model perception used
     jaw_flip: bool = False             #: command the poses turned half a turn about the jaws' axis
+    transverse_sign: int = -1          #: ACTION 3 along −eX (−1) or +eX (+1): see :func:`transverse_side`
     digest: str = ""
 
     def __post_init__(self) -> None:
@@ -319,7 +362,8 @@ class ThreadGraspPlan:
             for T in (t.T_close, t.T_pulled, t.T_transverse):
                 h.update(np.round(np.asarray(T, dtype=np.float64), 9).tobytes())
         h.update(repr(sorted((k, repr(v)) for k, v in vars(self.grasp).items())).encode())
-        h.update(self.trial_order.encode() + (b"flip" if self.jaw_flip else b"-"))
+        h.update(self.trial_order.encode() + (b"flip" if self.jaw_flip else b"-")
+                 + bytes([self.transverse_sign + 1]))
         h.update(repr(sorted(self.camera.items())).encode())
         return h.hexdigest()[:16]
 
@@ -360,6 +404,7 @@ class ThreadGraspPlan:
                         "T_base_e_pulled": lst(t.T_pulled), "T_base_e_transverse": lst(t.T_transverse)}
                        for t in self.trials],
             "trial_order": self.trial_order, "simi_threshold": self.simi_threshold, "jaw_flip": bool(self.jaw_flip),
+            "transverse_sign": int(self.transverse_sign),
             "T_cam_exit": lst(self.T_c_ex), "r_ex_m": round(float(self.r_ex), 6), "rho_rad": round(float(self.rho), 6),
             "deploy_cam_m": lst(self.deploy_cam), "deploy_base_m": lst(self.deploy_r),
             "deploy_radius_m": lst(self.deploy_radius), "thread_length_m": round(float(self.thread_length), 6),
@@ -427,6 +472,9 @@ class ThreadGraspPlan:
         first = self.trials[0]
         prims.append(Point(id="trial_1", label="trial 1", xyz_cam=self.jaw_centre_cam(first.T_close),
                            color=(150, 230, 150), marker="diamond"))
+        prims.append(Arrow(id="trial_1_motion", label="transverse (ACTION 3)",
+                           xyz_cam=[self.jaw_centre_cam(first.T_pulled), self.jaw_centre_cam(first.T_transverse)],
+                           color=(150, 230, 150)))
         for i, p in enumerate(self.deploy_cam, start=1):
             prims.append(Point(id=f"pull_up_{i}", label=f"pull-up target {i} (eq. 21)", xyz_cam=p,
                                color=(230, 120, 255), marker="diamond"))
@@ -445,15 +493,17 @@ def make_plan(detection: Any, click_uv: Any, camera: Any, *, grasp: GraspConfig,
     deploy_cam, radius = deployment_targets(tp.T_c_ex, tp.r_ex, tp.rho, camera, l_jaw=grasp.l_jaw,
                                             min_depth=execution.min_camera_distance, crop=execution.crop)
     deploy_r = transform_points(g.T_r_c, deploy_cam)
+    pixels = np.asarray(detection.pixels_tip_to_grasp, dtype=float).reshape(-1, 2)
+    side = transverse_side(tp, pixels, camera)
     return ThreadGraspPlan(
         click_uv=np.asarray(click_uv, dtype=float), thread_uv=np.asarray(detection.left.pixels, dtype=float),
         thread_cam=np.asarray(detection.thread.points, dtype=float),
         tip_to_grasp_uv=np.asarray(detection.pixels_tip_to_grasp, dtype=float).reshape(-1, 2), X_g=g.X_g,
         T_c_j=g.T_c_j, theta=float(g.theta), T_r_c=g.T_r_c, T_r_e=g.T_r_e, T_r_pre=tp.T_r_pre,
-        trials=order_trials(tp, trial_order), T_c_ex=tp.T_c_ex, r_ex=float(tp.r_ex), rho=float(tp.rho),
+        trials=order_trials(tp, trial_order, side), T_c_ex=tp.T_c_ex, r_ex=float(tp.r_ex), rho=float(tp.rho),
         deploy_cam=deploy_cam, deploy_r=deploy_r, deploy_radius=radius,
         thread_length=float(np.linalg.norm(np.diff(detection.thread.points, axis=0), axis=1).sum()),
-        grasp=grasp, trial_order=trial_order, jaw_flip=choose_jaw_flip(kin, tp.T_r_pre),
+        grasp=grasp, trial_order=trial_order, jaw_flip=choose_jaw_flip(kin, tp.T_r_pre), transverse_sign=side,
         camera=camera.to_dict() if hasattr(camera, "to_dict") else {})
 
 
@@ -592,7 +642,8 @@ def approach_executor(plan: ThreadGraspPlan, cfg: ExecutionConfig) -> Motions:
 
 
 def trial_executor(plan: ThreadGraspPlan, trial: Trial, cfg: ExecutionConfig) -> Motions:
-    """Alg. 2 lines 9–10: jaws open → the trial's position → ACTION 1 (close) → 2 (pull up) → 3 (transverse)."""
+    """Alg. 2 lines 9–10: jaws open → the trial's position → ACTION 1 (close) → 2 (pull up) →
+    3 (transverse)."""
     return Motions([("jaw", cfg.jaw_open), ("move", plan.tip(trial.T_close)), ("jaw", 0.0),
                     ("move", plan.tip(trial.T_pulled)), ("move", plan.tip(trial.T_transverse))], cfg,
                    f"trial {trial.index}")

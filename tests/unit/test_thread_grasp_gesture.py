@@ -221,6 +221,26 @@ def test_a_tool_hiding_the_simi_patch_is_not_a_grasp():
     assert all(t["undetermined"] and t["occluded"] > 0.7 and not t["grasped"] for t in tr)
 
 
+def test_action_3_goes_to_the_side_where_the_tool_hides_fewer_simi_pixels():
+    from core.tasks.thread_grasp import tool_cover
+
+    sup, rig, _, _ = session()
+    sup.tick()
+    click(sup, tip_click(rig))
+    plan = sup.plan
+    px = plan.tip_to_grasp_uv
+    rcm = np.array([0.0, -0.2, 0.05])                                    # the shaft goes up the image
+    over = np.array([*((px[len(px) // 2] - [CAMERA.cx, CAMERA.cy]) * 0.08 / CAMERA.fx), 0.08])
+    assert tool_cover(over, rcm, CAMERA, px) > len(px) // 4             # jaws above the patch hide it
+    assert tool_cover(over + [0.0, -0.03, 0.0], rcm, CAMERA, px) == 0     # above it, the shaft going up: nothing
+    assert tool_cover(over + [0.0, 0.03, 0.0], rcm, CAMERA, px) > 0       # below it, the shaft crosses it
+    # the plan's side: the transverse end of each trial is 30 mm along ∓eX from its pulled pose
+    t = plan.trials[0]
+    r1 = plan.T_r_e[:3, 0]
+    d = t.T_transverse[:3, 3] - t.T_pulled[:3, 3]
+    assert np.allclose(d, plan.transverse_sign * 0.03 * r1, atol=1e-9)
+
+
 def test_simi_decides_by_the_threshold_of_eq_20():
     from core.planning.thread_grasp import grasped
 
