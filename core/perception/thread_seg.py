@@ -71,6 +71,35 @@ class PixelShuffleUNet(nn.Module):
         return F.pixel_shuffle(self.net(F.pixel_unshuffle(x, self.factor)), self.factor)
 
 
+def transplant(plain: UNet, factor: int = 2) -> PixelShuffleUNet:
+    """A :class:`PixelShuffleUNet` on ``factor``×``factor`` blocks that keeps a trained plain U-Net's
+    lower levels: the plain network's levels below full resolution (encoders 2…, centre, their
+    up-convolutions and decoders) have exactly the widths of a pixel-shuffle U-Net with twice the
+    base and one level fewer, so their weights are copied; only the first convolution (which now
+    reads 3·factor² raw channels instead of the full-resolution features) and the head (factor²
+    logits per block) start afresh. Factor 2 only (one level removed)."""
+    if factor != 2:
+        raise ValueError("a plain U-Net transplants into a factor-2 pixel-shuffle U-Net only")
+    cfg = plain.config
+    if cfg["depth"] < 2 or cfg["out_channels"] != 1 or cfg["in_channels"] != 3:
+        raise ValueError(f"cannot transplant a {cfg} network")
+    net = UNet(12, 4, base=2 * cfg["base"], depth=cfg["depth"] - 1, dropout=0.0,
+               decoder_convs=cfg["decoder_convs"])
+    src = plain.state_dict()
+    dst = net.state_dict()
+    for key in dst:
+        parts = key.split(".")
+        if parts[0] == "encoders":
+            parts[1] = str(int(parts[1]) + 1)            # the plain network's next level down
+        elif parts[0] == "head":
+            continue
+        k = ".".join(parts)
+        if k in src and src[k].shape == dst[key].shape:
+            dst[key] = src[k].clone()
+    net.load_state_dict(dst)
+    return PixelShuffleUNet(net, factor)
+
+
 def build_thread_net(*, base: int = 8, depth: int = 4, space_to_depth: int = 1) -> nn.Module:
     """The thread network of ``assent train thread``: the plain one-channel U-Net, or with
     ``space_to_depth`` = r ≥ 2 its :class:`PixelShuffleUNet` on r×r blocks."""

@@ -46,7 +46,7 @@ import cv2
 import numpy as np
 import torch
 
-from core.perception.thread_seg import PixelShuffleUNet, build_thread_net
+from core.perception.thread_seg import PixelShuffleUNet, build_thread_net, transplant
 from core.perception.thread_seg import image_tensor as to_tensor
 from core.perception.unet import UNet, load_unet, save_unet
 from core.training import thread_data
@@ -97,7 +97,9 @@ def add_arguments(parser) -> None:
                         help="comma-separated background kinds (mucosa, muscle, fat, phantom) of the generated labelled "
                              "and validation images (default: all; the unlabelled ones always have all) — for testing "
                              "on backgrounds no label showed, as paper 002's Table II")
-    parser.add_argument("--init", default=None, help="start from these weights (fine-tuning) instead of random ones")
+    parser.add_argument("--init", default=None,
+                        help="start from these weights (fine-tuning) instead of random ones; with --space-to-depth 2, "
+                             "a plain network's lower levels are kept (core.perception.thread_seg.transplant)")
     parser.add_argument("--space-to-depth", type=int, default=1, metavar="R",
                         help="R ≥ 2: a pixel-shuffle U-Net on R×R pixel blocks (no full-resolution layer: the fast "
                              "path's lean network); default 1, the plain U-Net")
@@ -361,6 +363,8 @@ def train_distilled(labelled: list[tuple[np.ndarray, np.ndarray]], unlabelled: l
     rng = np.random.default_rng(seed)
     gen = torch.Generator().manual_seed(seed)
     if init is not None:
+        if isinstance(student, PixelShuffleUNet) and isinstance(init, UNet) and init.config["out_channels"] == 1:
+            init = transplant(init, student.factor)      # a plain network's lower levels, kept
         if init.config != student.config:
             raise ValueError(f"--init model is {init.config}, this run builds {student.config}")
         student.load_state_dict(init.state_dict())
