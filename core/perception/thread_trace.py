@@ -7,7 +7,8 @@ the sequence off the mask's skeleton:
    links that duplicate a 4-connected two-step path (so staircases are not junctions); a mask
    broken into dashes (a 1–2 px thread at the resolution limit) is first cut at sharp corners
    (two strands of a crossing left touching) and its dashes joined where two ends face each other
-   across a short gap with nothing else near it (:func:`_link_dashes`);
+   across a short gap with nothing else near it (:func:`_link_dashes`); a closed cycle of skeleton
+   (a loop whose crossing the mask split into two bends) is cut at its sharpest bend;
 2. cut the graph into *branches* between end points and junctions; junction pixels closer than
    ``merge_px`` (the two Y-junctions a shallow crossing leaves) are one junction; short spurs
    are pruned;
@@ -292,6 +293,44 @@ def _cut_corners(mask: np.ndarray, sk: np.ndarray, cfg: TraceConfig) -> tuple[np
             cv2.circle(out, (q, r), int(np.ceil(dist[r, q])) + 1, 0, -1)
             cut = True
     return (out.astype(bool) if cut else mask), cut
+
+
+def _open_cycles(mask: np.ndarray, sk: np.ndarray, k: int = 4) -> tuple[np.ndarray, np.ndarray]:
+    """A thread has two ends, so a piece of skeleton that is a closed cycle (no end, no junction)
+    is a loop whose crossing the mask joined into a bend on one side and broke on the other (the
+    strands of an X split into two Vs, one of them closing the loop). Each such cycle is cut where
+    it turns most sharply over ±``k`` px (that bend), giving the crossing its loose ends back;
+    returns the mask and its skeleton (unchanged when there is no cycle)."""
+    rc, nb, _ = _pixel_neighbours(sk)
+    if len(rc) == 0:
+        return mask, sk
+    deg = (nb >= 0).sum(axis=1)
+    n, lab = cv2.connectedComponents(sk.astype(np.uint8), connectivity=8)
+    comp = lab[rc[:, 0], rc[:, 1]]
+    bad = np.bincount(comp[deg != 2], minlength=n) > 0
+    cycles = [c for c in range(1, n) if not bad[c] and np.count_nonzero(comp == c) >= 2 * k + 3]
+    if not cycles:
+        return mask, sk
+    out = mask.astype(np.uint8)
+    dist = _half_width(mask)
+    for c in cycles:
+        start = int(np.flatnonzero(comp == c)[0])
+        order, prev, cur = [start], -1, start
+        while True:                                   # walk once round the cycle
+            row = nb[cur]
+            nxt = [int(x) for x in row[row >= 0] if x != prev]
+            if not nxt or nxt[0] == start:
+                break
+            prev, cur = cur, nxt[0]
+            order.append(cur)
+        pts = rc[order].astype(float)
+        a = pts - np.roll(pts, k, axis=0)
+        b = np.roll(pts, -k, axis=0) - pts
+        cosang = (a * b).sum(axis=1) / np.maximum(np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1), 1e-9)
+        r, q = rc[order[int(np.argmin(cosang))]]
+        cv2.circle(out, (int(q), int(r)), int(np.ceil(dist[r, q])) + 1, 0, -1)
+    out = out.astype(bool)
+    return out, skeletonize(out)
 
 
 def _link_dashes(mask: np.ndarray, sk: np.ndarray, cfg: TraceConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -758,7 +797,7 @@ def prepare_mask(mask: np.ndarray, cfg: TraceConfig | None = None) -> PreparedMa
     rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
     r0, c0 = max(rows[0] - 4, 0), max(cols[0] - 4, 0)
     crop = _clean(mask[r0:min(rows[-1] + 5, H), c0:min(cols[-1] + 5, W)], cfg)
-    crop, sk, joins = _link_dashes(crop, skeletonize(crop), cfg)
+    crop, sk, joins = _link_dashes(*_open_cycles(crop, skeletonize(crop)), cfg)
     dist = _half_width(crop)
     sk, (rc, branches, node_of, deg) = _prune(dist, sk, cfg)
     return PreparedMask(shape=(H, W), offset=np.array([c0, r0], dtype=float), mask=crop, dist=dist, skeleton=sk,

@@ -285,3 +285,26 @@ def test_a_thread_segmented_in_dashes_is_followed_through_its_crossings(shape, l
         assert idx[-1] >= len(truth) - 80 and np.all(np.diff(idx) >= 0)    # the whole thread, in order
         assert abs(trace.length_px - true_len) < 0.03 * true_len
         assert trace.n_gaps >= 10                                         # the dashes were joined
+
+
+def test_a_crossing_split_into_two_bends_one_closing_the_loop_is_walked_through():
+    """Simulator frame 1000006: the U-Net's mask of a clean X lost its centre pixels so that the
+    loop's two arms touch (a bend closing the loop into a cycle with no end) while the other two
+    arms end apart. The old walk stopped at the crossing (a third of the thread); the cycle is cut
+    at its sharp bend and the crossing walked through."""
+    import cv2
+
+    P, thick, _ = synth_curve(1, "one_crossing", 0.11)
+    truth, arc, i, j = _crossing(P)
+    mask = draw_mask(P, thick)
+    c = truth[i]
+    yy, xx = np.mgrid[0:mask.shape[0], 0:mask.shape[1]]
+    mask[(xx - c[0]) ** 2 + (yy - c[1]) ** 2 <= 6.0**2] = False           # the centre lost …
+    a = truth[int(np.searchsorted(arc, arc[i] + 7.0))]                   # … but the loop's arm leaving pass 1
+    b = truth[int(np.searchsorted(arc, arc[j] - 7.0))]                   # and the one arriving at pass 2
+    m = mask.astype(np.uint8)                                            # still meet there: a V
+    cv2.polylines(m, [np.round(np.array([a, c, b])).astype(np.int32)], False, 1, 2)
+    trace = trace_thread(m.astype(bool), truth[0] + 5.0)
+    idx, dist = _follow(trace.pixels, truth)
+    assert abs(trace.length_px - arc[-1]) < 0.03 * arc[-1]
+    assert idx[-1] >= len(truth) - 40 and np.median(dist) < 0.6
