@@ -15,7 +15,9 @@ tissue, rendered by the world's endoscope, ground truth from the bodies; cached 
 3D length error of the whole perception of the gesture on each frame
 (:func:`core.perception.thread_pipeline.detect_thread` with this model, from a click 7 px from the
 true tip): ``length_error_mm_mean`` / ``_max`` over the frames it did not refuse, and
-``refusals`` with each reason in the details.
+``refusals`` with each reason in the details; the same over the frames where nothing hides any of
+the thread (``…_thread_in_view``: :func:`hidden_fraction` ≤ 1 %, from the ground truth — a tool
+over the thread makes its visible length shorter than its true one whatever perception does).
 
 ``--frangi``: the baseline of Table I, scikit-image's Frangi vesselness on the grey image,
 both ridge polarities (threads are dark or light), σ ∈ {0.5, 1, 1.5, 2, 3} px, normalised by its
@@ -157,6 +159,21 @@ def evaluate(segment, seeds: list[int], cache: Path, desc: str, tissues: tuple[s
     return summarise(scores), scores
 
 
+def hidden_fraction(sample) -> float:
+    """The fraction of a frame's thread that something hides (the tool): centre-line points, every
+    0.25 mm, whose projection lies more than 1.5 px from the visible thread's ground-truth mask, in
+    the left or the right image (the larger). Ground truth, for scoring only."""
+    worst = 0.0
+    for right, mask in ((False, sample.mask_left), (True, sample.mask_right)):
+        dist = cv2.distanceTransform((~mask).astype(np.uint8), cv2.DIST_L2, 3)
+        uv = np.round(sample.camera.project(sample.curve, right=right)).astype(int)
+        ok = (uv[:, 0] >= 0) & (uv[:, 0] < mask.shape[1]) & (uv[:, 1] >= 0) & (uv[:, 1] < mask.shape[0])
+        d = np.full(len(uv), np.inf)
+        d[ok] = dist[uv[ok, 1], uv[ok, 0]]
+        worst = max(worst, float(np.mean(d > 1.5)))
+    return worst
+
+
 def evaluate_sim(seg, seeds: list[int], cache: Path) -> tuple[dict, list[dict]]:
     """Left-view IoU / Dice / recall and the 3D length error of :func:`detect_thread` on
     simulator frames (see the module docstring)."""
@@ -171,6 +188,7 @@ def evaluate_sim(seg, seeds: list[int], cache: Path) -> tuple[dict, list[dict]]:
         d = detect_thread(StereoFrame(left=s.left, right=s.right, camera=s.camera),
                           s.tip_left + np.array([5.0, -5.0]), seg)
         row = {"seed": seed, "shape": s.shape, "length_mm": s.length * 1e3, "tissue": s.tissue,
+               "hidden": hidden_fraction(s),
                "right_iou": right["iou"], "right_dice": right["dice"], "right_recall": right["recall"], **sc}
         if isinstance(d, ThreadRefusal):
             row["refusal"] = f"{d.stage}: {d.reason}"
@@ -181,6 +199,8 @@ def evaluate_sim(seg, seeds: list[int], cache: Path) -> tuple[dict, list[dict]]:
         rows.append(row)
     summary = summarise(scores)
     err = np.abs([r["length_error_mm"] for r in rows if "length_error_mm" in r])
+    seen = [r for r in rows if r["hidden"] <= 0.01]
+    err_seen = np.abs([r["length_error_mm"] for r in seen if "length_error_mm" in r])
     summary.update({
         "right_iou": float(np.mean([r["right_iou"] for r in rows])),
         "right_dice": float(np.mean([r["right_dice"] for r in rows])),
@@ -189,6 +209,10 @@ def evaluate_sim(seg, seeds: list[int], cache: Path) -> tuple[dict, list[dict]]:
         "length_error_mm_median": float(np.median(err)) if len(err) else None,
         "length_error_mm_max": float(err.max()) if len(err) else None,
         "refusals": sum(1 for r in rows if "refusal" in r),
+        "frames_thread_hidden": len(rows) - len(seen),
+        "length_error_mm_mean_thread_in_view": float(err_seen.mean()) if len(err_seen) else None,
+        "length_error_mm_max_thread_in_view": float(err_seen.max()) if len(err_seen) else None,
+        "refusals_thread_in_view": sum(1 for r in seen if "refusal" in r),
     })
     return summary, rows
 
