@@ -17,7 +17,9 @@ Table III) of each of curved / one-crossing / two-crossing × 110 / 190 mm:
   are spread over the six classes); ``detect_plan_ms_median_float32``: the same with the
   shipped U-Net in float32 (the plain path), timed in the same loop, sample by sample, so that
   ``fast_over_float32`` (the median of the per-sample ratios) compares the two under the same
-  load; ``cpu_load_1min`` is the load average seen. Without a model its figure is ``null``;
+  load; ``detect_plan_ms_median_float32_1thread``: the plain path with one torch thread (on two
+  cores that other processes load, one thread often beats two); ``cpu_load_1min`` is the load
+  average seen. Without a model its figure is ``null``;
   ``trace_plan_ms_median`` (everything but segmentation) is given either way.
 * ``fast_iou`` / ``fast_dice`` / ``fast_recall`` and ``fast_seg_mask_length_error_mm_mean``: the
   fast path's network on the same images, beside the shipped one's.
@@ -51,7 +53,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--repeats", type=int, default=3, help="timed repeats per sample")
     parser.add_argument("--model", default=None, help="thread U-Net weights (default models/thread_unet.pt)")
     parser.add_argument("--fast-model", default=None,
-                        help="the fast path's network (default models/thread_unet_fast.pt)")
+                        help="the fast path's network (default: models/thread_unet_fast.pt when it ships, else the "
+                             "shipped U-Net in the CPU's fastest precision)")
 
 
 def _scores(pred: np.ndarray, gt: np.ndarray) -> dict[str, float]:
@@ -110,16 +113,19 @@ def run(args) -> int:
 
     torch.set_num_threads(2)
     segmenter, fast, plain, missing = None, None, None, []
-    from core.perception.thread_seg import DEFAULT_MODEL, FAST_MODEL, load_thread_segmenter
+    from core.perception.thread_seg import DEFAULT_MODEL, FAST_MODEL, load_fast_segmenter, load_thread_segmenter
     try:
         segmenter = load_thread_segmenter(args.model or DEFAULT_MODEL)
         plain = load_thread_segmenter(args.model or DEFAULT_MODEL, precision="float32")
     except FileNotFoundError as e:
         missing.append(f"thread U-Net: {e}")
     try:
-        fast = load_thread_segmenter(args.fast_model or FAST_MODEL)
+        fast = load_thread_segmenter(args.fast_model) if args.fast_model else load_fast_segmenter()
     except FileNotFoundError as e:
         missing.append(f"fast-path network: {e}")
+    fast_path = str(args.fast_model or (FAST_MODEL if FAST_MODEL.exists() else DEFAULT_MODEL))
+    same_net = fast is not None and plain is not None and fast_path == str(args.model or DEFAULT_MODEL) \
+        and fast.dtype == plain.dtype
     load = [os.getloadavg()[0]]
 
     aligned_only = replace(SSPConfig(), n_samples=1, sigma=0.0, TS=0.006)
@@ -157,7 +163,12 @@ def run(args) -> int:
                 row["seg_error_mm"] = (d.thread.length - s.length) * 1e3
             except ValueError as e:
                 row["seg_failure"] = str(e)
-        if fast is not None:
+        if fast is not None and same_net:
+            row["fast_seg_iou"] = row.get("seg_iou")
+            if "seg_error_mm" in row:
+                row["fast_seg_error_mm"] = row["seg_error_mm"]
+            fast_scores += sc
+        elif fast is not None:
             fl, fr = fast(s.left), fast(s.right)
             sc = [_scores(fl, s.mask_left), _scores(fr, s.mask_right)]
             fast_scores += sc
@@ -177,9 +188,9 @@ def run(args) -> int:
 
     # latency: the whole detect → plan on a stereo pair, the fast path and the plain float32 one
     # interleaved sample by sample (the same load for both)
-    lat = {"fast": [], "float32": []}
-    ratios, lat_noseg, stages = [], [], {"fast": {}, "float32": {}}
-    paths = [(k, seg) for k, seg in (("fast", fast), ("float32", plain)) if seg is not None]
+    lat = {"fast": [], "float32": [], "float32_1thread": []}
+    ratios, lat_noseg, stages = [], [], {"fast": {}, "float32": {}, "float32_1thread": {}}
+    paths = [(k, seg) for k, seg in (("fast", fast), ("float32", plain), ("float32_1thread", plain)) if seg is not None]
     for s in progress(timed, desc="timing"):
         click = s.tip_left + np.array([5.0, -5.0])
         frame = StereoFrame(left=s.left, right=s.right, camera=s.camera)
@@ -189,14 +200,16 @@ def run(args) -> int:
             lat_noseg.append((time.perf_counter() - t0) * 1e3)
             here = {}
             for name, seg in paths:
+                torch.set_num_threads(1 if name.endswith("1thread") else 2)
                 t0 = time.perf_counter()
                 d = detect_thread(frame, click, seg)
                 here[name] = (time.perf_counter() - t0) * 1e3
+                torch.set_num_threads(2)
                 lat[name].append(here[name])
                 if isinstance(d, ThreadDetection):
                     for k, v in d.timings_ms.items():
                         stages[name].setdefault(k, []).append(v)
-            if len(here) == 2:
+            if "fast" in here and "float32" in here:
                 ratios.append(here["fast"] / here["float32"])
         load.append(os.getloadavg()[0])
 
@@ -221,6 +234,7 @@ def run(args) -> int:
         "naive_length_error_mm_mean": mean_abs("naive_error_mm"),
         "detect_plan_ms_median": median(lat["fast"]) if lat["fast"] else None,
         "detect_plan_ms_median_float32": median(lat["float32"]) if lat["float32"] else None,
+        "detect_plan_ms_median_float32_1thread": median(lat["float32_1thread"]) if lat["float32_1thread"] else None,
         "fast_over_float32": median(ratios) if ratios else None,
         "trace_plan_ms_median": median(lat_noseg) if lat_noseg else None,
         "cpu_load_1min": float(np.median(load)),
@@ -240,8 +254,7 @@ def run(args) -> int:
         "repeats": args.repeats,
         "fast_seg_mask_failures": sum(1 for r in rows if "fast_seg_failure" in r),
         "float32_segmenter": None if plain is None else str(args.model or DEFAULT_MODEL),
-        "fast_segmenter": None if fast is None else {"path": str(args.fast_model or FAST_MODEL),
-                                                     "dtype": str(fast.dtype)},
+        "fast_segmenter": None if fast is None else {"path": fast_path, "dtype": str(fast.dtype)},
         "shipped_segmenter_dtype": None if segmenter is None else str(segmenter.dtype),
         "aligned_only_length_error_mm_mean": mean_abs("aligned_only_error_mm"),
         "seg_mask_length_error_mm_mean": mean_abs("seg_error_mm"),

@@ -216,6 +216,13 @@ def load_thread_segmenter(path: str | Path = DEFAULT_MODEL, precision: str = "au
                            dtype=dtype, metadata=meta)
 
 
+def load_fast_segmenter(precision: str = "auto") -> ThreadSegmenter:
+    """The fast path's segmenter: ``models/thread_unet_fast.pt`` when it ships (a lean network that
+    passed the card's non-inferiority rule), else the shipped U-Net; bfloat16 where the CPU runs
+    it natively (``precision`` as in :func:`load_thread_segmenter`)."""
+    return load_thread_segmenter(FAST_MODEL if FAST_MODEL.exists() else DEFAULT_MODEL, precision)
+
+
 @lru_cache(maxsize=1)
 def _default_segmenter() -> ThreadSegmenter:
     return load_thread_segmenter(DEFAULT_MODEL)
