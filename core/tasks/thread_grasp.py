@@ -720,16 +720,20 @@ class PullUpExecutor:
 
 # ----------------------------------------------------------------------------- truth (review only)
 
-def _truth(rig: Any, X_g_cam: np.ndarray, distance: float) -> dict:
+def _truth(rig: Any, X_g_cam: np.ndarray | None = None, distance: float = 0.025,
+           e3_mm: float | None = None) -> dict:
     """The simulator's ground truth for review and metrics (never used to decide): whether the
-    jaws hold the thread (the grasp constraint) and E3 (mm, paper 002 Table IV). Empty on a rig
-    that does not know it (a real robot)."""
+    jaws hold the thread (the grasp constraint) and E3 (mm, paper 002 Table IV: the computed grasp
+    point against the true one of the thread *at rest* — computed when the plan is made, given as
+    ``e3_mm`` later). Empty on a rig that does not know it (a real robot)."""
     out: dict = {}
     g = getattr(rig, "grasp", None)
     if g is not None and hasattr(g, "holding"):
         out["held"] = bool(g.holding)
     e3 = getattr(rig, "grasp_point_error", None)
-    if callable(e3):
+    if e3_mm is not None:
+        out["e3_mm"] = float(e3_mm)
+    elif X_g_cam is not None and callable(e3):
         try:
             out["e3_mm"] = float(e3(np.asarray(X_g_cam, dtype=float), distance)) * 1e3
         except ValueError:
@@ -881,13 +885,13 @@ class ThreadGraspGesture:
                     "blocked": bool(motions.reached and motions.reached[0] > ex.blocked_tolerance)}
             if motions.unreachable:                            # no grasp was tried: nothing to check
                 yield Record("trial", {**data, "grasped": False, "skipped": motions.unreachable,
-                                       "truth": _truth(rig, plan.X_g, self.grasp.grasp_distance)})
+                                       "truth": _truth(rig, e3_mm=m["e3_mm"])})
             else:
                 check, ms, frame = yield Perceive(self._simi_job(res.reference),
                                                   f"trial {trial.index}: SIMI (eq. 20) on a fresh left image")
                 ok = grasped(check.simi, plan.simi_threshold) and not check.undetermined
                 m["simi_values"].append(check.simi)
-                truth = _truth(rig, plan.X_g, self.grasp.grasp_distance)
+                truth = _truth(rig, e3_mm=m["e3_mm"])
                 yield Record("trial", {**data, "simi": check.simi, "occluded": check.occluded,
                                        "undetermined": check.undetermined, "grasped": ok, "simi_ms": ms,
                                        "truth": truth}, {"left": frame.left})
@@ -915,7 +919,7 @@ class ThreadGraspGesture:
                  pull_up_halts=pull.halts)
         if not r.done:
             return Outcome("failed", f"step 'pull-up' failed: {r.reason}")
-        m["held_at_end"] = _truth(rig, plan.X_g, self.grasp.grasp_distance).get("held")
+        m["held_at_end"] = _truth(rig, e3_mm=m["e3_mm"]).get("held")
         message = f"thread grasped at trial {m['grasp_trial']} and pulled up"
         return Outcome("done", message + (f" ({pull.stopped_short})" if pull.stopped_short else ""))
 

@@ -77,10 +77,9 @@ def test_every_trial_simi_and_e3_are_events_and_simi_agrees_with_the_truth(grasp
         assert t["grasped"] == t["truth"]["held"], t            # the vision test and the constraint agree
     assert trials[-1]["grasped"] and trials[-1]["simi"] <= 0.8
     assert all(not t["grasped"] and (t["simi"] > 0.8 or t["undetermined"]) for t in trials[:-1])
-    e3 = sup.rig.grasp_point_error(sup.plan.X_g) * 1e3
-    assert trials[0]["truth"]["e3_mm"] == pytest.approx(e3, abs=1e-6) and e3 > 1.0
-    assert snap.metrics["e3_mm"] == pytest.approx(e3, abs=1e-6)
     det = next(e for e in events if e.kind == "detection" and e.data["found"])
+    e3 = det.data["truth"]["e3_mm"]                            # at planning, the thread at rest
+    assert 1.0 < e3 < 20.0 and snap.metrics["e3_mm"] == e3 and all(t["truth"]["e3_mm"] == e3 for t in trials)
     assert det.data["timings_ms"]["detect_plan"] > 0 and "left" in det.images
 
 
@@ -121,7 +120,7 @@ def test_the_real_tool_over_the_simi_patch_is_not_a_grasp(gesture):
         check = gesture.perception.simi_observe(ref, after)
         assert check.occluded > 0.1, "the tool does not hide the patch: the test does not test"
         assert check.simi > 0.8                                # not a grasp (undetermined reads 1.0)
-        naive = simi_observe(ref, after, gesture.perception.segmenter, change_grey=1e9)   # nothing left out
+        naive = simi_observe(ref, after, gesture.perception.box_segmenter, change=1e9)   # nothing left out
         assert naive.occluded == 0.0 and naive.simi <= 0.8
     finally:
         renderer.close()
