@@ -1,9 +1,14 @@
-"""Fingerprints of the retraction (flap) scenes: rest renders of the three scene files, and a
-World of flap-left seed 0 driven through a short scripted motion (poses and renders hashed).
+"""Fingerprints of the retraction (flap) scenes: rest renders of the three scene files and the
+World of flap-left seed 0 at rest (hashed, bit for bit), and that World after a short scripted
+motion (numbers, compared within tolerances).
 
-``python -m tests.sim._flap_fingerprint OUT.json`` records them; ``test_flap_scenes_unchanged``
-compares against ``tests/sim/data/flap_fingerprint.json``, recorded with the code before thread
-scenes existed (commit 35f2b86), so the retraction figures stay valid bit for bit.
+``python -m tests.sim._flap_fingerprint OUT.json`` records them; the test in test_world.py compares
+against ``tests/sim/data/flap_fingerprint.json``, recorded with the code before thread scenes
+existed (commit 35f2b86). Why the motion is not hashed: the same pybullet wheel steps to results
+that differ in the last bits on another CPU model (glibc picks its maths kernels per CPU; CI failed
+on exactly that), while a 1e-9 m nudge of the motion moves every pose by < 1e-8 m and flips no
+pixel of the segmentation — so poses within 1e-5 m, joints within 1e-5 and pixel counts per body
+within 0.1 % of the image still catch any change of the world's behaviour.
 """
 
 from __future__ import annotations
@@ -47,10 +52,38 @@ def fingerprint() -> dict:
         w.psm.move_cp(T @ make_T(p=(0, 0, 0)), speed=0.04)
         w.step(120)
         s = w.snapshot()
-        out["world_poses"] = {k: _h(v) for k, v in sorted(s.link_poses.items())}
-        out["world_joints"] = {k: _h(v) for k, v in sorted(s.joints.items())}
-        out["world_t1"] = _frame(w.render())
+        out["world_poses"] = {k: np.asarray(v, float)[:3, :4].round(9).ravel().tolist()
+                              for k, v in sorted(s.link_poses.items())}
+        out["world_joints"] = {k: np.asarray(v, float).round(9).tolist() for k, v in sorted(s.joints.items())}
+        f = w.render()
+        ids, counts = np.unique(f.segmentation, return_counts=True)
+        out["world_t1_seg_counts"] = {str(i): int(c) for i, c in zip(ids, counts)}
+        out["world_t1_depth_mean"] = round(float(np.nanmean(f.depth)), 9)
     return out
+
+
+HASHED = ("rest", "backend", "world_t0")
+
+
+def compare(now: dict, recorded: dict) -> list[str]:
+    """Differences between two fingerprints beyond the tolerances above (empty when equal)."""
+    bad = [f"{k} differs" for k in HASHED if now.get(k) != recorded.get(k)]
+    for k in ("world_poses", "world_joints"):
+        if now[k].keys() != recorded[k].keys():
+            bad.append(f"{k}: bodies {sorted(now[k])} != {sorted(recorded[k])}")
+            continue
+        for name, v in now[k].items():
+            d = float(np.abs(np.subtract(v, recorded[k][name])).max())
+            if d > 1e-5:
+                bad.append(f"{k}[{name}] moved by {d:.2e}")
+    n = sum(recorded["world_t1_seg_counts"].values())
+    for i in set(now["world_t1_seg_counts"]) | set(recorded["world_t1_seg_counts"]):
+        d = abs(now["world_t1_seg_counts"].get(i, 0) - recorded["world_t1_seg_counts"].get(i, 0))
+        if d > 1e-3 * n:
+            bad.append(f"body {i} covers {d} pixels more or less after the motion")
+    if abs(now["world_t1_depth_mean"] - recorded["world_t1_depth_mean"]) > 1e-5:
+        bad.append("mean depth after the motion differs")
+    return bad
 
 
 if __name__ == "__main__":
