@@ -24,7 +24,7 @@ the EMA teacher trained by ``assent train thread`` (``models/thread_unet.pt``, c
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import lru_cache
 from pathlib import Path
 
@@ -139,6 +139,7 @@ class ThreadSegmenter:
     link_px: int = 0
     dtype: torch.dtype = torch.float32
     metadata: dict = field(default_factory=dict)
+    threads: int | None = None   #: torch intra-op threads for the forward pass (None: the process's setting)
 
     def probabilities(self, image: np.ndarray) -> np.ndarray:
         """H×W float32 thread probability of an H×W×3 uint8 RGB image."""
@@ -147,9 +148,16 @@ class ThreadSegmenter:
         m = self.model.multiple
         ph, pw = (-H) % m, (-W) % m
         padded = np.pad(image, ((0, ph), (0, pw), (0, 0)), mode="reflect") if (ph or pw) else image
-        with torch.inference_mode():
-            x = image_tensor(padded).to(self.dtype).contiguous(memory_format=torch.channels_last)
-            p = torch.sigmoid(self.model(x).float())[0, 0, :H, :W]
+        saved = torch.get_num_threads()
+        if self.threads:
+            torch.set_num_threads(self.threads)
+        try:
+            with torch.inference_mode():
+                x = image_tensor(padded).to(self.dtype).contiguous(memory_format=torch.channels_last)
+                p = torch.sigmoid(self.model(x).float())[0, 0, :H, :W]
+        finally:
+            if self.threads:
+                torch.set_num_threads(saved)
         return p.numpy()
 
     def mask(self, probability: np.ndarray) -> np.ndarray:
@@ -219,8 +227,12 @@ def load_thread_segmenter(path: str | Path = DEFAULT_MODEL, precision: str = "au
 def load_fast_segmenter(precision: str = "auto") -> ThreadSegmenter:
     """The fast path's segmenter: ``models/thread_unet_fast.pt`` when it ships (a lean network that
     passed the card's non-inferiority rule), else the shipped U-Net; bfloat16 where the CPU runs
-    it natively (``precision`` as in :func:`load_thread_segmenter`)."""
-    return load_thread_segmenter(FAST_MODEL if FAST_MODEL.exists() else DEFAULT_MODEL, precision)
+    it natively (``precision`` as in :func:`load_thread_segmenter`). On a CPU of two cores or fewer
+    its forward pass runs on one torch thread: there the simulator, the renderer and the server
+    share the cores, and two intra-op threads that wait for each other took 3× as long as one
+    under a load of 8 (`assent bench thread`, ``detect_plan_ms_median_float32_1thread``)."""
+    seg = load_thread_segmenter(FAST_MODEL if FAST_MODEL.exists() else DEFAULT_MODEL, precision)
+    return replace(seg, threads=1) if (os.cpu_count() or 1) <= 2 else seg
 
 
 @lru_cache(maxsize=1)

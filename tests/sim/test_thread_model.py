@@ -80,3 +80,30 @@ def test_bfloat16_masks_match_float32_masks():
         a, b = fp32(s.left), bf16(s.left)
         assert np.count_nonzero(a ^ b) <= 0.02 * np.count_nonzero(a | b)      # a few boundary pixels
         assert abs(mask_scores(a, s.mask_left)["iou"] - mask_scores(b, s.mask_left)["iou"]) < 0.01
+
+
+@pytest.mark.slow
+def test_eval_on_simulator_frames_scores_the_world_renders_and_the_3d_length(tmp_path):
+    """``assent eval thread --sim``: the left views of two frames of the pybullet thread world
+    (rendered and cached here), their IoU against the bodies' masks, and detect_thread's 3D length
+    error from a click near the true tip; the report's figures are those of the frames."""
+    from core.training import thread_data
+    from core.training.thread_eval import hidden_fraction
+    from server.cli import main
+
+    out = tmp_path / "sim.json"
+    assert main(["eval", "thread", "--sim", "--images", "2", "--seed", str(HELD_OUT_SEED_START),
+                 "--cache", str(tmp_path), "--json", str(out)]) == 0
+    rep = json.loads(out.read_text())
+    rows = rep["details"]["per_image"]
+    assert [r["seed"] for r in rows] == [HELD_OUT_SEED_START, HELD_OUT_SEED_START + 1]
+    assert len(list((tmp_path / "sim").glob("*.npz"))) == 2
+    seg = load_thread_segmenter()
+    for r in rows:
+        s = thread_data.load_sim_frame(r["seed"], cache=tmp_path)
+        assert abs(mask_scores(seg(s.left), s.mask_left)["iou"] - r["iou"]) < 1e-9
+        assert r["hidden"] == hidden_fraction(s)
+        assert r["iou"] > 0.9 and abs(r["length_error_mm"]) < 2.0
+    assert rep["summary"]["refusals"] == 0 and rep["summary"]["length_error_mm_mean"] < 2.0
+    with pytest.raises(ValueError, match="no --tissues"):
+        main(["eval", "thread", "--sim", "--grey", "--images", "1", "--cache", str(tmp_path)])
