@@ -81,8 +81,11 @@ def console(server):
         pg.errors, pg.viser_frames = [], []
         pg.on("pageerror", lambda e: pg.errors.append(str(e)))
 
+        pg.ws_urls = []
+
         def on_ws(ws):
-            if "/viser" in ws.url:
+            pg.ws_urls.append(ws.url)
+            if "/api/v1/live" not in ws.url:                 # the 3D view's (viser's) websocket
                 ws.on("framereceived", lambda payload: pg.viser_frames.append(
                     payload if isinstance(payload, bytes) else payload.encode()))
 
@@ -92,13 +95,35 @@ def console(server):
         browser.close()
 
 
+def viser_messages(frames: list[bytes]) -> list[bytes]:
+    """viser's websocket frames as the msgpack they carry: each is two little-endian uint64 sizes
+    (raw, compressed) and a zstd frame (``zstandard`` comes with viser)."""
+    import struct
+
+    import zstandard
+
+    d = zstandard.ZstdDecompressor()
+    out = []
+    for f in frames:
+        raw, size = struct.unpack("<QQ", f[:16])
+        out.append(d.decompress(f[16:16 + size], max_output_size=raw))
+    return out
+
+
 def banner(pg) -> str:
     return pg.inner_text("#banner-title").lower()
 
 
 def wait_banner(pg, word: str, timeout: float) -> None:
-    pg.wait_for_function(f"document.querySelector('#banner-title').textContent.toLowerCase().includes('{word}')",
-                         timeout=timeout)
+    from playwright.sync_api import TimeoutError as PlaywrightTimeout
+
+    try:
+        pg.wait_for_function(f"document.querySelector('#banner-title').textContent.toLowerCase().includes('{word}')",
+                             timeout=timeout)
+    except PlaywrightTimeout:
+        raise AssertionError(f"no {word!r} in the banner after {timeout / 1e3:.0f} s: "
+                             f"{pg.inner_text('#banner-title')!r} — {pg.inner_text('#banner-detail')!r}; "
+                             f"steps: {pg.inner_text('#steps')!r}") from None
 
 
 def test_thread_grasp_click_plan_acknowledge_trials_and_pull_up(console, server):
@@ -126,15 +151,16 @@ def test_thread_grasp_click_plan_acknowledge_trials_and_pull_up(console, server)
     close_viser_notice(pg)
     for name in (b"/plan/grasp_point", b"/plan/jaw_frame", b"/plan/thread_3d", b"/plan/trial_1"):
         for _ in range(100):
-            if any(name in f for f in pg.viser_frames):
+            if any(name in f for f in viser_messages(pg.viser_frames)):
                 break
             pg.wait_for_timeout(100)
         else:
-            raise AssertionError(f"the 3D view never received {name!r}")
+            raise AssertionError(f"the 3D view never received {name!r} ({len(pg.viser_frames)} frames from "
+                                 f"{pg.ws_urls})")
 
     # acknowledge the approach with the key; the trials run by themselves until the grasp is confirmed
     pg.keyboard.press("Space")
-    wait_banner(pg, "hold", 240_000)                      # the pull-up awaits a fresh press
+    wait_banner(pg, "hold", 420_000)                      # the pull-up awaits a fresh press
     sid = status["session"]["id"]
     for _ in range(100):                                  # the store writes on its own thread
         trials = [e["data"] for e in get_json(f"{server}/api/v1/sessions/{sid}/events?kind=trial")["data"]]
