@@ -109,6 +109,9 @@ def test_a_real_thread_scene_answers_the_click_with_a_plan_or_the_reason(tmp_pat
     with TestClient(app) as c:
         r = c.post("/api/v1/sessions", json={"task": "retraction", "scene": "thread-110-curved", "seed": 3})
         assert r.status_code == 422 and "thread-grasp" in r.json()["detail"]
+        r = c.post("/api/v1/sessions", json={"task": "thread-grasp", "scene": "flap-left", "seed": 3})
+        assert r.status_code == 422 and "'retraction'" in r.json()["detail"], r.text
+        assert c.app.state.console.live is None                                   # nothing was started
         sid = c.post("/api/v1/sessions", json={"task": "thread-grasp", "scene": "thread-110-curved",
                                                "seed": 3}).json()["id"]
         wait_for(lambda: (snapshot(c).get("input") or {}).get("kind") == "click", timeout=120)
@@ -121,6 +124,7 @@ def test_a_real_thread_scene_answers_the_click_with_a_plan_or_the_reason(tmp_pat
         r = c.post(url, json={"uv": [u + 4, v - 3]})
         assert r.status_code == 200, r.text
         plan = r.json()["plan"]
+        assert c.app.state.console.live.supervisor.gesture.name == "thread-grasp"
         true_g = world.true_grasp_point()
         assert np.linalg.norm(np.asarray(plan["X_g_cam_m"]) - true_g) < 0.015     # E3's perception part
         r = c.post(url, json={"uv": [u, v]})
