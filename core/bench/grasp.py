@@ -23,8 +23,10 @@ perception in real time would take on this machine); ``e3_mm_mean`` and ``e3_mm_
 
 from __future__ import annotations
 
+import json
 import os
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -41,6 +43,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--model", default=None, help="thread U-Net weights (default: the gesture's)")
     parser.add_argument("--order", default="lateral-major", help="trial order: lateral-major | depth-major")
     parser.add_argument("--max-time", type=float, default=150.0, help="simulated seconds per session at most")
+    parser.add_argument("--max-wall", type=float, default=None,
+                        help="start no session after this many wall seconds; the report covers those run")
     add_json_argument(parser)
 
 
@@ -116,14 +120,32 @@ def run(args) -> int:
     torch.set_num_threads(2)
     gesture = ThreadGraspGesture(model_path=args.model, trial_order=args.order)
     load0 = os.getloadavg()[0]
-    rows = [run_trial(gesture, args.seed + i, click_px=args.click_px, clicks=args.clicks, max_time=args.max_time)
-            for i in progress(range(args.trials), desc="grasp bench")]
+    rows: list[dict] = []
+    rows_path = Path(f"{args.json}.rows.jsonl") if args.json else None
+    if rows_path is not None:
+        rows_path.parent.mkdir(parents=True, exist_ok=True)
+        rows_path.write_text("")
+    t0 = time.perf_counter()
+    try:
+        for i in progress(range(args.trials), desc="grasp bench"):
+            if args.max_wall is not None and time.perf_counter() - t0 > args.max_wall:
+                break
+            rows.append(run_trial(gesture, args.seed + i, click_px=args.click_px, clicks=args.clicks,
+                                  max_time=args.max_time))
+            if rows_path is not None:                      # a stopped run keeps the sessions it ran
+                with rows_path.open("a") as f:
+                    f.write(json.dumps(rows[-1], default=float) + "\n")
+    except KeyboardInterrupt:
+        print(f"interrupted: the report covers the {len(rows)} sessions that ended")
+    if not rows:
+        raise SystemExit("no session ended: nothing to report")
     ok = [r for r in rows if r["outcome"] == "done" and r["held_at_end"]]
     confirmed = [r for r in rows if r["confirmed"]]
     e3 = [r["e3_mm"] for r in rows if r["e3_mm"] is not None]
     times = [r["grasp_time_s"] for r in confirmed]
     summary = {
         "trials": len(rows),
+        "trials_requested": args.trials,
         "success_count": len(ok),
         "confirmed_count": len(confirmed),
         "false_grasp_count": sum(1 for r in confirmed if not r["held_at_confirmation"]),
@@ -141,7 +163,7 @@ def run(args) -> int:
     details = {
         "paper_002_table_iv": {"success": "49/50", "grasp_time_s": "3.1–57.7, mean 33.1", "e3_mm_mean": 7.22,
                                "e3_share_above_10mm": 13 / 49, "simi_grasped": "51–80 %"},
-        "seeds": f"{args.seed}…{args.seed + args.trials - 1}", "click_px": args.click_px,
+        "seeds": f"{args.seed}…{args.seed + len(rows) - 1}", "click_px": args.click_px,
         "trial_order": args.order, "grasp_config": {k: v for k, v in vars(gesture.grasp).items()},
         "execution": {k: v for k, v in vars(gesture.execution).items()},
         "grasp_time_s_all": times,
@@ -160,8 +182,5 @@ def run(args) -> int:
                                "network": type(getattr(seg, "model", seg)).__name__,
                                "dtype": str(getattr(seg, "dtype", None))}
     if args.json:
-        import json
-        from pathlib import Path
-
         Path(args.json).write_text(json.dumps(out, indent=2, default=float))
     return 0
