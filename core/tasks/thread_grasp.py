@@ -779,12 +779,16 @@ class ThreadGraspGesture:
         self.grasp, self.trial_order, self.execution = grasp, trial_order, execution
         self.model_path: Path | None = None
         if perception is None:
-            from core.perception.thread_seg import DEFAULT_MODEL, FAST_MODEL, load_thread_segmenter
+            from core.perception.thread_seg import (DEFAULT_MODEL, FAST_MODEL, load_fast_segmenter,
+                                                    load_thread_segmenter)
 
-            if model_path is None:                             # the fast path's network where it is shipped
-                model_path = FAST_MODEL if FAST_MODEL.exists() else DEFAULT_MODEL
-            self.model_path = Path(model_path)
-            perception = ThreadPerception(load_thread_segmenter(self.model_path), grasp, seed)
+            if model_path is None:                             # the fast path's segmenter (network, threads)
+                self.model_path = FAST_MODEL if FAST_MODEL.exists() else DEFAULT_MODEL
+                segmenter = load_fast_segmenter()
+            else:
+                self.model_path = Path(model_path)
+                segmenter = load_thread_segmenter(self.model_path)
+            perception = ThreadPerception(segmenter, grasp, seed)
         self.perception = perception
 
     def versions(self) -> dict:
