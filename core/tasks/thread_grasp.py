@@ -555,6 +555,12 @@ class Motions:
     settled ``settle_timeout`` after its last setpoint goes on (a descent the tissue stops closes
     there) unless ``strict``: then more than 10 tolerances off fails the step.
 
+    The jaw and settle timeouts count control periods (``ctx.dt`` per tick), the time the robot's
+    motion runs on, not ``ctx.t``: the console's supervisor reads the wall clock, and on a loaded
+    CPU a tick comes late while the simulator still steps one control period per tick — timed by
+    the wall, the jaws "closed" before they reached the thread and the move "settled" short of its
+    target (every trial of a live session missed a thread the same plan grasped offline).
+
     ``reached``: per move phase, the distance (m) left to its target when it ended;
     ``unreachable``: the joint limits moved a setpoint by more than ``clamp_tolerance`` (the
     motions stop there; the step is done, with that reason).
@@ -569,6 +575,7 @@ class Motions:
         self._move: CartesianMove | None = None
         self._goal: np.ndarray | None = None
         self._jaw_goal: float | None = None
+        self._clock = 0.0                   # control periods run (s), see the class docstring
         self._t0 = 0.0
         self._t_last: float | None = None
 
@@ -578,7 +585,7 @@ class Motions:
     def _next(self, ctx: ExecContext) -> None:
         self.i += 1
         self._move, self._goal, self._jaw_goal, self._t_last = None, None, None, None
-        self._t0 = ctx.t
+        self._t0 = self._clock
         if self.i >= len(self.phases):
             return
         ph = self.phases[self.i]
@@ -593,9 +600,10 @@ class Motions:
         if self._jaw_goal is None:
             return True
         return (abs(_jaw(ctx.robot) - self._jaw_goal) <= self.cfg.jaw_tolerance
-                or ctx.t - self._t0 >= self.cfg.jaw_timeout)
+                or self._clock - self._t0 >= self.cfg.jaw_timeout)
 
     def tick(self, ctx: ExecContext) -> tuple[str, str]:
+        self._clock += ctx.dt
         while self.i < len(self.phases):
             if self._move is None:                                  # a jaw phase
                 self.moving = False
@@ -615,12 +623,12 @@ class Motions:
                 return "running", ""
             self.moving = False
             if self._t_last is None:
-                self._t_last = ctx.t
+                self._t_last = self._clock
             T = np.asarray(ctx.robot.measured_cp(), dtype=float)
             err_p = float(np.linalg.norm(T[:3, 3] - self._goal[:3, 3]))
             err_a = rotation_angle(T[:3, :3], self._goal[:3, :3])
             settled = err_p <= self.cfg.position_tolerance and err_a <= self.cfg.angle_tolerance
-            timed_out = ctx.t - self._t_last >= self.cfg.settle_timeout
+            timed_out = self._clock - self._t_last >= self.cfg.settle_timeout
             if not (settled or timed_out) or not self._jaw_done(ctx):
                 return "running", ""
             if not settled and self.strict and err_p > 10 * self.cfg.position_tolerance:

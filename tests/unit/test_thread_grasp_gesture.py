@@ -249,7 +249,10 @@ def test_simi_decides_by_the_threshold_of_eq_20():
 
 # ----------------------------------------------------------------------------- executors and pull-up
 
-def test_the_trial_executor_runs_actions_1_to_3_at_the_planned_poses():
+@pytest.mark.parametrize("late", [1, 10])
+def test_the_trial_executor_runs_actions_1_to_3_at_the_planned_poses(late):
+    """``late``: wall seconds per control period the rig steps (a loaded CPU runs the console's
+    ticks late): the timeouts count control periods, so the jaws close and the moves settle all the same."""
     sup, rig, _, _ = session()
     sup.tick()
     click(sup, tip_click(rig))
@@ -263,7 +266,7 @@ def test_the_trial_executor_runs_actions_1_to_3_at_the_planned_poses():
     ex.start(ctx)
     seen, t = [], 0.0
     for _ in range(4000):
-        t += 0.005
+        t += 0.005 * late
         rig.psm.update(0.005)
         status, _ = ex.tick(replace(ctx, t=t))
         seen.append((ex.i, rig.psm.jaw.angle))
@@ -271,7 +274,9 @@ def test_the_trial_executor_runs_actions_1_to_3_at_the_planned_poses():
             break
     assert status == "done" and len(ex.reached) == 3 and max(ex.reached) < 1e-3
     jaw_at = {i: a for i, a in seen}
+    jaw_when = {i: a for i, a in reversed(seen)}                             # as each phase begins
     assert jaw_at[1] > np.radians(25) and jaw_at[3] < np.radians(3)         # open while descending, closed after
+    assert jaw_when[3] <= ExecutionConfig().jaw_tolerance                   # closed before ACTION 2 pulls up
     assert np.linalg.norm(rig.psm.T[:3, 3] - tip_pose(plan.trials[0].T_transverse)[:3, 3]) < 1e-3
 
 
