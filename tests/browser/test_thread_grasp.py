@@ -23,7 +23,9 @@ from tests.browser.test_console import ARGS, CHROMIUM, close_viser_notice, free_
 pytestmark = pytest.mark.browser
 
 REPO = Path(__file__).resolve().parents[2]
-SCENE, SEED = "thread-110-curved", 3
+#: seed 7 draws a small calibration error (E3 ≈ 0.6 mm): the grasp comes at the third trial, so the
+#: test stays short on a loaded machine; the retries of large errors are `assent bench grasp`'s
+SCENE, SEED = "thread-110-curved", 7
 
 
 def true_tip_px(scene: str, seed: int) -> tuple[float, float]:
@@ -81,10 +83,12 @@ def console(server):
         pg.errors, pg.viser_frames = [], []
         pg.on("pageerror", lambda e: pg.errors.append(str(e)))
 
-        pg.ws_urls = []
+        pg.ws_urls, pg.live_closed = [], []
 
         def on_ws(ws):
             pg.ws_urls.append(ws.url)
+            if "/api/v1/live" in ws.url:
+                ws.on("close", lambda _ws: pg.live_closed.append(time.time()))
             if "/api/v1/live" not in ws.url:                 # the 3D view's (viser's) websocket
                 ws.on("framereceived", lambda payload: pg.viser_frames.append(
                     payload if isinstance(payload, bytes) else payload.encode()))
@@ -168,6 +172,15 @@ def test_thread_grasp_click_plan_acknowledge_trials_and_pull_up(console, server)
             break
         time.sleep(0.1)
     assert trials and trials[-1]["grasped"] and trials[-1]["truth"]["held"]
+
+    # a console whose websocket dropped (the server starved of CPU on a loaded machine) lost control
+    # with it, by design: the supervisor recorded the lost connection; the surgeon takes control again
+    if pg.inner_text("#control-status") != "you hold control":
+        assert pg.live_closed, "the page lost control without losing its connection"
+        lost = get_json(f"{server}/api/v1/sessions/{sid}/events?kind=connection_lost")["data"]
+        assert lost, "the dropped connection is not an event of the session"
+        pg.click("#take-control")
+        pg.wait_for_function("document.querySelector('#control-status').textContent === 'you hold control'")
 
     # pull-up while the key is held; releasing it halts the tool
     before = pg.inner_text("[data-testid=tool-pos]")
