@@ -19,6 +19,10 @@ perception in real time would take on this machine); ``e3_mm_mean`` and ``e3_mm_
 (computed vs true grasp point through the estimated hand-eye, E3, every session that planned);
 ``trials_per_grasp_mean``; ``simi_grasped_mean`` (E4; see the note in the details); and
 ``detect_plan_ms_median`` (segment both images, trace, reconstruct, grasp pose, trials: wall ms).
+
+``--max-wall S`` starts no session after S wall seconds (``trials`` then says how many ran, beside
+``trials_requested``); each session's row is appended to ``OUT.rows.jsonl`` as it ends, so a run
+stopped early keeps them.
 """
 
 from __future__ import annotations
