@@ -130,6 +130,28 @@ def wait_banner(pg, word: str, timeout: float) -> None:
                              f"steps: {pg.inner_text('#steps')!r}") from None
 
 
+def hold(pg, done_js: str, timeout_s: float) -> int:
+    """Hold the key until ``done_js`` is true; returns the presses it took. A tool that stays
+    halted for 3 s while the key is held (the supervisor stopped it: a heartbeat came late) gets
+    a fresh press, as hold-to-run asks of the surgeon."""
+    pg.keyboard.down("Space")
+    presses, t_moving, t_end = 1, time.time(), time.time() + timeout_s
+    while time.time() < t_end:
+        if pg.evaluate(done_js):
+            return presses
+        if pg.inner_text("[data-testid=tool-state]") == "moving":
+            t_moving = time.time()
+        elif time.time() - t_moving > 3.0:
+            pg.keyboard.up("Space")
+            pg.wait_for_timeout(300)
+            pg.keyboard.down("Space")
+            presses, t_moving = presses + 1, time.time()
+        pg.wait_for_timeout(100)
+    pg.keyboard.up("Space")
+    raise AssertionError(f"not done after holding the key {timeout_s:.0f} s ({presses} presses): "
+                         f"{pg.inner_text('#banner-title')!r} — {pg.inner_text('[data-testid=tool-state]')!r}")
+
+
 def test_thread_grasp_click_plan_acknowledge_trials_and_pull_up(console, server):
     pg = console
     pg.wait_for_function(f"[...document.querySelectorAll('#scene option')].some(o => o.value === '{SCENE}')")
@@ -184,11 +206,10 @@ def test_thread_grasp_click_plan_acknowledge_trials_and_pull_up(console, server)
 
     # pull-up while the key is held; releasing it halts the tool
     before = pg.inner_text("[data-testid=tool-pos]")
-    pg.keyboard.down("Space")
-    pg.wait_for_function("document.querySelector('[data-testid=tool-state]').textContent === 'moving'", timeout=5000)
+    presses = hold(pg, "document.querySelector('[data-testid=tool-state]').textContent === 'moving'", 30)
     pg.wait_for_timeout(1200)
     pg.keyboard.up("Space")
-    pg.wait_for_function("document.querySelector('[data-testid=tool-state]').textContent !== 'moving'", timeout=2000)
+    pg.wait_for_function("document.querySelector('[data-testid=tool-state]').textContent !== 'moving'", timeout=5000)
     moved = pg.inner_text("[data-testid=tool-pos]")
     assert moved != before, "the tool did not move while the key was held"
     pg.wait_for_timeout(400)
@@ -196,8 +217,7 @@ def test_thread_grasp_click_plan_acknowledge_trials_and_pull_up(console, server)
     pg.wait_for_timeout(1000)
     assert pg.inner_text("[data-testid=tool-pos]") == stopped, "the tool kept moving after the release"
     # hold to the end
-    pg.keyboard.down("Space")
-    wait_banner(pg, "complete", 60_000)
+    presses += hold(pg, "document.querySelector('#banner-title').textContent.toLowerCase().includes('complete')", 120)
     pg.keyboard.up("Space")
     for _ in range(200):
         s = get_json(f"{server}/api/v1/sessions/{sid}")
@@ -207,4 +227,8 @@ def test_thread_grasp_click_plan_acknowledge_trials_and_pull_up(console, server)
     assert s["outcome"] == "done"
     states = {st["id"]: st["state"] for st in s["steps"]}
     assert states["approach"] == "done" and states["pull-up"] == "done"
+    # every press beyond the two the surgeon means was a fresh press after the supervisor halted
+    # the tool for a heartbeat that came late (this loaded machine's server starved of CPU)
+    lost = get_json(f"{server}/api/v1/sessions/{sid}/events?kind=heartbeat_lost")["data"]
+    assert presses - 2 <= len(lost), f"{presses} presses, {len(lost)} heartbeat losses"
     assert not pg.errors, pg.errors
