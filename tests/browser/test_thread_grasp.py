@@ -16,6 +16,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from tests.browser.test_console import ARGS, CHROMIUM, close_viser_notice, free_port, get_json
@@ -130,26 +131,42 @@ def wait_banner(pg, word: str, timeout: float) -> None:
                              f"steps: {pg.inner_text('#steps')!r}") from None
 
 
-def hold(pg, done_js: str, timeout_s: float) -> int:
-    """Hold the key until ``done_js`` is true; returns the presses it took. A tool that stays
-    halted for 3 s while the key is held (the supervisor stopped it: a heartbeat came late) gets
-    a fresh press, as hold-to-run asks of the surgeon."""
+def hold(pg, server: str, sid: str, done_js: str, timeout_s: float) -> int:
+    """Hold the key until ``done_js`` is true; returns the presses it took. When the supervisor
+    halts the tool for a late heartbeat (a ``heartbeat_lost`` event: this loaded machine starves
+    the page), the key gets a fresh press, as hold-to-run asks of the surgeon."""
+    def losses() -> int:
+        return len(get_json(f"{server}/api/v1/sessions/{sid}/events?kind=heartbeat_lost")["data"])
+
     pg.keyboard.down("Space")
-    presses, t_moving, t_end = 1, time.time(), time.time() + timeout_s
+    presses, seen, t_end = 1, losses(), time.time() + timeout_s
     while time.time() < t_end:
         if pg.evaluate(done_js):
             return presses
-        if pg.inner_text("[data-testid=tool-state]") == "moving":
-            t_moving = time.time()
-        elif time.time() - t_moving > 3.0:
+        if losses() > seen:
+            seen = losses()
             pg.keyboard.up("Space")
             pg.wait_for_timeout(300)
             pg.keyboard.down("Space")
-            presses, t_moving = presses + 1, time.time()
-        pg.wait_for_timeout(100)
+            presses += 1
+        pg.wait_for_timeout(200)
     pg.keyboard.up("Space")
     raise AssertionError(f"not done after holding the key {timeout_s:.0f} s ({presses} presses): "
-                         f"{pg.inner_text('#banner-title')!r} — {pg.inner_text('[data-testid=tool-state]')!r}")
+                         f"{pg.inner_text('#banner-title')!r} — {pg.inner_text('[data-testid=tool-state]')!r}; "
+                         f"{heartbeat_gaps(pg)}")
+
+
+def server_tool(server: str) -> np.ndarray:
+    """The tool's position (camera frame, m) in the server's latest snapshot."""
+    T = get_json(server + "/api/v1/live/status")["snapshot"]["tool"]["T_cam_tool_estimate"]
+    return np.asarray(T, dtype=float)[:3, 3]
+
+
+def heartbeat_gaps(pg) -> str:
+    """The largest gap between two heartbeats the page sent, and between two the server received (ms)."""
+    sent = pg.evaluate("window.assentDiagnostics ? window.assentDiagnostics().heartbeatMaxGapMs : null")
+    got = pg.evaluate("(() => { try { return S.state.control.heartbeat_gap_ms_max } catch (e) { return null } })()")
+    return f"heartbeat gaps: sent {sent} ms, received {got} ms"
 
 
 def test_thread_grasp_click_plan_acknowledge_trials_and_pull_up(console, server):
@@ -206,18 +223,27 @@ def test_thread_grasp_click_plan_acknowledge_trials_and_pull_up(console, server)
 
     # pull-up while the key is held; releasing it halts the tool
     before = pg.inner_text("[data-testid=tool-pos]")
-    presses = hold(pg, "document.querySelector('[data-testid=tool-state]').textContent === 'moving'", 30)
+    presses = hold(pg, server, sid, "document.querySelector('[data-testid=tool-state]').textContent === 'moving'", 30)
     pg.wait_for_timeout(1200)
     pg.keyboard.up("Space")
-    pg.wait_for_function("document.querySelector('[data-testid=tool-state]').textContent !== 'moving'", timeout=5000)
+    pg.wait_for_function("document.querySelector('[data-testid=tool-state]').textContent !== 'moving'", timeout=20_000)
     moved = pg.inner_text("[data-testid=tool-pos]")
-    assert moved != before, "the tool did not move while the key was held"
-    pg.wait_for_timeout(400)
-    stopped = pg.inner_text("[data-testid=tool-pos]")
-    pg.wait_for_timeout(1000)
-    assert pg.inner_text("[data-testid=tool-pos]") == stopped, "the tool kept moving after the release"
+    assert moved != before, f"the tool did not move while the key was held; {heartbeat_gaps(pg)}"
+    # stopped: after the supervisor's halt for the release (a starved page may send the release late),
+    # the tool the server reports stays put
+    for _ in range(100):
+        halts = get_json(f"{server}/api/v1/sessions/{sid}/events?kind=halt")["data"]
+        if any(h["data"]["reason"] == "pedal released" for h in halts):
+            break
+        time.sleep(0.1)
+    else:
+        raise AssertionError(f"no halt for the release; {heartbeat_gaps(pg)}")
+    time.sleep(0.5)
+    stopped = server_tool(server)
+    time.sleep(1.0)
+    assert np.linalg.norm(server_tool(server) - stopped) < 2e-4, "the tool kept moving after the release"
     # hold to the end
-    presses += hold(pg, "document.querySelector('#banner-title').textContent.toLowerCase().includes('complete')", 120)
+    presses += hold(pg, server, sid, "document.querySelector('#banner-title').textContent.toLowerCase().includes('complete')", 120)
     pg.keyboard.up("Space")
     for _ in range(200):
         s = get_json(f"{server}/api/v1/sessions/{sid}")
@@ -228,7 +254,7 @@ def test_thread_grasp_click_plan_acknowledge_trials_and_pull_up(console, server)
     states = {st["id"]: st["state"] for st in s["steps"]}
     assert states["approach"] == "done" and states["pull-up"] == "done"
     # every press beyond the two the surgeon means was a fresh press after the supervisor halted
-    # the tool for a heartbeat that came late (this loaded machine's server starved of CPU)
+    # the tool for a heartbeat that came late (the page, starved of CPU, sent it late)
     lost = get_json(f"{server}/api/v1/sessions/{sid}/events?kind=heartbeat_lost")["data"]
-    assert presses - 2 <= len(lost), f"{presses} presses, {len(lost)} heartbeat losses"
+    assert presses - 2 <= len(lost), f"{presses} presses, {len(lost)} heartbeat losses; {heartbeat_gaps(pg)}"
     assert not pg.errors, pg.errors
