@@ -22,7 +22,7 @@ perception in real time would take on this machine); ``e3_mm_mean`` and ``e3_mm_
 
 ``--max-wall S`` starts no session after S wall seconds (``trials`` then says how many ran, beside
 ``trials_requested``); each session's row is appended to ``OUT.rows.jsonl`` as it ends, so a run
-stopped early keeps them.
+stopped early keeps them; ``--resume ROWS`` continues from such a file (its seeds are not rerun).
 """
 
 from __future__ import annotations
@@ -49,6 +49,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--max-time", type=float, default=150.0, help="simulated seconds per session at most")
     parser.add_argument("--max-wall", type=float, default=None,
                         help="start no session after this many wall seconds; the report covers those run")
+    parser.add_argument("--resume", metavar="ROWS", default=None,
+                        help="an earlier run's OUT.rows.jsonl (same settings): its sessions count, their seeds are not rerun")
     add_json_argument(parser)
 
 
@@ -125,13 +127,19 @@ def run(args) -> int:
     gesture = ThreadGraspGesture(model_path=args.model, trial_order=args.order)
     load0 = os.getloadavg()[0]
     rows: list[dict] = []
+    if args.resume:
+        rows = [json.loads(line) for line in Path(args.resume).read_text().splitlines() if line.strip()]
+        print(f"resumed: {len(rows)} sessions from {args.resume}")
+    done = {r["seed"] for r in rows}
     rows_path = Path(f"{args.json}.rows.jsonl") if args.json else None
     if rows_path is not None:
         rows_path.parent.mkdir(parents=True, exist_ok=True)
-        rows_path.write_text("")
+        rows_path.write_text("".join(json.dumps(r, default=float) + "\n" for r in rows))
     t0 = time.perf_counter()
     try:
         for i in progress(range(args.trials), desc="grasp bench"):
+            if args.seed + i in done:
+                continue
             if args.max_wall is not None and time.perf_counter() - t0 > args.max_wall:
                 break
             rows.append(run_trial(gesture, args.seed + i, click_px=args.click_px, clicks=args.clicks,
@@ -167,7 +175,7 @@ def run(args) -> int:
     details = {
         "paper_002_table_iv": {"success": "49/50", "grasp_time_s": "3.1–57.7, mean 33.1", "e3_mm_mean": 7.22,
                                "e3_share_above_10mm": 13 / 49, "simi_grasped": "51–80 %"},
-        "seeds": f"{args.seed}…{args.seed + len(rows) - 1}", "click_px": args.click_px,
+        "seeds": f"{min(r['seed'] for r in rows)}…{max(r['seed'] for r in rows)}", "click_px": args.click_px,
         "trial_order": args.order, "grasp_config": {k: v for k, v in vars(gesture.grasp).items()},
         "execution": {k: v for k, v in vars(gesture.execution).items()},
         "grasp_time_s_all": times,
