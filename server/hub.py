@@ -1,50 +1,133 @@
 """The live websocket (``/api/v1/live``): control, pedal, heartbeat, and state pushed to the pages.
 
-Protocol — client → server (JSON text):
+Who may connect: an authenticated page (session cookie) or script (``Authorization: Bearer``),
+from this console's own Origin (:mod:`server.auth` checks the handshake). Reviewers watch and may
+press the emergency stop; everything else they send is refused.
+
+Protocol — client → server (JSON text, validated by :data:`server.schemas.WS_MESSAGES`; strict
+types, no unknown fields, at most :data:`MAX_MESSAGE_CHARS` characters, flat values only):
 
 ``{"type": "take_control"}``, ``{"type": "release_control"}``
-    One browser holds control at a time; the others watch. Control is taken explicitly; taking it
-    from another browser first releases that browser's pedal (the tool stops).
-``{"type": "pedal", "pressed": bool, "source": "key:Space" | "pedal" | "button", "step_id", "digest"}``
-    The acknowledge/hold key (default Space or ``b``), a USB pedal (a keyboard), or the button.
-    A press while the step the page shows (``step_id`` + ``digest``) awaits acknowledgement
-    acknowledges it (the digest is the plan the surgeon was shown); the press and release are
-    always forwarded to the supervisor's hold-to-run logic. Controller only.
-``{"type": "ack", "step_id", "digest", "source"}``
+    One client holds control at a time; the others watch. Control is taken explicitly; taking it
+    from another client first releases that client's pedal (the tool stops). Operators only.
+``{"type": "pedal", "pressed": true|false, "source", "step_id", "digest", "session_id"}``
+    The acknowledge/hold key, a USB pedal (a keyboard) or the button. A press while the step the
+    page shows (``step_id`` + ``digest``) awaits acknowledgement acknowledges it; presses and
+    releases always reach the supervisor's hold-to-run logic. A press needs control and the
+    running session's ``session_id``; a **release is never refused** (stopping is always safe).
+``{"type": "ack", "step_id", "digest", "source", "session_id"}``
     Acknowledge without holding (the Acknowledge button). Controller only.
 ``{"type": "heartbeat"}``
     Sent by the page every 100 ms; the controller's reach the supervisor, whose hold-to-run
     stops the tool when they stop arriving (``heartbeat_timeout``).
 ``{"type": "estop"}``
-    Emergency stop, from any connected browser, controller or not, in every state.
-``{"type": "abort"}``
+    Emergency stop, from any connected client (reviewers too), in every state; never refused for
+    the session it names — it stops what runs on the robot, and the reply says which session.
+``{"type": "abort", "session_id"}``
     Abort the session. Controller only.
 
-A lost websocket of the controller calls ``supervisor.connection_lost``.
+A message that *acts* (press, ack, abort, and any message class with ``acts``) must come from the
+control holder and name the running session; one naming another session is refused. While the
+audit log cannot be written (:meth:`server.store.SessionStore.health`) such messages are refused too.
 
-Server → client: ``welcome`` (client id), ``state`` (~10 Hz: session, snapshot, plan overlay,
-control holder, measured control period), ``event`` (every supervisor event but traces),
-``refused`` (a command that was not applied, with the reason), and binary messages: the live
-left camera image as JPEG (~10 Hz, only when a new frame exists).
+A refused command is answered with ``{"type": "refused", "reason", "for"}`` and changes nothing;
+the connection and control stay. Binary frames, malformed, oversized or nested JSON, non-boolean
+``pressed`` and unknown fields are refused the same way.
+
+Server → client: ``welcome`` (client id, role), ``state`` (~10 Hz: session, snapshot, plan overlay,
+control holder, measured control period, audit-log health), ``event`` (every supervisor event but
+traces), ``control``, ``audit``, ``refused``, and binary messages: the live left camera image as
+JPEG (~10 Hz, only when a new frame exists).
+
+Fairness: every client has its own bounded send queue drained by its own sender task, so the
+broadcast never waits on a client. A client that stops reading loses its oldest queued messages;
+after :data:`MAX_DROPS` losses without a successful send it is disconnected (the controller's
+connection loss stops the tool). Taking/releasing control and pedal presses are serialised by one
+lock (``Hub.control_lock``), so a release can never be lost to a race with a press or a take.
+
+A lost websocket of the controller calls ``supervisor.connection_lost``.
 """
 
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import collections
+import contextlib
 import json
-import time
 import logging
+import threading
+import time
 import uuid
-from typing import TYPE_CHECKING
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
 
-from fastapi import WebSocket, WebSocketDisconnect
+from fastapi import WebSocket
+from pydantic import ValidationError
+
+from .auth import Principal, principal_of
+from .schemas import WS_MESSAGES, acts
 
 if TYPE_CHECKING:
     from .console import Console
 
 log = logging.getLogger(__name__)
+
+#: largest text message accepted (characters); larger ones are refused (the server's own frame
+#: limit, ``ws_max_size`` in ``assent serve``, closes the connection above 1 MiB)
+MAX_MESSAGE_CHARS = 8192
+#: per-client send queue (messages)
+SEND_QUEUE = 64
+#: messages a client may lose without one successful send before it is disconnected
+MAX_DROPS = 64
+#: longest refusal reason sent back (characters)
+MAX_REASON = 300
+
+
+class Refusal(Exception):
+    """A command that was not applied; the message is the reason."""
+
+
+@dataclass(eq=False)
+class Client:
+    id: str
+    ws: WebSocket
+    principal: Principal | None
+    queue: asyncio.Queue = field(default_factory=lambda: asyncio.Queue(SEND_QUEUE))
+    dropped: int = 0              # total messages lost
+    dropped_streak: int = 0       # lost since the last successful send
+    kicked: asyncio.Event = field(default_factory=asyncio.Event)
+    sender: asyncio.Task | None = None
+
+    @property
+    def role(self) -> str | None:
+        return None if self.principal is None else self.principal.role
+
+    def offer(self, item: str | bytes) -> bool:
+        """Queue ``item`` without waiting; when full, the oldest queued message is lost. False once
+        the client has lost :data:`MAX_DROPS` messages in a row (it is not reading)."""
+        while True:
+            try:
+                self.queue.put_nowait(item)
+                return self.dropped_streak < MAX_DROPS
+            except asyncio.QueueFull:
+                with contextlib.suppress(asyncio.QueueEmpty):
+                    self.queue.get_nowait()
+                self.dropped += 1
+                self.dropped_streak += 1
+
+    async def send_loop(self) -> None:
+        while True:
+            item = await self.queue.get()
+            if isinstance(item, bytes):
+                await self.ws.send_bytes(item)
+            else:
+                await self.ws.send_text(item)
+            self.dropped_streak = 0
+
+
+def _clip(text: str, n: int = MAX_REASON) -> str:
+    text = str(text)
+    return text if len(text) <= n else text[: n - 1] + "…"
 
 
 class Hub:
@@ -52,16 +135,25 @@ class Hub:
 
     def __init__(self, console: "Console", *, rate_hz: float = 10.0):
         self.console = console
-        self.clients: dict[str, WebSocket] = {}
+        self.clients: dict[str, Client] = {}
         self.controller: str | None = None
+        #: the login (cookie session or bearer role) of the control holder: REST requests from
+        #: that login count as the holder's (server.routers.api lease check)
+        self.controller_login: str | None = None
         self.rate_hz = rate_hz
+        self.max_clients = 256
+        #: serialises take/release control and pedal presses/releases (see module docstring)
+        self.control_lock = threading.Lock()
         self._loop: asyncio.AbstractEventLoop | None = None
         self._queue: asyncio.Queue | None = None
         self._task: asyncio.Task | None = None
         self._last_frame_id: int | None = None
         self._last_heartbeat: float | None = None
+        self._interlocked_sup: Any = None
         #: gaps (s) between the controller's heartbeats as they reached the server
         self.heartbeat_gaps: collections.deque[float] = collections.deque(maxlen=600)
+        #: clients disconnected for not reading (count)
+        self.kicked = 0
 
     # ------------------------------------------------------------ lifecycle
     async def start(self) -> None:
@@ -74,6 +166,8 @@ class Hub:
             self._task.cancel()
             with contextlib.suppress(asyncio.CancelledError, Exception):
                 await self._task
+        for c in list(self.clients.values()):
+            c.kicked.set()
 
     def notify(self, msg: dict) -> None:
         """Thread-safe: queue a message for every page."""
@@ -83,26 +177,68 @@ class Hub:
         with contextlib.suppress(RuntimeError):  # loop closing
             loop.call_soon_threadsafe(q.put_nowait, msg)
 
-    # ------------------------------------------------------------ sending
-    async def _send_all(self, text: str | None = None, data: bytes | None = None) -> None:
-        for cid, ws in list(self.clients.items()):
-            try:
-                if text is not None:
-                    await ws.send_text(text)
-                else:
-                    await ws.send_bytes(data)
-            except Exception:
-                pass  # its receive loop notices the disconnect
+    # ------------------------------------------------------------ audit log health
+    def audit_health_changed(self, ok: bool, reason: str | None) -> None:
+        """Store health listener (writer thread): interlock the robot while events cannot be
+        written, lift it when they can; tell the pages."""
+        self._apply_audit_interlock(ok, reason)
+        self.notify({"type": "audit", "ok": ok, "reason": None if ok else _clip(reason or "")})
 
+    def _apply_audit_interlock(self, ok: bool, reason: str | None) -> None:
+        sup = self.console.supervisor()
+        setter = getattr(sup, "set_interlock", None)
+        if setter is None:
+            return
+        try:
+            setter("audit_log", None if ok else f"the audit log cannot be written: {reason}")
+            self._interlocked_sup = None if ok else sup
+        except Exception:
+            log.exception("set_interlock failed")
+
+    def audit_refusal(self) -> str | None:
+        h = self.console.store.health()
+        if h["ok"]:
+            return None
+        return _clip(f"the audit log cannot be written ({h['last_error']}); nothing moves until it can "
+                     "(the emergency stop still works)")
+
+    # ------------------------------------------------------------ control lease
     def control_info(self, cid: str | None) -> dict:
         gaps = list(self.heartbeat_gaps)
         return {"holder": self.controller, "you": cid is not None and cid == self.controller,
                 "clients": len(self.clients),
                 "heartbeat_gap_ms_max": round(1e3 * max(gaps), 1) if gaps else None}
 
+    def lease_refusal(self, principal: Principal | None) -> str | None:
+        """Why a REST action of ``principal`` must be refused while a page holds control, or None."""
+        holder = self.controller
+        if holder is None:
+            return None
+        if principal is not None and principal.login == self.controller_login:
+            return None
+        c = self.clients.get(holder)
+        who = c.principal.describe() if c is not None and c.principal is not None else "a console"
+        return (f"control is held by console {holder} ({who}); take control on that page, or wait "
+                "until it releases control — nothing was changed")
+
+    # ------------------------------------------------------------ sending
+    def _offer(self, c: Client, item: str | bytes) -> None:
+        if not c.offer(item) and not c.kicked.is_set():
+            log.warning("live websocket %s stopped reading (%d messages lost): disconnecting it", c.id, c.dropped)
+            self.kicked += 1
+            c.kicked.set()
+
+    def _send_all(self, item: str | bytes) -> None:
+        for c in list(self.clients.values()):
+            self._offer(c, item)
+
+    def _state_text(self, base: str, c: Client) -> str:
+        """The state message for one client: the shared part serialised once, its control added."""
+        return base[:-1] + ', "control": ' + json.dumps(self.control_info(c.id)) + "}"
+
     async def _broadcast_loop(self) -> None:
         period = 1.0 / self.rate_hz
-        assert self._queue is not None
+        assert self._queue is not None and self._loop is not None
         while True:
             try:
                 deadline = self._loop.time() + period
@@ -114,61 +250,172 @@ class Hub:
                         msg = await asyncio.wait_for(self._queue.get(), timeout)
                     except asyncio.TimeoutError:
                         break
-                    await self._send_all(text=json.dumps(msg))
+                    self._send_all(json.dumps(msg))
+                self._keep_audit_interlock()
                 if not self.clients:
                     continue
                 state = await asyncio.to_thread(self.console.live_state)
-                for cid, ws in list(self.clients.items()):
-                    with contextlib.suppress(Exception):
-                        await ws.send_text(json.dumps({"type": "state", **state,
-                                                       "control": self.control_info(cid)}))
+                base = json.dumps({"type": "state", **state, "audit": self.audit_view()})
+                for c in list(self.clients.values()):
+                    self._offer(c, self._state_text(base, c))
                 jpeg = await asyncio.to_thread(self.console.live_jpeg, self._last_frame_id)
                 if jpeg is not None:
                     self._last_frame_id, data = jpeg
-                    await self._send_all(data=data)
+                    self._send_all(data)
             except asyncio.CancelledError:
                 raise
             except Exception:
                 log.exception("broadcast loop")
                 await asyncio.sleep(period)
 
+    def audit_view(self) -> dict:
+        h = self.console.store.health()
+        return {"ok": h["ok"], "reason": None if h["ok"] else _clip(h["last_error"] or ""),
+                "pending": h["pending"]}
+
+    def _keep_audit_interlock(self) -> None:
+        """A session started while the audit log fails gets the interlock too."""
+        h = self.console.store.health()
+        sup = self.console.supervisor()
+        if not h["ok"] and sup is not None and sup is not self._interlocked_sup:
+            self._apply_audit_interlock(False, h["last_error"])
+
     # ------------------------------------------------------------ one page
     async def serve(self, ws: WebSocket) -> None:
+        principal = principal_of(ws)
+        if principal is None:  # the middleware refuses these; defence in depth
+            await ws.close(code=1008, reason="authentication required")
+            return
+        if len(self.clients) >= self.max_clients:
+            await ws.close(code=1013, reason="too many live clients")
+            return
         await ws.accept()
-        cid = uuid.uuid4().hex[:8]
-        self.clients[cid] = ws
-        await ws.send_text(json.dumps({"type": "welcome", "client_id": cid, "control": self.control_info(cid)}))
+        c = Client(id=uuid.uuid4().hex[:8], ws=ws, principal=principal)
+        self.clients[c.id] = c
+        c.sender = asyncio.create_task(c.send_loop())
+        self._offer(c, json.dumps({"type": "welcome", "client_id": c.id, "role": principal.role,
+                                   "control": self.control_info(c.id)}))
+        kicked = asyncio.ensure_future(c.kicked.wait())
+        recv: asyncio.Future = asyncio.ensure_future(ws.receive())
         try:
             while True:
-                text = await ws.receive_text()
-                try:
-                    msg = json.loads(text)
-                    if not isinstance(msg, dict) or not isinstance(msg.get("type"), str):
-                        raise ValueError("a message is a JSON object with a string 'type'")
-                except ValueError as e:
-                    await ws.send_text(json.dumps({"type": "refused", "reason": f"malformed message: {e}"}))
-                    continue
-                if msg["type"] in ("heartbeat", "release_control") or (
-                        msg["type"] == "pedal" and not (msg.get("pressed") and msg.get("step_id"))):
-                    reply = self.handle(cid, msg)  # non-blocking: applied by the next tick
-                else:  # may wait on the supervisor's lock (acknowledge): off the event loop
-                    reply = await asyncio.to_thread(self.handle, cid, msg)
+                done, _ = await asyncio.wait({recv, kicked, c.sender}, return_when=asyncio.FIRST_COMPLETED)
+                if kicked in done or c.sender in done:
+                    break
+                m = recv.result()
+                if m["type"] == "websocket.disconnect":
+                    break
+                reply = await self._receive(c, m)
                 if reply is not None:
-                    await ws.send_text(json.dumps(reply))
-        except Exception as e:  # a page going away is normal; anything else is logged
-            if not isinstance(e, WebSocketDisconnect):
-                log.exception("live websocket")
+                    self._offer(c, json.dumps(reply))
+                recv = asyncio.ensure_future(ws.receive())
+        except Exception:  # a page going away is normal; anything else is logged
+            log.exception("live websocket %s", c.id)
         finally:
-            self.clients.pop(cid, None)
-            if self.controller == cid:
-                self.controller = None
-                sup = self.console.supervisor()
-                if sup is not None:
-                    sup.connection_lost(f"websocket:{cid}")
-                self.notify({"type": "control", "holder": None, "reason": f"connection of {cid} lost"})
+            for t in (recv, kicked, c.sender):
+                t.cancel()
+            if c.sender.done() and not c.sender.cancelled():
+                c.sender.exception()  # retrieved: a failed send just ends this client
+            self.clients.pop(c.id, None)
+            self._drop_control(c.id, f"connection of {c.id} lost")
+            with contextlib.suppress(Exception):
+                await asyncio.wait_for(ws.close(code=1008 if c.kicked.is_set() else 1000,
+                                                reason="not reading" if c.kicked.is_set() else ""), 1.0)
+
+    def _drop_control(self, cid: str, reason: str) -> None:
+        with self.control_lock:
+            if self.controller != cid:
+                return
+            self.controller = self.controller_login = None
+            sup = self.console.supervisor()
+            if sup is not None:
+                sup.connection_lost(f"websocket:{cid}")
+        self.notify({"type": "control", "holder": None, "reason": reason})
+
+    async def _receive(self, c: Client, m: dict) -> dict | None:
+        """Validate one websocket message and apply it; every refusal is a ``refused`` reply."""
+        if m.get("bytes") is not None:
+            return {"type": "refused", "reason": "binary messages are not accepted; send JSON text"}
+        text = m.get("text") or ""
+        if len(text) > MAX_MESSAGE_CHARS:
+            return {"type": "refused", "reason": f"message of {len(text)} characters refused "
+                                                 f"(at most {MAX_MESSAGE_CHARS})"}
+        try:
+            msg = self.validate(text)
+        except Refusal as e:
+            return {"type": "refused", "reason": _clip(str(e))}
+        kind = msg["type"]
+        try:
+            if kind == "estop":  # never waits on anything: applied on the event loop at once
+                return self.estop(c, msg)
+            if kind == "heartbeat":
+                return self.handle(c.id, msg)
+            return await asyncio.to_thread(self.dispatch, c.id, msg)
+        except Refusal as e:
+            return {"type": "refused", "reason": _clip(str(e)), "for": kind}
+
+    @staticmethod
+    def validate(text: str) -> dict:
+        """Parse and check one message: a flat JSON object of a known ``type`` with exactly its fields."""
+        try:
+            raw = json.loads(text)
+        except (ValueError, RecursionError) as e:
+            raise Refusal(f"malformed message: not JSON ({_clip(str(e), 80)})") from None
+        if not isinstance(raw, dict) or not isinstance(raw.get("type"), str):
+            raise Refusal("malformed message: a message is a JSON object with a string 'type'")
+        if any(isinstance(v, (dict, list)) for v in raw.values()):
+            raise Refusal("malformed message: nested objects and arrays are not accepted")
+        model = WS_MESSAGES.get(raw["type"])
+        if model is None:
+            raise Refusal(f"unknown message type {_clip(raw['type'], 40)!r}; known: {', '.join(WS_MESSAGES)}")
+        try:
+            parsed = model.model_validate(raw)
+        except ValidationError as e:
+            errs = "; ".join(f"{'.'.join(str(x) for x in err['loc']) or 'message'}: {err['msg']}"
+                             for err in e.errors()[:5])
+            raise Refusal(f"malformed {raw['type']!r} message: {errs}") from None
+        out = parsed.model_dump()
+        out["_acts"] = acts(parsed)
+        out["_reviewer"] = parsed.reviewer
+        return out
+
+    # ------------------------------------------------------------ commands
+    def estop(self, c: Client, msg: dict) -> dict:
+        sup = self.console.supervisor()
+        if sup is None:
+            return {"type": "refused", "reason": "no session is running: the robot is not moving", "for": "estop"}
+        sup.emergency_stop(f"{msg.get('source') or 'key:Escape'}@{c.id}")
+        live = self.console.live
+        return {"type": "estop", "ok": True, "session_id": live.session_id if live is not None else None}
+
+    def dispatch(self, cid: str, msg: dict) -> dict | None:
+        """The generic checks (role, control, session, audit log) and then :meth:`handle`, under
+        the control lock (runs on a worker thread, never on the control thread)."""
+        c = self.clients.get(cid)
+        principal = c.principal if c is not None else None
+        kind = msg["type"]
+        if principal is None or (not principal.operator and not msg.get("_reviewer")):
+            raise Refusal("reviewers may watch and press the emergency stop; nothing else")
+        with self.control_lock:
+            if msg.get("_acts"):
+                if self.controller != cid:
+                    raise Refusal("this page does not hold control; take control first")
+                live = self.console.live
+                running = live.session_id if live is not None and live.running else None
+                if running is None:
+                    raise Refusal("no session is running; nothing was changed")
+                if msg.get("session_id") is None:
+                    raise Refusal(f"a {kind!r} message must name the session it acts on (session_id)")
+                if msg["session_id"] != running:
+                    raise Refusal(f"this message is for session {msg['session_id']}, but session {running} "
+                                  "is running; nothing was changed")
+                why = self.audit_refusal()
+                if why is not None:
+                    raise Refusal(why)
+            return self.handle(cid, msg)
 
     def handle(self, cid: str, msg: dict) -> dict | None:
-        """Apply one client command (runs on a worker thread, never on the control thread)."""
+        """Apply one validated client command (generic checks done by :meth:`dispatch`)."""
         kind = msg["type"]
         sup = self.console.supervisor()
         source = f"{msg.get('source') or 'console'}@{cid}"
@@ -176,7 +423,9 @@ class Hub:
             old = self.controller
             if old is not None and old != cid and sup is not None:
                 sup.pedal(False, f"control taken from {old}")
+            c = self.clients.get(cid)
             self.controller = cid
+            self.controller_login = c.principal.login if c is not None and c.principal is not None else None
             self._last_heartbeat = None
             self.notify({"type": "control", "holder": cid})
             return {"type": "control", "holder": cid, "you": True}
@@ -184,36 +433,43 @@ class Hub:
             if self.controller == cid:
                 if sup is not None:
                     sup.pedal(False, source)
-                self.controller = None
+                self.controller = self.controller_login = None
                 self.notify({"type": "control", "holder": None})
             return None
-        if kind == "estop":
-            if sup is None:
-                return {"type": "refused", "reason": "no session is running"}
-            sup.emergency_stop(f"{msg.get('source') or 'key:Escape'}@{cid}")
-            return {"type": "estop", "ok": True}
-        if kind not in ("pedal", "ack", "heartbeat", "abort"):
-            return {"type": "refused", "reason": f"unknown message type {kind!r}"}
-        if self.controller != cid:
-            return {"type": "refused", "reason": "this page does not hold control; take control first"}
-        if sup is None:
-            return {"type": "refused", "reason": "no session is running"}
         if kind == "heartbeat":
+            if self.controller != cid or sup is None:
+                return None  # a watcher's heartbeat means nothing; not worth a refusal per 100 ms
             now = time.monotonic()
             if self._last_heartbeat is not None:
                 self.heartbeat_gaps.append(now - self._last_heartbeat)
             self._last_heartbeat = now
             sup.heartbeat(f"websocket:{cid}")
             return None
+        if kind == "pedal" and not msg["pressed"]:
+            # a release is never refused: applied whenever this page holds control
+            if self.controller == cid and sup is not None:
+                sup.pedal(False, source)
+            return None
+        if sup is None:
+            raise Refusal("no session is running; nothing was changed")
         if kind == "abort":
             sup.abort(source)
             return None
         if kind == "ack":
-            return self.console.acknowledge(str(msg.get("step_id")), str(msg.get("digest")), source)
-        pressed = bool(msg.get("pressed"))
-        reply = None
-        if pressed and msg.get("step_id") and msg.get("digest"):
-            if self.console.step_state(str(msg["step_id"])) == "awaiting_ack":
-                reply = self.console.acknowledge(str(msg["step_id"]), str(msg["digest"]), source)
-        sup.pedal(pressed, source)
-        return reply
+            return self._acknowledge(msg["step_id"], msg["digest"], source)
+        if kind == "pedal":
+            reply = None
+            if msg.get("step_id") and msg.get("digest"):
+                if self.console.step_state(msg["step_id"]) == "awaiting_ack":
+                    reply = self._acknowledge(msg["step_id"], msg["digest"], source)
+            sup.pedal(True, source)
+            return reply
+        raise Refusal(f"message type {kind!r} is not handled")
+
+    def _acknowledge(self, step_id: str, digest: str, source: str) -> dict:
+        from .console import Refused
+
+        try:
+            return self.console.acknowledge(step_id, digest, source)
+        except Refused as e:
+            raise Refusal(str(e)) from None

@@ -1,9 +1,17 @@
-"""``assent serve``: the console on one local port (FastAPI + the proxied viser view)."""
+"""``assent serve``: the console on one local port (FastAPI + the proxied viser view).
+
+Authentication is always on. The operator token comes from ``--operator-token`` or
+``ASSENT_OPERATOR_TOKEN``; without one a fresh token is generated and the login URL
+(``http://127.0.0.1:8000/?token=…``) is printed once on standard output (never logged). A reviewer
+token (``--reviewer-token`` / ``ASSENT_REVIEWER_TOKEN``) is optional. ``--allowed-host`` (or
+``ASSENT_ALLOWED_HOSTS``, comma-separated) adds names the Host header may carry besides loopback.
+"""
 
 from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 from pathlib import Path
 
@@ -18,12 +26,26 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--model", type=Path, default=None,
                         help="flap U-Net weights (default models/flap_unet.pt)")
     parser.add_argument("--no-viser", action="store_true", help="do not start the 3D view")
+    parser.add_argument("--operator-token", default=None,
+                        help="the operator's token (default: $ASSENT_OPERATOR_TOKEN, else a generated one, "
+                             "printed in the login URL). Prefer the environment variable: a command line "
+                             "is visible to other users of the machine")
+    parser.add_argument("--reviewer-token", default=None,
+                        help="the reviewer's token (default: $ASSENT_REVIEWER_TOKEN; none: no reviewer login)")
+    parser.add_argument("--allowed-host", action="append", default=[], metavar="NAME",
+                        help="a Host name this console may be reached by besides loopback (repeatable; "
+                             "also $ASSENT_ALLOWED_HOSTS, comma-separated)")
+
+
+def _is_loopback(host: str) -> bool:
+    return host in ("127.0.0.1", "localhost", "::1") or host.startswith("127.")
 
 
 def run(args: argparse.Namespace) -> int:
     import uvicorn
 
     from .app import create_app
+    from .auth import TokenError, install_log_redaction, new_token
     from .settings import Settings
     from .store import StoreError
 
@@ -31,17 +53,41 @@ def run(args: argparse.Namespace) -> int:
     # perception and rendering threads compute
     sys.setswitchinterval(0.001)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    operator = args.operator_token or os.environ.get("ASSENT_OPERATOR_TOKEN") or None
+    reviewer = args.reviewer_token or os.environ.get("ASSENT_REVIEWER_TOKEN") or None
+    generated = operator is None
+    if generated:
+        operator = new_token()
+    hosts = [h.strip() for h in os.environ.get("ASSENT_ALLOWED_HOSTS", "").split(",") if h.strip()]
+    hosts += [h.strip() for h in args.allowed_host if h.strip()]
     try:
-        settings = Settings(data_dir=args.data_dir, database_url=args.database_url, viser=not args.no_viser)
+        settings = Settings(data_dir=args.data_dir, database_url=args.database_url, viser=not args.no_viser,
+                            operator_token=operator, reviewer_token=reviewer)
+        settings.allowed_hosts = tuple(dict.fromkeys([*settings.allowed_hosts, *hosts]))
+        if args.host not in ("0.0.0.0", "::") and not _is_loopback(args.host):
+            # listening on one other interface: its own address is a legitimate Host
+            settings.allowed_hosts = tuple(dict.fromkeys([*settings.allowed_hosts, args.host]))
         if args.model is not None:
             if not args.model.is_file():
                 print(f"assent serve: flap model {str(args.model)!r} does not exist", file=sys.stderr)
                 return 2
             settings.model_path = args.model
         app = create_app(settings)
-    except StoreError as e:
+    except (StoreError, TokenError) as e:
         print(f"assent serve: {e}", file=sys.stderr)
         return 2
-    print(f"Assent console on http://{args.host}:{args.port}  (API docs: /docs, store: {args.data_dir})")
-    uvicorn.run(app, host=args.host, port=args.port, log_level="info", ws="websockets")
+    shown = "127.0.0.1" if args.host in ("0.0.0.0", "::") else args.host
+    shown = f"[{shown}]" if ":" in shown else shown
+    base = f"http://{shown}:{args.port}"
+    if generated:
+        print(f"Assent console: open {base}/?token={operator}\n"
+              "  (a new operator token for this run; set ASSENT_OPERATOR_TOKEN to keep one)", flush=True)
+    else:
+        print(f"Assent console on {base}/  (sign in with the operator token)", flush=True)
+    print(f"  API docs: {base}/docs · store: {args.data_dir} · allowed hosts: {', '.join(settings.allowed_hosts)}",
+          flush=True)
+    config = uvicorn.Config(app, host=args.host, port=args.port, log_level="info", ws="websockets",
+                            ws_max_size=1 << 20, server_header=False, proxy_headers=False)
+    install_log_redaction()  # after uvicorn configured its loggers: the access log prints query strings
+    uvicorn.Server(config).run()
     return 0

@@ -1,33 +1,58 @@
-"""Pydantic models at the HTTP edge only (the domain uses frozen dataclasses)."""
+"""Pydantic models at the HTTP and websocket edge only (the domain uses frozen dataclasses).
+
+Every string has a length limit and a character set (no NUL or other control characters), every
+integer bounds: a request the database could not store, or a value that would overflow a 64-bit
+column, is refused with 422 before anything runs.
+
+Live websocket messages (:data:`WS_MESSAGES`) are validated the same way, strictly (``pressed``
+must be a JSON boolean, unknown fields are refused). A message class says whether it *acts* on
+the session (``acts``: the sender must hold control and name the running session in
+``session_id``) and whether a reviewer may send it (``reviewer``). A new message type is one
+more class registered in :data:`WS_MESSAGES`; the hub's generic checks then apply to it.
+"""
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Annotated, Any, ClassVar, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, StringConstraints
+
+#: printable text: no NUL, no other C0/C1 control characters
+_TEXT = r"^[^\x00-\x1f\x7f-\x9f]*$"
+#: identifiers: session ids, step ids
+_ID = r"^[A-Za-z0-9][A-Za-z0-9_.:-]*$"
+
+SessionId = Annotated[str, StringConstraints(min_length=1, max_length=32, pattern=_ID)]
+StepId = Annotated[str, StringConstraints(min_length=1, max_length=64, pattern=_ID)]
+Digest = Annotated[str, StringConstraints(min_length=1, max_length=128, pattern=r"^[A-Za-z0-9_-]+$")]
+Source = Annotated[str, StringConstraints(min_length=1, max_length=64, pattern=_TEXT)]
+Name = Annotated[str, StringConstraints(min_length=1, max_length=64, pattern=_ID)]
+SceneName = Annotated[str, StringConstraints(min_length=1, max_length=128, pattern=_ID)]
+#: bounds of integers that reach the database (32-bit columns)
+INT32_MAX = 2**31 - 1
 
 
 class SessionCreate(BaseModel):
     """Start a session: ``{"task": "retraction", "scene": "flap-left", "seed": 7}``."""
 
     model_config = ConfigDict(extra="forbid")
-    task: str = Field(examples=["retraction"], description="gesture to run")
-    scene: str = Field(examples=["flap-left"], description="a name from GET /api/v1/scenes")
-    seed: int = Field(ge=0, le=2**31 - 1, examples=[7], description="scene seed (reproducible)")
+    task: Name = Field(examples=["retraction"], description="gesture to run")
+    scene: SceneName = Field(examples=["flap-left"], description="a name from GET /api/v1/scenes")
+    seed: int = Field(ge=0, le=INT32_MAX, examples=[7], description="scene seed (reproducible)")
 
 
 class AckBody(BaseModel):
     """Acknowledge the step awaiting acknowledgement, naming the plan digest that was shown."""
 
     model_config = ConfigDict(extra="forbid")
-    step_id: str = Field(min_length=1)
-    digest: str = Field(min_length=1)
-    source: str = Field(default="api", min_length=1, max_length=64)
+    step_id: StepId
+    digest: Digest
+    source: Source = "api"
 
 
 class SourceBody(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    source: str = Field(default="api", min_length=1, max_length=64)
+    source: Source = "api"
 
 
 class Listing(BaseModel):
@@ -37,3 +62,79 @@ class Listing(BaseModel):
 
 class Problem(BaseModel):
     detail: str
+
+
+# ------------------------------------------------------------------------ live websocket messages
+class WsMessage(BaseModel):
+    """Base of the live websocket's client → server messages (strict: no coercion, no extras)."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+    #: acts on the session: the sender must hold control and name the running session
+    acts: ClassVar[bool] = False
+    #: a reviewer may send it
+    reviewer: ClassVar[bool] = False
+
+
+class TakeControl(WsMessage):
+    type: Literal["take_control"]
+
+
+class ReleaseControl(WsMessage):
+    type: Literal["release_control"]
+
+
+class Heartbeat(WsMessage):
+    type: Literal["heartbeat"]
+    session_id: SessionId | None = None
+
+
+class Pedal(WsMessage):
+    """A press acts (and names the session); a release is always applied, whatever it names."""
+
+    type: Literal["pedal"]
+    pressed: bool
+    source: Source = "console"
+    step_id: StepId | None = None
+    digest: Digest | None = None
+    session_id: SessionId | None = None
+
+    @property
+    def acts_now(self) -> bool:
+        return self.pressed
+
+
+class Ack(WsMessage):
+    acts: ClassVar[bool] = True
+    type: Literal["ack"]
+    step_id: StepId
+    digest: Digest
+    source: Source = "console"
+    session_id: SessionId | None = None
+
+
+class Estop(WsMessage):
+    """Never refused for the session it names: it stops whatever runs on the robot."""
+
+    reviewer: ClassVar[bool] = True
+    type: Literal["estop"]
+    source: Source = "key:Escape"
+    session_id: SessionId | None = None
+
+
+class Abort(WsMessage):
+    acts: ClassVar[bool] = True
+    type: Literal["abort"]
+    source: Source = "console"
+    session_id: SessionId | None = None
+
+
+#: message type → its model; the hub validates every message against it
+WS_MESSAGES: dict[str, type[WsMessage]] = {
+    "take_control": TakeControl, "release_control": ReleaseControl, "heartbeat": Heartbeat,
+    "pedal": Pedal, "ack": Ack, "estop": Estop, "abort": Abort,
+}
+
+
+def acts(msg: WsMessage) -> bool:
+    """Whether this message acts on the session (needs control and the running session's id)."""
+    return bool(getattr(msg, "acts_now", msg.acts))

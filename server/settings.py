@@ -64,3 +64,16 @@ class Settings:
     heartbeat_timeout_s: float = 1.0
     #: builds the Supervisor's config from ``heartbeat_timeout_s`` (None: the Supervisor's default)
     supervisor_config: Callable[[float], Any] | None = field(default=_real_config)
+    #: the operator's token (None: :func:`server.app.create_app` generates one; ``assent serve``
+    #: prints the login URL). There is no way to run without authentication.
+    operator_token: str | None = None
+    #: the reviewer's token (None: no reviewer can sign in)
+    reviewer_token: str | None = None
+    #: names the Host header may carry (DNS rebinding): loopback, plus ``--allowed-host`` ones
+    allowed_hosts: tuple[str, ...] = ("127.0.0.1", "localhost", "::1")
+    #: largest request body (bytes): 413 above
+    max_body_bytes: int = 64 * 1024
+    #: browser sessions (cookies) expire after this long (s)
+    session_ttl_s: float = 12 * 3600.0
+    #: most live-websocket clients at once (the next handshake is refused)
+    max_ws_clients: int = 256

@@ -13,19 +13,35 @@ Layout (design notes, Sessions):
 
 Writes go through one writer thread fed by a queue (:meth:`SessionStore.submit_event`), so the
 control thread never waits on the disk or the database. Reads happen on the caller's thread.
+
+The audit log cannot silently lose an event: a failed write is retried (the failing job stays at
+the head of the queue, so the order is kept) with a bounded back-off until it succeeds;
+:meth:`SessionStore.health` says so meanwhile (``/healthz``, the page's banner) and health
+listeners are told at each change (the console sets the Supervisor's ``audit_log`` interlock, so
+nothing moves while events cannot be written). What is still unwritten when the store is closed
+is dumped to ``<data-dir>/unwritten-events-<time>.jsonl`` and logged, never dropped quietly.
+Frame and recording files are written atomically (temporary file, fsync, rename). Strings are fitted
+to their columns (PostgreSQL refuses longer ones) and NUL characters replaced (PostgreSQL refuses
+them). On start-up :meth:`SessionStore.recover_interrupted` marks the sessions a crash left
+``running`` as ``interrupted``, ended at their last event's time.
 """
 
 from __future__ import annotations
 
+import contextlib
 import datetime as dt
+import json
 import logging
+import os
 import queue
 import re
+import socket
 import threading
+import time
 import uuid
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 from sqlalchemy import (
@@ -66,7 +82,7 @@ class SessionRow(Base):
     versions: Mapped[dict] = mapped_column(JSON, default=dict)  # software, model path + sha256
     created_at: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True))
     ended_at: Mapped[dt.datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
-    status: Mapped[str] = mapped_column(String(32), default="running")  # running | ended
+    status: Mapped[str] = mapped_column(String(32), default="running")  # running | ended (outcome interrupted after a crash)
     outcome: Mapped[str | None] = mapped_column(String(64), nullable=True)
     metrics: Mapped[dict] = mapped_column(JSON, default=dict)
     recording_path: Mapped[str | None] = mapped_column(Text, nullable=True)
@@ -125,7 +141,7 @@ def jsonable(x: Any) -> Any:
     return str(x)
 
 
-@dataclass(frozen=True, kw_only=True)
+@dataclass(kw_only=True)
 class _EventJob:
     session_id: str
     kind: str
@@ -134,6 +150,47 @@ class _EventJob:
     data: dict
     images: dict[str, np.ndarray]
     wall_time: dt.datetime
+    seq: int | None = None      # given once, on the first attempt: a retried write keeps it
+    frames: list = field(default_factory=list)   # (name, rel path, media type) of files already written
+
+
+def _clean(x: Any) -> Any:
+    """NUL characters replaced in every string (PostgreSQL refuses them in text and JSON)."""
+    if isinstance(x, str):
+        return x.replace("\x00", "\ufffd") if "\x00" in x else x
+    if isinstance(x, dict):
+        return {_clean(k): _clean(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return [_clean(v) for v in x]
+    return x
+
+
+def fit(value: str | None, column) -> str | None:
+    """``value`` cut to the column's length (with a trailing '…') and NUL-free."""
+    if value is None:
+        return None
+    value = _clean(str(value))
+    n = getattr(column.type, "length", None)
+    if n is not None and len(value) > n:
+        value = value[: n - 1] + "…"
+    return value
+
+
+def write_atomic(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` so that a reader (or a crash) sees the old file or the new one,
+    never a part: a temporary file in the same folder, fsync, rename."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise
 
 
 _STOP = object()
@@ -162,6 +219,38 @@ def _append_only(c: Connection) -> None:
         c.exec_driver_sql("DROP TRIGGER IF EXISTS events_no_truncate ON events")
         c.exec_driver_sql("CREATE TRIGGER events_no_truncate BEFORE TRUNCATE ON events "
                           "FOR EACH STATEMENT EXECUTE FUNCTION assent_events_append_only()")
+
+
+def _console_id() -> dict:
+    """Which console process runs a session (several consoles may share one PostgreSQL store)."""
+    return {"host": socket.gethostname(), "pid": os.getpid()}
+
+
+def _left_by_a_dead_console(versions: dict) -> bool:
+    """A running session whose console process no longer exists (a crash): on another host we
+    cannot tell, so only that host's console recovers it."""
+    who = versions.get("console") if isinstance(versions, dict) else None
+    if not isinstance(who, dict) or "pid" not in who:
+        return True
+    if who.get("host") != socket.gethostname():
+        return False
+    pid = int(who["pid"])
+    if pid == os.getpid():
+        return True  # an earlier process that had our pid: it is gone
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    except PermissionError:
+        return False
+    return False
+
+
+def _describe(e: BaseException) -> str:
+    """A short reason for a failed write (the driver's message, without SQL or parameters)."""
+    orig = getattr(e, "orig", None)
+    text = str(orig if orig is not None else e).strip().splitlines()
+    return f"{type(orig or e).__name__}: {text[0] if text else ''}"[:300]
 
 
 def display_url(url: str) -> str:
@@ -201,9 +290,17 @@ class SessionStore:
         self._queue: queue.Queue = queue.Queue()
         self._seq: dict[str, int] = {}
         self._seq_lock = threading.Lock()
+        self.write_errors: list[str] = []
+        #: retry back-off of a failed write (s): doubles from the first to the last value
+        self.retry_delays = (0.05, 2.0)
+        self._failing_since: float | None = None
+        self._last_error: str | None = None
+        self._retries = 0
+        self._written = 0
+        self._health_listeners: list[Callable[[bool, str | None], None]] = []
+        self._closing = threading.Event()
         self._writer = threading.Thread(target=self._write_loop, name="store-writer", daemon=True)
         self._writer.start()
-        self.write_errors: list[str] = []
 
     # ----------------------------------------------------------------- opening
     @staticmethod
@@ -251,11 +348,71 @@ class SessionStore:
     def create_session(self, *, task: str, scene: str, seed: int, versions: dict) -> str:
         sid = uuid.uuid4().hex[:12]
         with Session(self.engine) as s, s.begin():
-            s.add(SessionRow(id=sid, task=task, scene=scene, seed=int(seed), versions=jsonable(versions),
+            s.add(SessionRow(id=sid, task=fit(task, SessionRow.task), scene=fit(scene, SessionRow.scene),
+                             seed=int(seed), versions=_clean(jsonable({**versions, "console": _console_id()})),
                              created_at=utcnow(), status="running", metrics={}))
         with self._seq_lock:
             self._seq[sid] = 0
         return sid
+
+    def recover_interrupted(self) -> list[dict]:
+        """Sessions a crash left ``running``: ended now as ``interrupted``, at the time of their last
+        event (the creation time when they have none), with a ``session_interrupted`` event appended.
+        Call before any session of this process starts. Returns ``[{id, ended_at, last_seq}]``."""
+        out = []
+        with Session(self.engine) as s, s.begin():
+            rows = s.scalars(select(SessionRow).where(SessionRow.status == "running")).all()
+            for row in rows:
+                if not _left_by_a_dead_console(row.versions or {}):
+                    continue
+                last = s.scalars(select(EventRow).where(EventRow.session_id == row.id)
+                                 .order_by(EventRow.seq.desc()).limit(1)).first()
+                when = last.wall_time if last is not None else row.created_at
+                if when is not None and when.tzinfo is None:
+                    when = when.replace(tzinfo=dt.timezone.utc)
+                seq = last.seq if last is not None else 0
+                s.add(EventRow(session_id=row.id, seq=seq + 1, kind="session_interrupted",
+                               t=last.t if last is not None else 0.0, wall_time=utcnow(), step_id=None,
+                               data={"last_event_seq": seq, "last_event_time": when.isoformat(),
+                                     "reason": "the console stopped without ending the session (crash or kill)"}))
+                row.status, row.outcome, row.ended_at = "ended", "interrupted", when
+                out.append({"id": row.id, "ended_at": when.isoformat(), "last_seq": seq})
+        if out:
+            log.warning("marked %d session(s) left running by a crash as interrupted: %s",
+                        len(out), ", ".join(o["id"] for o in out))
+        return out
+
+    def checkpoint_recording(self, session_id: str, recording: bytes) -> None:
+        """Queue a checkpoint of the session's viser recording (replaces the file atomically; the
+        session row names it from the first checkpoint on, so it survives a crash)."""
+        self._queue.put(("recording", session_id, bytes(recording)))
+
+    # ----------------------------------------------------------------- health
+    def health(self) -> dict:
+        """``{"ok", "pending", "failing_since_s", "last_error", "retries", "written"}`` of the audit log."""
+        since = self._failing_since
+        return {"ok": since is None, "pending": self._queue.qsize(),
+                "failing_for_s": None if since is None else round(time.monotonic() - since, 3),
+                "last_error": self._last_error if since is not None else None,
+                "retries": self._retries, "written": self._written}
+
+    def add_health_listener(self, fn: Callable[[bool, str | None], None]) -> None:
+        """``fn(ok, reason)`` on the writer thread whenever writing starts failing or recovers."""
+        self._health_listeners.append(fn)
+
+    def _set_health(self, ok: bool, reason: str | None) -> None:
+        changed = (self._failing_since is None) != ok
+        if ok:
+            self._failing_since = None
+        elif self._failing_since is None:
+            self._failing_since = time.monotonic()
+        self._last_error = reason
+        if changed:
+            for fn in list(self._health_listeners):
+                try:
+                    fn(ok, reason)
+                except Exception:
+                    log.exception("store health listener failed")
 
     def end_session(self, session_id: str, *, outcome: str, metrics: dict, recording: bytes | None = None) -> None:
         """Queue the end of a session (after every event queued before it)."""
@@ -274,9 +431,14 @@ class SessionStore:
         if not done.wait(timeout):
             raise TimeoutError("session store writer did not catch up")
 
-    def close(self) -> None:
+    def close(self, timeout: float = 30.0) -> None:
+        """Write what is queued and stop the writer. If the database still refuses writes after
+        ``timeout`` seconds, what is left is dumped to ``unwritten-events-<time>.jsonl`` (logged)."""
         self._queue.put(_STOP)
-        self._writer.join(timeout=30)
+        self._writer.join(timeout=timeout)
+        if self._writer.is_alive():
+            self._closing.set()
+            self._writer.join(timeout=10)
         self.engine.dispose()
 
     # ----------------------------------------------------------------- writer thread
@@ -285,36 +447,91 @@ class SessionStore:
             job = self._queue.get()
             if job is _STOP:
                 return
+            if isinstance(job, tuple) and job[0] == "call":
+                job[1]()
+                continue
+            delay = self.retry_delays[0]
+            while True:
+                try:
+                    self._write_job(job)
+                    self._written += 1
+                    if self._failing_since is not None:
+                        log.warning("session store: writing again after %d retries", self._retries)
+                    self._set_health(True, None)
+                    break
+                except Exception as e:  # retried: the job stays at the head of the queue
+                    reason = _describe(e)
+                    if self._failing_since is None:
+                        log.error("session store write failed (%s); retrying until it succeeds", reason)
+                    self.write_errors.append(reason)
+                    del self.write_errors[:-100]
+                    self._retries += 1
+                    self._set_health(False, reason)
+                    if self._closing.wait(delay):
+                        self._dump_unwritten(job)
+                        return
+                    delay = min(2 * delay, self.retry_delays[1])
+
+    def _write_job(self, job) -> None:
+        if isinstance(job, _EventJob):
+            self._write_event(job)
+        elif job[0] == "end":
+            self._write_end(*job[1:])
+        elif job[0] == "recording":
+            self._write_recording(*job[1:])
+
+    def _dump_unwritten(self, first) -> None:
+        """Closing while the database refuses writes: everything unwritten goes to a JSONL file."""
+        jobs = [first]
+        while True:
             try:
-                if isinstance(job, _EventJob):
-                    self._write_event(job)
-                elif job[0] == "end":
-                    self._write_end(*job[1:])
-                elif job[0] == "call":
-                    job[1]()
-            except Exception as e:  # keep writing later events; remember what failed
-                log.exception("session store write failed")
-                self.write_errors.append(repr(e))
+                j = self._queue.get_nowait()
+            except queue.Empty:
+                break
+            if j is not _STOP and not (isinstance(j, tuple) and j[0] == "call"):
+                jobs.append(j)
+        path = self.data_dir / f"unwritten-events-{utcnow().strftime('%Y%m%dT%H%M%S')}.jsonl"
+        lines = []
+        for j in jobs:
+            if isinstance(j, _EventJob):
+                lines.append({"session_id": j.session_id, "kind": j.kind, "t": j.t, "step_id": j.step_id,
+                              "wall_time": j.wall_time.isoformat(), "data": jsonable(j.data)})
+            elif j[0] == "end":
+                lines.append({"session_id": j[1], "kind": "session_row_end", "outcome": j[2], "metrics": j[3]})
+        try:
+            write_atomic(path, "".join(json.dumps(x) + "\n" for x in lines).encode())
+            log.error("session store closed while the database refused writes: %d unwritten jobs saved to %s",
+                      len(lines), path)
+        except OSError as e:
+            log.error("session store closed while the database refused writes; %d jobs LOST (%s): %s",
+                      len(lines), e, lines)
 
     def _next_seq(self, sid: str) -> int:
         with self._seq_lock:
-            n = self._seq.get(sid, 0) + 1
+            if sid not in self._seq:  # a session of an earlier run (e.g. recovered): continue its numbering
+                with Session(self.engine) as s:
+                    self._seq[sid] = int(s.scalar(select(func.max(EventRow.seq))
+                                                  .where(EventRow.session_id == sid)) or 0)
+            n = self._seq[sid] + 1
             self._seq[sid] = n
             return n
 
     def _write_event(self, job: _EventJob) -> None:
-        seq = self._next_seq(job.session_id)
-        frames = []
-        for name, img in job.images.items():
-            rel, media = self._write_image(job.session_id, seq, name, img)
-            frames.append(FrameRow(session_id=job.session_id, event_seq=seq, name=name, path=rel,
-                                   media_type=media, t=job.t))
-        data = jsonable(job.data)
+        if job.seq is None:
+            job.seq = self._next_seq(job.session_id)
+        seq = job.seq
+        if not job.frames:  # files first (atomic each); a retry does not write them again
+            job.frames = [(name, *self._write_image(job.session_id, seq, name, img))
+                          for name, img in job.images.items()]
+            job.images = {}
+        frames = [FrameRow(session_id=job.session_id, event_seq=seq, name=fit(name, FrameRow.name), path=rel,
+                           media_type=media, t=job.t) for name, rel, media in job.frames]
+        data = _clean(jsonable(job.data))
         if frames:
             data = {**data, "frames": [f.name for f in frames]}
         with Session(self.engine) as s, s.begin():
-            s.add(EventRow(session_id=job.session_id, seq=seq, kind=job.kind, t=job.t,
-                           wall_time=job.wall_time, step_id=job.step_id, data=data))
+            s.add(EventRow(session_id=job.session_id, seq=seq, kind=fit(job.kind, EventRow.kind), t=job.t,
+                           wall_time=job.wall_time, step_id=fit(job.step_id, EventRow.step_id), data=data))
             s.add_all(frames)
 
     def _write_image(self, sid: str, seq: int, name: str, img: np.ndarray) -> tuple[str, str]:
@@ -336,22 +553,30 @@ class SessionStore:
             media = "image/jpeg"
         if not ok:
             raise ValueError(f"could not encode image {name!r} of shape {img.shape}")
-        (self.data_dir / rel).write_bytes(buf.tobytes())
+        write_atomic(self.data_dir / rel, buf.tobytes())
         return rel.as_posix(), media
+
+    def _write_recording(self, sid: str, recording: bytes) -> None:
+        rec_rel = f"recordings/{sid}.viser"
+        write_atomic(self.data_dir / rec_rel, recording)
+        with Session(self.engine) as s, s.begin():
+            row = s.get(SessionRow, sid)
+            if row is not None and row.recording_path != rec_rel:
+                row.recording_path = rec_rel
 
     def _write_end(self, sid: str, outcome: str, metrics: dict, recording: bytes | None, when) -> None:
         rec_rel = None
         if recording is not None:
-            rec_dir = self.data_dir / "recordings"
-            rec_dir.mkdir(parents=True, exist_ok=True)
             rec_rel = f"recordings/{sid}.viser"
-            (self.data_dir / rec_rel).write_bytes(recording)
+            write_atomic(self.data_dir / rec_rel, recording)
         with Session(self.engine) as s, s.begin():
             row = s.get(SessionRow, sid)
             if row is None:
                 raise KeyError(sid)
-            row.ended_at, row.status, row.outcome = when, "ended", outcome
-            row.metrics = metrics
+            if row.status != "running":  # e.g. marked interrupted by a later start-up: keep that
+                return
+            row.ended_at, row.status, row.outcome = when, "ended", fit(outcome, SessionRow.outcome)
+            row.metrics = _clean(metrics)
             if rec_rel:
                 row.recording_path = rec_rel
 

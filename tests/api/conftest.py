@@ -12,9 +12,18 @@ from server.settings import Settings
 from tests.api.console_fake import SCENES, FakeSupervisor
 
 
+#: the tokens of the API tests' consoles
+OPERATOR_TOKEN = "operator-token-for-tests-0123456789"
+REVIEWER_TOKEN = "reviewer-token-for-tests-9876543210"
+OPERATOR = {"Authorization": f"Bearer {OPERATOR_TOKEN}"}
+REVIEWER = {"Authorization": f"Bearer {REVIEWER_TOKEN}"}
+
+
 def fake_settings(tmp_path, **kw) -> Settings:
     from core.tasks.steps import AckRefused
 
+    kw = {"operator_token": OPERATOR_TOKEN, "reviewer_token": REVIEWER_TOKEN,
+          "allowed_hosts": ("127.0.0.1", "localhost", "::1", "testserver"), **kw}
     return Settings(data_dir=tmp_path / "data", viser=False, supervisor_factory=FakeSupervisor,
                     list_scenes=lambda: list(SCENES), ack_refused=lambda: AckRefused, model_path=None,
                     supervisor_config=None, **kw)
@@ -22,8 +31,9 @@ def fake_settings(tmp_path, **kw) -> Settings:
 
 @pytest.fixture
 def client(tmp_path):
+    """A TestClient that signs every request as the operator (a script with a bearer token)."""
     app = create_app(fake_settings(tmp_path))
-    with TestClient(app) as c:
+    with TestClient(app, headers=OPERATOR) as c:
         yield c
 
 

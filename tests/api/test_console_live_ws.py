@@ -35,7 +35,8 @@ def test_watcher_cannot_move_controller_can_and_release_stops(client):
         st = recv_until(a, lambda m: m["type"] == "state" and state_of(m, "approach") == "awaiting_ack")
         digest = next(s["digest"] for s in st["snapshot"]["steps"] if s["id"] == "approach")
         # a watcher's key press is refused and changes nothing
-        b.send_text(json.dumps({"type": "pedal", "pressed": True, "step_id": "approach", "digest": digest}))
+        b.send_text(json.dumps({"type": "pedal", "pressed": True, "step_id": "approach", "digest": digest,
+                                "session_id": sid}))
         r = recv_until(b, lambda m: m["type"] == "refused")
         assert "take control" in r["reason"]
         assert state_of(recv_until(a, lambda m: m["type"] == "state"), "approach") == "awaiting_ack"
@@ -43,13 +44,13 @@ def test_watcher_cannot_move_controller_can_and_release_stops(client):
         a.send_text(json.dumps({"type": "take_control"}))
         recv_until(a, lambda m: m["type"] == "control" and m.get("you"))
         a.send_text(json.dumps({"type": "pedal", "pressed": True, "source": "key:Space",
-                                "step_id": "approach", "digest": digest}))
+                                "step_id": "approach", "digest": digest, "session_id": sid}))
         recv_until(a, lambda m: m["type"] == "ack" and m["accepted"])
         a.send_text(json.dumps({"type": "pedal", "pressed": False, "source": "key:Space"}))
         recv_until(a, lambda m: m["type"] == "state" and state_of(m, "retract") == "awaiting_ack")
         # hold: moves while held and heartbeats arrive
         a.send_text(json.dumps({"type": "heartbeat"}))
-        a.send_text(json.dumps({"type": "pedal", "pressed": True, "source": "key:Space"}))
+        a.send_text(json.dumps({"type": "pedal", "pressed": True, "source": "key:Space", "session_id": sid}))
         for _ in range(3):
             a.send_text(json.dumps({"type": "heartbeat"}))
             recv_until(a, lambda m: m["type"] == "state")
@@ -72,16 +73,17 @@ def test_watcher_cannot_move_controller_can_and_release_stops(client):
 
 
 def test_lost_controller_connection_stops_the_tool(client):
-    client.post("/api/v1/sessions", json=BODY)
+    sid = client.post("/api/v1/sessions", json=BODY).json()["id"]
     sup = client.app.state.console.live.supervisor
     with client.websocket_connect("/api/v1/live") as a:
         st = recv_until(a, lambda m: m["type"] == "state" and state_of(m, "approach") == "awaiting_ack")
         digest = next(s["digest"] for s in st["snapshot"]["steps"] if s["id"] == "approach")
         a.send_text(json.dumps({"type": "take_control"}))
-        a.send_text(json.dumps({"type": "ack", "step_id": "approach", "digest": digest, "source": "button"}))
+        a.send_text(json.dumps({"type": "ack", "step_id": "approach", "digest": digest, "source": "button",
+                                "session_id": sid}))
         recv_until(a, lambda m: m["type"] == "state" and state_of(m, "retract") == "awaiting_ack")
         a.send_text(json.dumps({"type": "heartbeat"}))
-        a.send_text(json.dumps({"type": "pedal", "pressed": True}))
+        a.send_text(json.dumps({"type": "pedal", "pressed": True, "session_id": sid}))
         for _ in range(5):
             a.send_text(json.dumps({"type": "heartbeat"}))
             recv_until(a, lambda m: m["type"] == "state")
