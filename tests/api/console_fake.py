@@ -64,6 +64,7 @@ class FakeSupervisor:
         self.x = 0.0  # tool travel along the retraction (m)
         self.x_final = 0.01
         self._held = self._armed = False
+        self.interlocks: dict[str, str] = {}   # name → reason: nothing moves while any is set
         self._hb = None
         self._finished, self._outcome = False, None
         self._steps: list[Step] = []
@@ -102,9 +103,20 @@ class FakeSupervisor:
     def add_listener(self, fn):
         self._listeners.append(fn)
 
+    def set_interlock(self, name, reason):
+        """The contract's interlock: while any is set, acknowledgements are refused and nothing moves."""
+        with self._lock:
+            if reason is None:
+                self.interlocks.pop(name, None)
+            else:
+                self.interlocks[name] = reason
+                self._held = False
+
     def acknowledge(self, step_id, digest, source):
         with self._lock:
             reason = "session is finished" if self._finished else ack_refusal(self._steps, step_id, digest)
+            if reason is None and self.interlocks:
+                reason = "interlocked: " + "; ".join(self.interlocks.values())
             if reason:
                 self._emit("ack_refused", step_id=step_id, data={"reason": reason, "source": source})
                 raise AckRefused(reason)
@@ -153,7 +165,7 @@ class FakeSupervisor:
             if cur is not None and cur.state is StepState.EXECUTING and not self._finished:
                 if cur.kind is StepKind.ACKNOWLEDGE:
                     self._transition(cur, StepState.DONE)
-                elif self._held and self._armed:
+                elif self._held and self._armed and not self.interlocks:
                     self.x = min(self.x_final, self.x + self.speed * self.control_period)
                     if self.x >= self.x_final:
                         self._transition(cur, StepState.DONE)

@@ -14,7 +14,7 @@ from fastapi.testclient import TestClient
 
 from server.app import create_app
 from server.settings import DEFAULT_MODEL, Settings
-from tests.api.conftest import wait_for
+from tests.api.conftest import OPERATOR, OPERATOR_TOKEN, wait_for
 
 pytestmark = pytest.mark.slow
 
@@ -25,8 +25,9 @@ BODY = {"task": "retraction", "scene": "flap-left", "seed": 7}
 def real(tmp_path_factory):
     if not DEFAULT_MODEL.is_file():
         pytest.fail(f"the shipped flap model {DEFAULT_MODEL} is missing")
-    app = create_app(Settings(data_dir=tmp_path_factory.mktemp("real") / "data", viser=False))
-    with TestClient(app) as c:
+    app = create_app(Settings(data_dir=tmp_path_factory.mktemp("real") / "data", viser=False,
+                              operator_token=OPERATOR_TOKEN, allowed_hosts=("testserver",)))
+    with TestClient(app, headers=OPERATOR) as c:
         yield c
 
 
@@ -64,7 +65,7 @@ def test_real_session_through_the_api(real):
     with c.websocket_connect("/api/v1/live") as ws:
         ws.send_text(json.dumps({"type": "take_control"}))
         ws.send_text(json.dumps({"type": "heartbeat"}))
-        ws.send_text(json.dumps({"type": "pedal", "pressed": True, "source": "pedal"}))
+        ws.send_text(json.dumps({"type": "pedal", "pressed": True, "source": "pedal", "session_id": sid}))
         start = tool(c)
         for _ in range(20):  # hold for ~2 s with heartbeats
             ws.send_text(json.dumps({"type": "heartbeat"}))

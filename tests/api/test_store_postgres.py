@@ -22,7 +22,7 @@ from sqlalchemy import inspect, text
 
 from server.app import create_app
 from server.store import SessionStore, StoreError
-from tests.api.conftest import fake_settings, wait_for
+from tests.api.conftest import OPERATOR, fake_settings, wait_for
 
 BODY = {"task": "retraction", "scene": "flap-left", "seed": 7}
 
@@ -75,7 +75,7 @@ def pg_url():
 @pytest.fixture
 def pg_client(pg_url, tmp_path):
     app = create_app(fake_settings(tmp_path, database_url=pg_url))
-    with TestClient(app) as c:
+    with TestClient(app, headers=OPERATOR) as c:
         yield c
 
 
