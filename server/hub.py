@@ -125,6 +125,32 @@ class Client:
             self.dropped_streak = 0
 
 
+def _nesting(text: str) -> int:
+    """Deepest nesting of JSON objects/arrays in ``text`` (brackets inside strings ignored), found
+    without parsing: a deeply nested message is refused before the parser could recurse on it."""
+    depth = deepest = 0
+    in_str = esc = False
+    for ch in text:
+        if in_str:
+            if esc:
+                esc = False
+            elif ch == "\\":
+                esc = True
+            elif ch == '"':
+                in_str = False
+        elif ch == '"':
+            in_str = True
+        elif ch in "[{":
+            depth += 1
+            if depth > deepest:
+                deepest = depth
+                if deepest > 1:
+                    return deepest
+        elif ch in "]}":
+            depth -= 1
+    return deepest
+
+
 def _clip(text: str, n: int = MAX_REASON) -> str:
     text = str(text)
     return text if len(text) <= n else text[: n - 1] + "…"
@@ -357,6 +383,8 @@ class Hub:
     @staticmethod
     def validate(text: str) -> dict:
         """Parse and check one message: a flat JSON object of a known ``type`` with exactly its fields."""
+        if _nesting(text) > 1:
+            raise Refusal("malformed message: nested objects and arrays are not accepted")
         try:
             raw = json.loads(text)
         except (ValueError, RecursionError) as e:

@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import socket
 import sys
 from pathlib import Path
 
@@ -35,6 +36,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--allowed-host", action="append", default=[], metavar="NAME",
                         help="a Host name this console may be reached by besides loopback (repeatable; "
                              "also $ASSENT_ALLOWED_HOSTS, comma-separated)")
+
+
+#: kernel send buffer of every connection (bytes; Linux doubles it). A fixed, modest size instead of
+#: autotuning (up to 4 MiB per socket): a client that stops reading fills it within seconds, its
+#: send queue then overflows and the hub disconnects it (server.hub) instead of the kernel
+#: buffering megabytes for it
+SEND_BUFFER = 256 * 1024
+
+
+def listen_socket(host: str, port: int, send_buffer: int = SEND_BUFFER) -> socket.socket:
+    """The listening socket; accepted connections inherit its SO_SNDBUF."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    sock = socket.socket(family, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, int(send_buffer))
+    sock.bind((host, port))
+    sock.listen(128)
+    sock.set_inheritable(True)
+    return sock
 
 
 def _is_loopback(host: str) -> bool:
@@ -89,5 +109,10 @@ def run(args: argparse.Namespace) -> int:
     config = uvicorn.Config(app, host=args.host, port=args.port, log_level="info", ws="websockets",
                             ws_max_size=1 << 20, server_header=False, proxy_headers=False)
     install_log_redaction()  # after uvicorn configured its loggers: the access log prints query strings
-    uvicorn.Server(config).run()
+    try:
+        sock = listen_socket(args.host, args.port)
+    except OSError as e:
+        print(f"assent serve: cannot listen on {args.host}:{args.port}: {e.strerror or e}", file=sys.stderr)
+        return 2
+    uvicorn.Server(config).run(sockets=[sock])
     return 0
