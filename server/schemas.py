@@ -38,7 +38,7 @@ class SessionCreate(BaseModel):
     model_config = ConfigDict(extra="forbid")
     task: Name = Field(examples=["retraction"], description="gesture to run")
     scene: SceneName = Field(examples=["flap-left"], description="a name from GET /api/v1/scenes")
-    seed: int = Field(ge=0, le=INT32_MAX, examples=[7], description="scene seed (reproducible)")
+    seed: int = Field(ge=0, le=INT32_MAX, strict=True, examples=[7], description="scene seed (reproducible)")
 
 
 class AckBody(BaseModel):
