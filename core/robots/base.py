@@ -7,16 +7,49 @@ robot's base frame (for the dVRK arms: the remote centre of motion), metres and 
 
 Every command returns what was actually sent after clamping to joint and workspace limits (a
 :class:`JointCommand` / :class:`CartesianCommand`, or the handle's ``command``), so a caller
-can see — and log — that a request was limited. Commands to a disabled robot raise
-RuntimeError; malformed commands raise ValueError.
+can see — and log — that a request was limited. Commands to a disabled or paused robot raise
+RuntimeError, to a faulted one :class:`RobotFault`; malformed commands raise ValueError.
+
+Operating states (CRTK ``operating_state``, as the dVRK and Raven CRTK drivers report them):
+``DISABLED`` (powered off, brakes hold), ``ENABLED`` (follows commands), ``PAUSED`` (holds, refuses
+motion until ``resume()``), ``FAULT`` (a safety check tripped: the arm holds where it is and
+refuses motion until ``enable()`` resets it; ``fault_reason`` says why). A robot goes to FAULT
+on its own checks — a joint tracking error beyond its tolerance, encoder and potentiometer
+disagreeing, a command it cannot execute (no IK solution) or that holds NaN/inf.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from enum import Enum
 from typing import Protocol, runtime_checkable
 
 import numpy as np
+
+
+class OperatingState(str, Enum):
+    """CRTK operating states; a ``str`` enum, so ``state == "FAULT"`` holds."""
+
+    DISABLED = "DISABLED"
+    ENABLED = "ENABLED"
+    PAUSED = "PAUSED"
+    FAULT = "FAULT"
+
+    def __str__(self) -> str:
+        return self.value
+
+
+#: fault kinds a simulated robot can be made to suffer (``inject_fault``), for tests
+FAULT_KINDS = ("tracking_error", "potentiometer", "ik_failure", "nan_command")
+
+
+class RobotFault(RuntimeError):
+    """A command refused because the robot is in FAULT (or the command put it there)."""
+
+    def __init__(self, robot: str, reason: str):
+        super().__init__(f"{robot} is in FAULT: {reason}; it holds and refuses motion until enable() resets it")
+        self.robot = robot
+        self.reason = reason
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -87,6 +120,8 @@ class Jaw(Protocol):
 class Robot(Protocol):
     name: str
     jaw: Jaw | None
+    operating_state: OperatingState
+    fault_reason: str | None
 
     def measured_js(self) -> JointState: ...
 
@@ -111,6 +146,10 @@ class Robot(Protocol):
     def enable(self) -> None: ...
 
     def disable(self) -> None: ...
+
+    def pause(self) -> None: ...
+
+    def resume(self) -> None: ...
 
     def home(self) -> MotionHandle: ...
 

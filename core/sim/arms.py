@@ -16,6 +16,14 @@ Limits: every target is clamped into the joint limits; the PSM also has a worksp
 closed jaws may not go below ``floor_margin`` above the background plane) — the returned
 command says what was clamped. The hand-eye error model lives in :class:`SimPSM`: see
 ``T_cam_base_estimate``.
+
+Operating states and faults (CRTK, :class:`~core.robots.base.OperatingState`): every period the
+arm checks the joint tracking error ``|q_setpoint − q_encoder|`` against ``tracking_tolerance``
+and a second, noisier position reading — the potentiometer, ``q_encoder`` + Gaussian noise of
+``pot_noise`` — against ``pot_tolerance``; either held for ``fault_periods`` consecutive periods,
+a command with NaN/inf, or a Cartesian command without IK solution puts the arm in FAULT: it
+holds where it is (setpoint := measured) and refuses motion (:class:`RobotFault`) until
+``enable()``. :meth:`SimArm.inject_fault` makes each of these happen for tests.
 """
 
 from __future__ import annotations
@@ -27,7 +35,7 @@ import pybullet as pb
 from scipy.spatial.transform import Rotation
 
 from core.geometry.se3 import inv_T, make_T
-from core.robots.base import CartesianCommand, JointCommand, JointState
+from core.robots.base import FAULT_KINDS, CartesianCommand, JointCommand, JointState, OperatingState, RobotFault
 from core.robots.dh import PRISMATIC, mdh_transform
 from core.robots.ecm import ECMKinematics
 from core.robots.psm import JAW_LENGTH, JAW_LIMITS, PSMKinematics
@@ -92,9 +100,17 @@ class SimArm:
     FORCE = np.array([4.0, 4.0, 12.0, 0.5, 0.5, 0.5])       # N·m / N: a few N at the tip, like a dVRK
     ARRIVE_TOL = 2e-4
     SETTLE_MAX = 0.25
+    #: largest |setpoint − encoder| per joint before FAULT (rad; m for the prismatic joint)
+    TRACKING_TOLERANCE = np.array([0.15, 0.15, 0.01, 0.35, 0.35, 0.35])
+    #: potentiometer noise (σ) and the largest |pot − encoder| before FAULT (rad; m)
+    POT_NOISE = np.array([5e-4, 5e-4, 5e-5, 1e-3, 1e-3, 1e-3])
+    POT_TOLERANCE = np.array([0.05, 0.05, 0.005, 0.1, 0.1, 0.1])
+    #: consecutive periods a check must fail before FAULT (transients do not trip it)
+    FAULT_PERIODS = 10
 
     def __init__(self, *, name: str, kinematics, client: int, T_world_base: np.ndarray, q0: np.ndarray,
-                 link_shapes: dict[int, list[tuple]], extra_links: list[dict] | None = None, world=None):
+                 link_shapes: dict[int, list[tuple]], extra_links: list[dict] | None = None, world=None,
+                 pot_seed: int = 0):
         self.name = name
         self.kin = kinematics
         self._c = client
@@ -104,7 +120,21 @@ class SimArm:
         self.n = chain.n
         self.v_max = self.V_MAX[: self.n].copy()
         self.force = self.FORCE[: self.n].copy()
-        self._enabled = True
+        self.tracking_tolerance = self.TRACKING_TOLERANCE[: self.n].copy()
+        self.pot_noise = self.POT_NOISE[: self.n].copy()
+        self.pot_tolerance = self.POT_TOLERANCE[: self.n].copy()
+        self.fault_periods = int(self.FAULT_PERIODS)
+        self._state = OperatingState.ENABLED
+        self.fault_reason: str | None = None
+        #: every fault so far: (kind, reason)
+        self.faults: list[tuple[str, str]] = []
+        self._pot_rng = np.random.default_rng([int(pot_seed) & 0x7FFFFFFF, 0x907])
+        self._pot = np.array(q0, dtype=float)
+        self._pot_offset = np.zeros(self.n)
+        self._jam: dict[int, float] = {}
+        self._inject_next: set[str] = set()
+        self._track_bad = 0
+        self._pot_bad = 0
         self._motion: _Motion | None = None
         self._servo_goal: np.ndarray | None = None
         self.q_home = np.array(q0, dtype=float)
@@ -172,8 +202,20 @@ class SimArm:
 
     # ----------------------------------------------------------------------- CRTK queries
     @property
+    def operating_state(self) -> OperatingState:
+        return self._state
+
+    @property
+    def _enabled(self) -> bool:
+        return self._state is OperatingState.ENABLED
+
+    @property
     def is_enabled(self) -> bool:
-        return self._enabled
+        return self._state is OperatingState.ENABLED
+
+    def measured_pot_jp(self) -> np.ndarray:
+        """The potentiometers' joint positions (the second, noisier reading, updated each period)."""
+        return self._pot.copy()
 
     def measured_js(self) -> JointState:
         st = pb.getJointStates(self.uid, list(range(self.n)), physicsClientId=self._c)
@@ -194,26 +236,57 @@ class SimArm:
 
     # ---------------------------------------------------------------------- CRTK commands
     def _require_enabled(self) -> None:
-        if not self._enabled:
+        if self._state is OperatingState.FAULT:
+            raise RobotFault(self.name, self.fault_reason or "fault")
+        if self._state is OperatingState.PAUSED:
+            raise RuntimeError(f"{self.name} is paused; call resume() first")
+        if self._state is not OperatingState.ENABLED:
             raise RuntimeError(f"{self.name} is disabled; call enable() first")
 
+    def _corrupt(self, x: np.ndarray) -> np.ndarray:
+        """An injected ``nan_command``: this command arrives corrupted (NaN), as from a bad bus."""
+        if "nan_command" in self._inject_next:
+            self._inject_next.discard("nan_command")
+            x = np.array(x, dtype=float)
+            x.reshape(-1)[0] = np.nan
+        return x
+
     def _joint_command(self, q) -> JointCommand:
-        q = np.asarray(q, dtype=float).reshape(-1)
-        if q.shape[0] != self.n or not np.all(np.isfinite(q)):
+        q = self._corrupt(np.asarray(q, dtype=float).reshape(-1))
+        if q.shape[0] != self.n:
             raise ValueError(f"{self.name}: a joint command needs {self.n} finite values")
+        if not np.all(np.isfinite(q)):
+            self.fault("nan_command", f"a joint command held non-finite values {np.round(q, 4).tolist()}")
+            raise ValueError(f"{self.name}: a joint command needs {self.n} finite values (refused; {self.name} is in FAULT)")
         qc, clamped = self.kin.limits.clamp(q)
         return JointCommand(requested=q.copy(), sent=qc, clamped=clamped)
+
+    def _ik(self, T: np.ndarray) -> np.ndarray:
+        """Closed-form IK; no solution (or an injected ``ik_failure``) puts the arm in FAULT."""
+        try:
+            if "ik_failure" in self._inject_next:
+                self._inject_next.discard("ik_failure")
+                raise ValueError("no IK solution (injected)")
+            q = self.kin.ik(T)
+            if not np.all(np.isfinite(q)):
+                raise ValueError("IK gave non-finite joints")
+            return q
+        except ValueError as e:
+            self.fault("ik_failure", f"IK failed for a commanded pose: {e}")
+            raise ValueError(f"{self.name}: {e} (refused; {self.name} is in FAULT)") from None
 
     def _workspace(self, T: np.ndarray) -> tuple[np.ndarray, bool]:
         return T, False
 
     def _cartesian_command(self, T) -> CartesianCommand:
+        T = self._corrupt(np.asarray(T, dtype=float))
+        if T.shape == (4, 4) and not np.all(np.isfinite(T)):
+            self.fault("nan_command", "a Cartesian command held non-finite values")
+            raise ValueError(f"{self.name}: a Cartesian command must be a finite 4×4 transform "
+                             f"(refused; {self.name} is in FAULT)")
         T = _check_T(T)
         Tw, ws = self._workspace(T.copy())
-        try:
-            q = self.kin.ik(Tw)
-        except ValueError as e:
-            raise ValueError(f"{self.name}: {e}") from None
+        q = self._ik(Tw)
         qc, clamped = self.kin.limits.clamp(q)
         sent = self.kin.fk(qc)
         return CartesianCommand(requested=T.copy(), sent=sent, q_sent=qc, joint_clamped=clamped, workspace_clamped=ws,
@@ -271,7 +344,15 @@ class SimArm:
         self._servo_goal = None
 
     def enable(self) -> None:
-        self._enabled = True
+        """Power on (from DISABLED) or reset a FAULT: the setpoint starts at the measured position.
+        A reset also clears the injected faults (the cause was fixed)."""
+        self.hold()
+        self._jam.clear()
+        self._pot_offset[:] = 0.0
+        self._inject_next.clear()
+        self._track_bad = self._pot_bad = 0
+        self._state = OperatingState.ENABLED
+        self.fault_reason = None
         self._q_sp = self.measured_jp()
         self._apply()
 
@@ -280,7 +361,48 @@ class SimArm:
         self.hold()
         self._q_sp = self.measured_jp()
         self._apply()
-        self._enabled = False
+        self._state = OperatingState.DISABLED
+
+    def pause(self) -> None:
+        """Hold and refuse motion until :meth:`resume` (no effect unless ENABLED)."""
+        if self._state is OperatingState.ENABLED:
+            self.hold()
+            self._state = OperatingState.PAUSED
+
+    def resume(self) -> None:
+        if self._state is OperatingState.PAUSED:
+            self._q_sp = self.measured_jp()
+            self._state = OperatingState.ENABLED
+
+    def fault(self, kind: str, reason: str) -> None:
+        """Enter FAULT: motion stops, the arm holds where it is now, commands are refused."""
+        if self._state is OperatingState.FAULT:
+            return
+        self.hold()
+        self._q_sp = self.measured_jp()
+        self._apply()
+        self._state = OperatingState.FAULT
+        self.fault_reason = f"{self.name}: {reason}"
+        self.faults.append((kind, self.fault_reason))
+
+    def inject_fault(self, kind: str, *, joint: int = 0, offset: float | None = None) -> None:
+        """Make a fault happen (tests): ``tracking_error`` jams ``joint`` at its position + ``offset``
+        (default 2× its tolerance) — the motor can no longer move it; ``potentiometer`` offsets that
+        joint's potentiometer by ``offset`` (default 2× its tolerance); ``ik_failure`` makes the next
+        Cartesian command's IK fail; ``nan_command`` corrupts the next command with NaN. The arm's
+        own checks then detect it and go to FAULT."""
+        if kind not in FAULT_KINDS:
+            raise ValueError(f"unknown fault kind {kind!r}; known: {', '.join(FAULT_KINDS)}")
+        if not 0 <= int(joint) < self.n:
+            raise ValueError(f"{self.name} has joints 0…{self.n - 1}, not {joint}")
+        j = int(joint)
+        if kind == "tracking_error":
+            d = 2.0 * self.tracking_tolerance[j] if offset is None else float(offset)
+            self._jam[j] = float(self.measured_jp()[j]) + d
+        elif kind == "potentiometer":
+            self._pot_offset[j] = 2.0 * self.pot_tolerance[j] if offset is None else float(offset)
+        else:
+            self._inject_next.add(kind)
 
     def home(self) -> SimMotion:
         return self.move_jp(self.q_home)
@@ -305,7 +427,9 @@ class SimArm:
         return self._q_sp + step
 
     def update(self, dt: float) -> None:
-        """Advance the setpoint by one control period and send it to the joint motors."""
+        """Check the last period's joints (tracking, potentiometers), advance the setpoint by one
+        control period and send it to the joint motors."""
+        self._check_faults()
         if self._enabled:
             m = self._motion
             if m is not None:
@@ -313,21 +437,44 @@ class SimArm:
                 if m.path is not None:
                     s = min(1.0, m.elapsed / m.duration)
                     try:
-                        target = self.kin.limits.clamp(self.kin.ik(self._workspace(m.path(s))[0]))[0]
+                        target = self.kin.limits.clamp(self._ik(self._workspace(m.path(s))[0]))[0]
                     except ValueError:
-                        target = m.q_goal
-                    if s >= 1.0:
+                        target = None  # FAULT: the arm holds
+                    if s >= 1.0 and target is not None:
                         target = m.q_goal
                 else:
                     target = m.q_goal
-                self._q_sp = self._rate_limit(target, dt)
-                if np.abs(self._q_sp - m.q_goal).max() < 1e-12:
-                    m.settle += dt
-                    if np.abs(self.measured_jp() - m.q_goal).max() < self.ARRIVE_TOL or m.settle >= self.SETTLE_MAX:
-                        self._stop_motion()
+                if target is not None:
+                    self._q_sp = self._rate_limit(target, dt)
+                    if np.abs(self._q_sp - m.q_goal).max() < 1e-12:
+                        m.settle += dt
+                        if np.abs(self.measured_jp() - m.q_goal).max() < self.ARRIVE_TOL or m.settle >= self.SETTLE_MAX:
+                            self._stop_motion()
             elif self._servo_goal is not None:
                 self._q_sp = self._rate_limit(self._servo_goal, dt)
         self._apply()
+
+    def _check_faults(self) -> None:
+        for j, q in self._jam.items():  # a jammed joint: held where it jammed whatever the motor does
+            pb.resetJointState(self.uid, j, q, physicsClientId=self._c)
+        q = self.measured_jp()
+        self._pot = q + self._pot_rng.normal(0.0, self.pot_noise) + self._pot_offset
+        if self._state not in (OperatingState.ENABLED, OperatingState.PAUSED):
+            self._track_bad = self._pot_bad = 0
+            return
+        track = np.abs(self._q_sp - q)
+        self._track_bad = self._track_bad + 1 if np.any(track > self.tracking_tolerance) else 0
+        pot = np.abs(self._pot - q)
+        self._pot_bad = self._pot_bad + 1 if np.any(pot > self.pot_tolerance) else 0
+        unit = ["rad" if t != PRISMATIC else "m" for t in self.kin.chain.joint_types[: self.n]]
+        if self._track_bad >= self.fault_periods:
+            j = int(np.argmax(track / self.tracking_tolerance))
+            self.fault("tracking_error", f"joint {j + 1} tracking error {track[j]:.4f} {unit[j]} > "
+                                         f"{self.tracking_tolerance[j]:.4f} {unit[j]} for {self._track_bad} periods")
+        elif self._pot_bad >= self.fault_periods:
+            j = int(np.argmax(pot / self.pot_tolerance))
+            self.fault("potentiometer", f"joint {j + 1} encoder and potentiometer disagree by {pot[j]:.4f} "
+                                        f"{unit[j]} > {self.pot_tolerance[j]:.4f} {unit[j]}")
 
     def _apply(self) -> None:
         pb.setJointMotorControlArray(self.uid, list(range(self.n)), pb.POSITION_CONTROL,
@@ -368,7 +515,8 @@ class SimJaw:
         self._arm._require_enabled()
         a = float(angle)
         if not np.isfinite(a):
-            raise ValueError("jaw angle must be finite")
+            self._arm.fault("nan_command", "a jaw command held a non-finite angle")
+            raise ValueError("jaw angle must be finite (refused; the arm is in FAULT)")
         sent = float(np.clip(a, *JAW_LIMITS))
         cmd = JointCommand(requested=np.array([a]), sent=np.array([sent]), clamped=np.array([sent != a]))
         if self._handle is not None:
@@ -424,7 +572,7 @@ class SimPSM(SimArm):
                 {"parent": 5, "shapes": [("box", half, make_T(p=(-half[0], half[1], 0)))]}]
         self.floor_z, self.floor_margin = float(floor_z), float(floor_margin)
         super().__init__(name="psm", kinematics=PSMKinematics(), client=client, T_world_base=T_world_base, q0=q0,
-                         link_shapes=shapes, extra_links=jaws, world=world)
+                         link_shapes=shapes, extra_links=jaws, world=world, pot_seed=seed)
         self.jaw = SimJaw(self, jaw0)
         pb.resetJointState(self.uid, self.n, -jaw0 / 2, physicsClientId=client)
         pb.resetJointState(self.uid, self.n + 1, jaw0 / 2, physicsClientId=client)
