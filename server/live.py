@@ -180,6 +180,23 @@ class LiveSession:
             log.exception("supervisor close failed")
         self.executor.shutdown(wait=False, cancel_futures=True)
 
+    def add_checkpoint_hook(self, fn: Callable[["LiveSession"], bytes | None], period_s: float = 10.0) -> None:
+        """``fn(session)`` returns the viser recording so far; it is called every ``period_s`` on a
+        checkpoint thread (never the control thread) while the session runs, and the bytes are
+        stored atomically with the session (``store.checkpoint_recording``): a crash keeps the
+        recording up to the last checkpoint (the end hook stores the whole one)."""
+
+        def loop() -> None:
+            while not self.ended.wait(period_s):
+                try:
+                    data = fn(self)
+                    if isinstance(data, (bytes, bytearray)) and not self.ended.is_set():
+                        self.store.checkpoint_recording(self.session_id, bytes(data))
+                except Exception:
+                    log.exception("recording checkpoint failed")
+
+        threading.Thread(target=loop, name=f"checkpoint-{self.session_id}", daemon=True).start()
+
     def add_end_hook(self, fn: Callable[["LiveSession"], bytes | None]) -> None:
         """``fn(session)`` runs on the control thread when the session ends; bytes it returns are
         stored as the session's viser recording."""

@@ -96,6 +96,23 @@ class View3D:
                 return None
 
         live.add_end_hook(finish)
+        if hasattr(live, "add_checkpoint_hook"):  # crash safety: the recording so far, every few seconds
+            live.add_checkpoint_hook(lambda _live: self._checkpoint(serializer), self.checkpoint_period_s)
+
+    #: seconds between checkpoints of the live session's recording (crash recovery)
+    checkpoint_period_s = 10.0
+
+    def _checkpoint(self, serializer) -> bytes:
+        """The recording so far, without ending it: a copy of the serializer's messages serialised
+        on its own (viser's ``serialize()`` may only be called once, at the end)."""
+        handler = serializer._handler
+        with self._lock, handler._record_lock:
+            snap = type(serializer)(handler, serializer._filter)
+            snap._time = serializer._time
+            snap._messages = list(serializer._messages)
+            snap._binary_buffers = list(serializer._binary_buffers)
+            handler._record_handles.append(snap)
+        return snap.serialize()
 
     def detach(self) -> None:
         self._stop.set()
