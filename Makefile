@@ -13,6 +13,8 @@ $(STAMP): pyproject.toml
 
 install: $(STAMP)
 
+# Prints the login URL (http://127.0.0.1:8000/?token=…) with a fresh operator token, unless
+# ASSENT_OPERATOR_TOKEN is set (then sign in with that token at http://127.0.0.1:8000/).
 run: install
 	$(VENV)/bin/assent serve --host 127.0.0.1 --port 8000 --data-dir ./data
 

@@ -33,6 +33,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "is visible to other users of the machine")
     parser.add_argument("--reviewer-token", default=None,
                         help="the reviewer's token (default: $ASSENT_REVIEWER_TOKEN; none: no reviewer login)")
+    parser.add_argument("--heartbeat-timeout", type=float, default=1.0,
+                        help="hold-to-run halts when the controlling page's heartbeats stop for this long (s, default 1)")
     parser.add_argument("--allowed-host", action="append", default=[], metavar="NAME",
                         help="a Host name this console may be reached by besides loopback (repeatable; "
                              "also $ASSENT_ALLOWED_HOSTS, comma-separated)")
@@ -76,13 +78,17 @@ def run(args: argparse.Namespace) -> int:
     operator = args.operator_token or os.environ.get("ASSENT_OPERATOR_TOKEN") or None
     reviewer = args.reviewer_token or os.environ.get("ASSENT_REVIEWER_TOKEN") or None
     generated = operator is None
+    if not args.heartbeat_timeout > 0:
+        print("assent serve: --heartbeat-timeout must be positive", file=sys.stderr)
+        return 2
     if generated:
         operator = new_token()
     hosts = [h.strip() for h in os.environ.get("ASSENT_ALLOWED_HOSTS", "").split(",") if h.strip()]
     hosts += [h.strip() for h in args.allowed_host if h.strip()]
     try:
         settings = Settings(data_dir=args.data_dir, database_url=args.database_url, viser=not args.no_viser,
-                            operator_token=operator, reviewer_token=reviewer)
+                            operator_token=operator, reviewer_token=reviewer,
+                            heartbeat_timeout_s=args.heartbeat_timeout)
         settings.allowed_hosts = tuple(dict.fromkeys([*settings.allowed_hosts, *hosts]))
         if args.host not in ("0.0.0.0", "::") and not _is_loopback(args.host):
             # listening on one other interface: its own address is a legitimate Host

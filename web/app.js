@@ -250,4 +250,29 @@ function mark(g, p, c, shape, label, lw) {
   g.font = "600 13px system-ui"; g.lineWidth = 3; g.strokeStyle = "rgba(0,0,0,.8)"; g.strokeText(label, p[0] + 9, p[1] - 8); g.fillStyle = c; g.fillText(label, p[0] + 9, p[1] - 8);
 }
 
+// ---------------------------------------------------------------- security: sign-in, session ids, audit banner
+// (self-contained: wraps send/render/fetch rather than editing them)
+// Signed out (401 from any request, e.g. the cookie expired): back to the login page.
+{ const fetchBase = window.fetch.bind(window);
+  window.fetch = async (...args) => { const r = await fetchBase(...args); if (r.status === 401) location.replace("/login"); return r; }; }
+// Every message names the session it acts on (the server refuses one for another session).
+{ const sendBase = send;
+  send = (msg) => { const sid = S.state && S.state.session && S.state.session.id;
+    sendBase(sid && msg.session_id === undefined ? Object.assign({ session_id: sid }, msg) : msg); }; }
+// The audit log cannot be written: nothing moves until it can; say so above everything else.
+{ const renderBase = render;
+  render = () => { renderBase(); const a = S.state && S.state.audit;
+    if (a && a.ok === false) setBanner("fault", "Audit log cannot be written — motion is refused", a.reason || ""); }; }
+// A reviewer watches: the control button says so.
+{ const renderControlBase = renderControl;
+  renderControl = () => { renderControlBase(); if (S.role === "reviewer") { $("take-control").disabled = true; $("take-control").textContent = "Reviewer (watch only)"; } }; }
+{ const connectBase = connect;
+  connect = () => { connectBase(); const ws = S.ws, onmsg = ws.onmessage;
+    ws.onmessage = (ev) => { if (typeof ev.data === "string") { const m = JSON.parse(ev.data);
+      if (m.type === "welcome") S.role = m.role;
+      if (m.type === "audit" && !m.ok) setBanner("fault", "Audit log cannot be written — motion is refused", m.reason || ""); }
+      onmsg(ev); };
+    const onclose = ws.onclose;  // a refused handshake (signed out): check before reconnecting
+    ws.onclose = (ev) => { fetch("/api/v1/whoami").catch(() => {}); onclose(ev); }; }; }
+
 renderKeys(); loadScenes(); loadSessions(); connect(); draw();

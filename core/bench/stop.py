@@ -14,6 +14,10 @@ period). A new session starts whenever the retraction line is used up.
 real-time control thread (sleep until the next deadline, perception on a worker thread, as the
 server does) for ``--realtime`` seconds and reports the measured period (median, p99) and the
 tick's own duration.
+
+With ``--ws-trials N`` (default 40; 0 skips it) it also measures through the real channel: the
+websocket of a running ``assent serve`` under load (``--ws-watchers`` reading clients and one that
+never reads) — see :mod:`core.bench.stop_ws` for the ``ws_*`` figures.
 """
 
 from __future__ import annotations
@@ -39,6 +43,15 @@ def add_arguments(parser) -> None:
                         help="heartbeat timeout of the trial sessions (s, default 0.1: short, so that a missed-heartbeat "
                              "trial uses little of the retraction line)")
     parser.add_argument("--model", default=None, help="flap U-Net weights (default models/flap_unet.pt)")
+    parser.add_argument("--ws-trials", type=int, default=40,
+                        help="stops measured through a running console's websocket (default 40; 0: skip)")
+    parser.add_argument("--ws-watchers", type=int, default=100, help="watching clients loading that console (default 100)")
+    parser.add_argument("--ws-heartbeat-timeout", type=float, default=0.25,
+                        help="heartbeat timeout of that console (s, default 0.25)")
+    parser.add_argument("--ws-url", default=None,
+                        help="measure an already running console (its operator token in $ASSENT_OPERATOR_TOKEN) "
+                             "instead of starting one")
+    parser.add_argument("--ws-only", action="store_true", help="only the websocket measurement")
     add_json_argument(parser)
 
 
@@ -169,6 +182,13 @@ def run(args) -> int:
     torch.set_num_threads(1)   # more threads oversubscribe a small shared machine (see bench latency)
     if args.trials < 1:
         raise SystemExit("assent bench stop: need --trials ≥ 1")
+    if args.ws_only:
+        from core.bench.stop_ws import run_ws
+
+        ws = run_ws(args)
+        details = ws.pop("_details")
+        report("stop", ws, {"ws": details}, args.json)
+        return 0
     rng = np.random.default_rng(args.seed)
     scenes = ("flap-left", "flap-right", "flap-bottom")
     trials: list[dict] = []
@@ -214,6 +234,12 @@ def run(args) -> int:
         rt = _realtime_periods("flap-left", args.seed, args.realtime, args.model)
         summary.update({k: v for k, v in rt.items() if k != "ticks"})
         details["realtime"] = rt
+    if args.ws_trials > 0:
+        from core.bench.stop_ws import run_ws
+
+        ws = run_ws(args)
+        details["ws"] = ws.pop("_details")
+        summary.update(ws)
     report("stop", summary, details, args.json)
     return 0
 

@@ -66,7 +66,7 @@ def test_kill_9_during_hold_to_run_then_restart(tmp_path):
     proc = _serve(port, data, log)
     try:
         _wait(lambda: httpx.get(base + "/healthz", timeout=2).json()["status"] == "ok", 120, "the console")
-        assert httpx.get(f"{base}/?token={TOKEN}", timeout=10).status_code == 200  # logged by uvicorn: redacted?
+        assert httpx.get(f"{base}/?token={TOKEN}", timeout=10).status_code == 303  # logged by uvicorn: redacted?
         sid = httpx.post(base + "/api/v1/sessions", json={"task": "retraction", "scene": "flap-left", "seed": 7},
                          headers=AUTH, timeout=300).json()["id"]
         _wait(lambda: _steps(base)["approach"]["state"] == "awaiting_ack", 300, "the plan")

@@ -28,6 +28,8 @@ CHROMIUM = os.environ.get("ASSENT_CHROMIUM", "/usr/bin/chromium")
 ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
         "--use-gl=swiftshader", "--enable-unsafe-swiftshader"]
 SCREENSHOT = REPO / "docs" / "console.png"
+#: the operator token of the console under test (the page signs in through the login URL)
+TOKEN = os.environ.get("ASSENT_OPERATOR_TOKEN") or "browser-test-operator-token-0123456789"
 
 
 def free_port() -> int:
@@ -37,7 +39,8 @@ def free_port() -> int:
 
 
 def get_json(url: str):
-    with urllib.request.urlopen(url, timeout=10) as r:
+    req = urllib.request.Request(url, headers={"Authorization": f"Bearer {TOKEN}"})
+    with urllib.request.urlopen(req, timeout=10) as r:
         return json.loads(r.read())
 
 
@@ -53,7 +56,8 @@ def server(tmp_path_factory):
     data = tmp_path_factory.mktemp("console-data")
     log = open(data / "server.log", "w")
     proc = subprocess.Popen([sys.executable, "-m", "server.cli", "serve", "--host", "127.0.0.1", "--port", str(port),
-                             "--data-dir", str(data)], cwd=REPO, stdout=log, stderr=subprocess.STDOUT)
+                             "--data-dir", str(data)], cwd=REPO, stdout=log, stderr=subprocess.STDOUT,
+                            env={**os.environ, "ASSENT_OPERATOR_TOKEN": TOKEN})
     url = f"http://127.0.0.1:{port}"
     try:
         for _ in range(300):
@@ -84,7 +88,10 @@ def page(server):
         pg.errors, pg.requests = [], []
         pg.on("pageerror", lambda e: pg.errors.append(str(e)))
         pg.on("request", lambda r: pg.requests.append(r.url))
-        pg.goto(server + "/")
+        pg.goto(server + "/")  # not signed in: the login page
+        assert pg.title().endswith("sign in")
+        pg.goto(f"{server}/?token={TOKEN}")  # the login URL: a session cookie, then the console at /
+        assert pg.url == server + "/", "the token must leave the address bar"
         yield pg
         browser.close()
 
