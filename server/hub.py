@@ -265,9 +265,14 @@ class Hub:
     async def _broadcast_loop(self) -> None:
         period = 1.0 / self.rate_hz
         assert self._queue is not None and self._loop is not None
+        deadline = self._loop.time()
         while True:
             try:
-                deadline = self._loop.time() + period
+                # a fixed rate: the next state is due one period after the last one was due (not
+                # after it was sent), so the time spent building and sending does not add up
+                deadline += period
+                if deadline < self._loop.time() - period:
+                    deadline = self._loop.time() + period  # fell behind (a stall): start again from now
                 while True:  # events first, as they come
                     timeout = deadline - self._loop.time()
                     if timeout <= 0:

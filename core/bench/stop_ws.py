@@ -58,6 +58,8 @@ class _Controller:
         self.state: dict | None = None
         self.last_state_t: float | None = None
         self.gaps: list[float] = []
+        self.gap_times: list[float] = []
+        self.phase_of_gap: list[str] = []
         self.replies: asyncio.Queue = asyncio.Queue()
         self.beating = False
         self.t_last_beat: float | None = None
@@ -88,16 +90,19 @@ class _Controller:
                 now = time.monotonic()
                 if self.last_state_t is not None:
                     self.gaps.append(now - self.last_state_t)
+                    self.gap_times.append(now)
                 self.last_state_t = now
                 self.state = msg
+                snap = msg.get("snapshot") or {}
+                self.phase_of_gap.append(str(snap.get("phase")))
             elif msg["type"] in ("refused", "ack", "estop"):
                 await self.replies.put(msg)
 
     async def _beat(self) -> None:
         while True:
             if self.beating:
+                self.t_last_beat = time.monotonic()  # before the send: a stop decided meanwhile sees it
                 await self.send({"type": "heartbeat"})
-                self.t_last_beat = time.monotonic()
             await asyncio.sleep(0.1)
 
     def step(self, step_id: str) -> dict | None:
@@ -278,8 +283,17 @@ async def _run(args, base: str, op_token: str, rv_token: str, port: int) -> dict
         "ws_heartbeat_timeout_ms": args.ws_heartbeat_timeout * 1e3,
         "ws_watchers_connected": counts[0], "ws_watcher_failures": counts[2],
         "ws_watcher_messages": counts[1], "ws_stuck_client_disconnected": bool(stuck_closed),
-        "_details": {"sessions": sessions, "trials": trials[:60], "estops": estops},
+        "ws_state_gap_ms_p99_in_retract": _gap_p99(ctl, "executing", "awaiting_ack"),
+        "_details": {"sessions": sessions, "trials": trials[:60], "estops": estops,
+                     "largest_state_gaps": sorted(({"gap_ms": g * 1e3, "phase": p} for g, p in
+                                                   zip(ctl.gaps, ctl.phase_of_gap[1:])), key=lambda d: -d["gap_ms"])[:20]},
     }
+
+
+def _gap_p99(ctl: _Controller, *phases: str) -> float:
+    """State gaps while the session is past perception (a plan shown, steps running)."""
+    g = [g for g, p in zip(ctl.gaps, ctl.phase_of_gap[1:]) if p in phases]
+    return float(np.percentile(np.array(g) * 1e3, 99)) if g else float("nan")
 
 
 def run_ws(args) -> dict:
