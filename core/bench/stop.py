@@ -77,7 +77,6 @@ def _stop_trials(sup, rng: np.random.Generator, n_max: int, tol: float, watch: i
     """Press / hold / stop repeatedly in the executing retract step of ``sup``."""
     out = []
     hb_timeout = sup.config.heartbeat_timeout
-    period = sup.control_period
     src = "bench"
     while len(out) < n_max:
         snap = sup.snapshot()

@@ -13,7 +13,7 @@ from __future__ import annotations
 import datetime as dt
 import json
 
-from sqlalchemy import create_engine, text
+from sqlalchemy import create_engine
 
 from server.store import SessionStore, write_atomic
 from tests.api.conftest import REVIEWER, wait_for
