@@ -6,6 +6,10 @@ websocket to the ViserServer bound to 127.0.0.1 on an internal port puts the 3D 
 console's origin: one port serves everything and the console page can listen to keydown/keyup
 inside the viser iframe. ``/viser/?playbackPath=/api/v1/sessions/<id>/recording`` replays a
 stored session in the same client.
+
+The websocket and the client files are authenticated and Origin-checked like every other route
+(:class:`server.auth.SecurityMiddleware`); messages from the browser larger than
+:data:`MAX_FROM_BROWSER` bytes are not relayed (viser's own server has no limits of its own).
 """
 
 from __future__ import annotations
@@ -22,8 +26,12 @@ from fastapi import APIRouter, HTTPException, WebSocket
 from fastapi.responses import FileResponse, RedirectResponse
 from starlette.websockets import WebSocketDisconnect
 
+from ..auth import principal_of
+
 log = logging.getLogger(__name__)
 router = APIRouter()
+#: largest message relayed from the browser to viser (camera and GUI updates are small)
+MAX_FROM_BROWSER = 1 << 20
 CLIENT_BUILD = Path(viser.__file__).resolve().parent / "client" / "build"
 
 
@@ -43,6 +51,9 @@ def viser_client(path: str = "index.html"):
 
 @router.websocket("/viser")
 async def viser_ws(ws: WebSocket):
+    if principal_of(ws) is None:  # the middleware refuses these; defence in depth
+        await ws.close(code=1008, reason="authentication required")
+        return
     view = ws.app.state.console.view
     if view is None:
         await ws.close(code=1011, reason="the 3D view is disabled")
@@ -68,10 +79,13 @@ async def viser_ws(ws: WebSocket):
                     m = await ws.receive()
                     if m["type"] == "websocket.disconnect":
                         return
-                    if m.get("bytes") is not None:
-                        await upstream.send(m["bytes"])
-                    elif m.get("text") is not None:
-                        await upstream.send(m["text"])
+                    data = m.get("bytes") if m.get("bytes") is not None else m.get("text")
+                    if data is None:
+                        continue
+                    if len(data) > MAX_FROM_BROWSER:
+                        log.warning("viser proxy: a %d-byte message from the browser was not relayed", len(data))
+                        continue
+                    await upstream.send(data)
 
             tasks = [asyncio.create_task(to_browser()), asyncio.create_task(to_viser())]
             done, pending = await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)

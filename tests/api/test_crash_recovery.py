@@ -138,3 +138,33 @@ def test_kill_9_during_hold_to_run_then_restart(tmp_path):
     text = log.read_text(errors="replace")
     assert "/?token=***" in text or "token=***" in text, "the login request was not logged at all"
     assert TOKEN not in text, "the token appears in the server log"
+
+
+def test_serve_generates_a_token_and_prints_the_login_url(tmp_path):
+    """No operator token given: ``assent serve`` prints a login URL with a fresh token (what
+    ``make run`` shows); the token works, and uvicorn's access log shows the login request redacted."""
+    import re
+
+    port, log = _free_port(), tmp_path / "serve.log"
+    env = {k: v for k, v in os.environ.items() if k not in ("ASSENT_OPERATOR_TOKEN", "ASSENT_REVIEWER_TOKEN")}
+    proc = subprocess.Popen([sys.executable, "-m", "server.cli", "serve", "--port", str(port), "--no-viser",
+                             "--data-dir", str(tmp_path / "data")], cwd=REPO, env=env,
+                            stdout=open(log, "wb"), stderr=subprocess.STDOUT)
+    try:
+        base = f"http://127.0.0.1:{port}"
+        _wait(lambda: httpx.get(base + "/healthz", timeout=2).json()["status"] == "ok", 120, "the console")
+        m = re.search(rf"open http://127\.0\.0\.1:{port}/\?token=([A-Za-z0-9_-]{{40,}})", log.read_text())
+        assert m, log.read_text()[:500]
+        token = m.group(1)
+        assert httpx.get(base + "/api/v1/sessions", timeout=5).status_code == 401
+        assert httpx.get(base + "/api/v1/sessions", headers={"Authorization": f"Bearer {token}"},
+                         timeout=5).status_code == 200
+        r = httpx.get(f"{base}/?token={token}", timeout=5)
+        assert r.status_code == 303 and r.headers["location"] == "/"
+        assert httpx.get(base + "/", headers={"Host": "evil.example"}, timeout=5).status_code == 400
+    finally:
+        proc.terminate()
+        proc.wait(30)
+    text = log.read_text()
+    assert text.count(token) == 1, "the token must appear once: in the printed login URL, never in a log line"
+    assert "token=***" in text
