@@ -39,10 +39,11 @@ control holder, measured control period, audit-log health), ``event`` (every sup
 traces), ``control``, ``audit``, ``refused``, and binary messages: the live left camera image as
 JPEG (~10 Hz, only when a new frame exists).
 
-Fairness: every client has its own bounded send queue drained by its own sender task, so the
-broadcast never waits on a client. A client that stops reading loses its oldest queued messages;
-after :data:`MAX_DROPS` losses without a successful send it is disconnected (the controller's
-connection loss stops the tool). Taking/releasing control and pedal presses are serialised by one
+Fairness: every client has its own bounded send queue (:class:`Client`: urgent messages first,
+then only the latest state and the latest frame) drained by its own sender task, so the broadcast
+never waits on a client and a slow client gets fewer frames, not older ones. A client that stops
+reading loses states and frames; after :data:`MAX_DROPS` losses without a successful send it is
+disconnected (the controller's connection loss stops the tool). Taking/releasing control and pedal presses are serialised by one
 lock (``Hub.control_lock``), so a release can never be lost to a race with a press or a take.
 
 A lost websocket of the controller calls ``supervisor.connection_lost``.
@@ -75,9 +76,10 @@ log = logging.getLogger(__name__)
 #: largest text message accepted (characters); larger ones are refused (the server's own frame
 #: limit, ``ws_max_size`` in ``assent serve``, closes the connection above 1 MiB)
 MAX_MESSAGE_CHARS = 8192
-#: per-client send queue (messages)
-SEND_QUEUE = 64
-#: messages a client may lose without one successful send before it is disconnected
+#: per-client queue of urgent messages (replies, events, control changes)
+SEND_QUEUE = 256
+#: states and frames a client may lose (replaced before they were sent) without one successful
+#: send before it is disconnected: ~3 s at 10 states + 10 frames per second
 MAX_DROPS = 64
 #: longest refusal reason sent back (characters)
 MAX_REASON = 300
@@ -89,12 +91,24 @@ class Refusal(Exception):
 
 @dataclass(eq=False)
 class Client:
+    """One connected page and what is waiting to be sent to it (bounded).
+
+    Three slots, sent in this order: *urgent* messages (replies, events, control changes; a deque
+    of at most :data:`SEND_QUEUE`), the latest *state* and the latest camera *frame* — a newer
+    state or frame replaces one not yet sent (counted as lost). A client that reads slowly gets
+    fewer frames and states, never stale ones, and costs the server no more than it can take.
+    """
+
     id: str
     ws: WebSocket
     principal: Principal | None
-    queue: asyncio.Queue = field(default_factory=lambda: asyncio.Queue(SEND_QUEUE))
+    urgent: collections.deque = field(default_factory=collections.deque)
+    state: str | None = None
+    frame: bytes | None = None
+    ready: asyncio.Event = field(default_factory=asyncio.Event)
     dropped: int = 0              # total messages lost
     dropped_streak: int = 0       # lost since the last successful send
+    sent: int = 0
     kicked: asyncio.Event = field(default_factory=asyncio.Event)
     sender: asyncio.Task | None = None
 
@@ -102,26 +116,48 @@ class Client:
     def role(self) -> str | None:
         return None if self.principal is None else self.principal.role
 
-    def offer(self, item: str | bytes) -> bool:
-        """Queue ``item`` without waiting; when full, the oldest queued message is lost. False once
-        the client has lost :data:`MAX_DROPS` messages in a row (it is not reading)."""
-        while True:
-            try:
-                self.queue.put_nowait(item)
-                return self.dropped_streak < MAX_DROPS
-            except asyncio.QueueFull:
-                with contextlib.suppress(asyncio.QueueEmpty):
-                    self.queue.get_nowait()
+    def pending(self) -> int:
+        return len(self.urgent) + (self.state is not None) + (self.frame is not None)
+
+    def offer(self, item: str | bytes, kind: str = "urgent") -> bool:
+        """Queue ``item`` without waiting (``kind``: ``urgent``, ``state`` or ``frame``). False once
+        the client has lost :data:`MAX_DROPS` messages without one successful send, or its urgent
+        queue is full: it is not reading."""
+        if kind == "state" or kind == "frame":
+            if getattr(self, kind) is not None:
                 self.dropped += 1
                 self.dropped_streak += 1
+            setattr(self, kind, item)
+        elif len(self.urgent) >= SEND_QUEUE:
+            self.dropped += 1
+            self.dropped_streak = MAX_DROPS
+        else:
+            self.urgent.append(item)
+        self.ready.set()
+        return self.dropped_streak < MAX_DROPS
+
+    def _next(self) -> str | bytes | None:
+        if self.urgent:
+            return self.urgent.popleft()
+        for kind in ("state", "frame"):
+            item = getattr(self, kind)
+            if item is not None:
+                setattr(self, kind, None)
+                return item
+        return None
 
     async def send_loop(self) -> None:
         while True:
-            item = await self.queue.get()
+            item = self._next()
+            if item is None:
+                self.ready.clear()
+                await self.ready.wait()
+                continue
             if isinstance(item, bytes):
                 await self.ws.send_bytes(item)
             else:
                 await self.ws.send_text(item)
+            self.sent += 1
             self.dropped_streak = 0
 
 
@@ -248,15 +284,15 @@ class Hub:
                 "until it releases control — nothing was changed")
 
     # ------------------------------------------------------------ sending
-    def _offer(self, c: Client, item: str | bytes) -> None:
-        if not c.offer(item) and not c.kicked.is_set():
+    def _offer(self, c: Client, item: str | bytes, kind: str = "urgent") -> None:
+        if not c.offer(item, kind) and not c.kicked.is_set():
             log.warning("live websocket %s stopped reading (%d messages lost): disconnecting it", c.id, c.dropped)
             self.kicked += 1
             c.kicked.set()
 
-    def _send_all(self, item: str | bytes) -> None:
+    def _send_all(self, item: str | bytes, kind: str = "urgent") -> None:
         for c in list(self.clients.values()):
-            self._offer(c, item)
+            self._offer(c, item, kind)
 
     def _state_text(self, base: str, c: Client) -> str:
         """The state message for one client: the shared part serialised once, its control added."""
@@ -288,11 +324,11 @@ class Hub:
                 state = await asyncio.to_thread(self.console.live_state)
                 base = json.dumps({"type": "state", **state, "audit": self.audit_view()})
                 for c in list(self.clients.values()):
-                    self._offer(c, self._state_text(base, c))
+                    self._offer(c, self._state_text(base, c), "state")
                 jpeg = await asyncio.to_thread(self.console.live_jpeg, self._last_frame_id)
                 if jpeg is not None:
                     self._last_frame_id, data = jpeg
-                    self._send_all(data)
+                    self._send_all(data, "frame")
             except asyncio.CancelledError:
                 raise
             except Exception:

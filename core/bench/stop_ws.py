@@ -119,7 +119,7 @@ class _Controller:
         raise TimeoutError(f"bench stop --ws: timed out waiting for {what}")
 
 
-async def _watcher(url: str, headers: dict, stop: asyncio.Event, counts: list) -> None:
+async def _watcher(url: str, headers: dict, stop, counts: list) -> None:
     from websockets.asyncio.client import connect
 
     try:
@@ -127,12 +127,24 @@ async def _watcher(url: str, headers: dict, stop: asyncio.Event, counts: list) -
             counts[0] += 1
             while not stop.is_set():
                 try:
-                    await asyncio.wait_for(ws.recv(), 1.0)
+                    await asyncio.wait_for(ws.recv(), 0.5)
                     counts[1] += 1
                 except asyncio.TimeoutError:
                     continue
     except Exception:  # noqa: BLE001 - counted as not connected
         counts[2] += 1
+
+
+def _watchers_main(url: str, headers: dict, n: int, stop, out) -> None:
+    """Child process: ``n`` watching clients that read everything, until ``stop`` is set (another
+    process than the controller's, as 100 browsers would be: their reading does not starve it)."""
+    async def main():
+        counts = [0, 0, 0]
+        tasks = [asyncio.create_task(_watcher(url, headers, stop, counts)) for _ in range(n)]
+        await asyncio.gather(*tasks, return_exceptions=True)
+        out.put(counts)
+
+    asyncio.run(main())
 
 
 def _stuck_client(port: int, token: str) -> socket.socket:
@@ -166,9 +178,12 @@ async def _run(args, base: str, op_token: str, rv_token: str, port: int) -> dict
     ws_url = base.replace("http", "ws", 1) + "/api/v1/live"
     op = {"Authorization": f"Bearer {op_token}"}
     rv = {"Authorization": f"Bearer {rv_token}"} if rv_token else op
-    stop_watchers = asyncio.Event()
-    counts = [0, 0, 0]  # connected, messages, failed
-    watchers = [asyncio.create_task(_watcher(ws_url, rv, stop_watchers, counts)) for _ in range(args.ws_watchers)]
+    import multiprocessing
+
+    mp = multiprocessing.get_context("spawn")
+    stop_watchers, out = mp.Event(), mp.Queue()
+    watchers = mp.Process(target=_watchers_main, args=(ws_url, rv, args.ws_watchers, stop_watchers, out), daemon=True)
+    watchers.start()
     stuck = _stuck_client(port, op_token)
     ctl = _Controller(ws_url, op)
     await ctl.open()
@@ -248,7 +263,11 @@ async def _run(args, base: str, op_token: str, rv_token: str, port: int) -> dict
         stop_watchers.set()
         stuck_closed = _stuck_closed(stuck)
         stuck.close()
-        await asyncio.gather(*watchers, return_exceptions=True)
+        try:
+            counts = await asyncio.to_thread(out.get, True, 60)  # connected, messages, failed
+        except Exception:  # noqa: BLE001 - the watchers process died
+            counts = [0, 0, args.ws_watchers]
+        watchers.join(10)
         with_ctl = ctl.ws is not None
         if with_ctl:
             await ctl.close()

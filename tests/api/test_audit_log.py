@@ -32,6 +32,13 @@ def _accept_writes(store: SessionStore) -> None:
         c.exec_driver_sql("DROP TRIGGER refuse_events")
 
 
+def _text(ws) -> dict:
+    """The next JSON message (camera frames skipped)."""
+    while (m := ws.receive()).get("text") is None:
+        pass
+    return json.loads(m["text"])
+
+
 def _awaiting(client):
     snap = client.get("/api/v1/live/status").json()["snapshot"] or {}
     return next((s for s in snap.get("steps", []) if s["state"] == "awaiting_ack"), None)
@@ -83,7 +90,7 @@ def test_motion_is_refused_while_the_audit_log_cannot_be_written(client):
     sup = console.live.supervisor
     store.flush()
     _refuse_writes(store)
-    sup.heartbeat("test")  # any event now fails to be written
+    sup.pedal(False, "test")  # its event (the next tick) cannot be written
     wait_for(lambda: not client.get("/healthz").json()["audit_log"]["ok"])
     h = client.get("/healthz").json()
     assert h["status"] == "degraded" and "disk quota exceeded" in h["audit_log"]["last_error"]
@@ -94,7 +101,7 @@ def test_motion_is_refused_while_the_audit_log_cannot_be_written(client):
         ws.send_text(json.dumps({"type": "take_control"}))
         ws.send_text(json.dumps({"type": "ack", "step_id": step["id"], "digest": step["digest"], "session_id": sid}))
         for _ in range(200):
-            m = json.loads(ws.receive_text())
+            m = _text(ws)
             if m["type"] == "state":
                 assert m["audit"]["ok"] is False and "disk quota" in m["audit"]["reason"]  # the page's banner
             if m["type"] == "refused":
@@ -105,7 +112,7 @@ def test_motion_is_refused_while_the_audit_log_cannot_be_written(client):
         wait_for(lambda: client.get("/healthz").json()["audit_log"]["ok"])
         assert "audit_log" not in sup.interlocks
         ws.send_text(json.dumps({"type": "ack", "step_id": step["id"], "digest": step["digest"], "session_id": sid}))
-        while (m := json.loads(ws.receive_text()))["type"] not in ("ack", "refused"):
+        while (m := _text(ws))["type"] not in ("ack", "refused"):
             pass
         assert m["type"] == "ack"
     store.flush()
@@ -127,7 +134,7 @@ def test_emergency_stop_works_with_the_database_down(client):
         wait_for(lambda: console.live.supervisor.snapshot().outcome == "emergency_stop")
         with client.websocket_connect("/api/v1/live") as ws:  # a second press over the websocket
             ws.send_text(json.dumps({"type": "estop"}))
-            while (m := json.loads(ws.receive_text()))["type"] not in ("estop", "refused"):
+            while (m := _text(ws))["type"] not in ("estop", "refused"):
                 pass
             assert m["type"] in ("estop", "refused")  # the session may already have ended
     finally:

@@ -20,7 +20,7 @@ from server.app import create_app
 from server.auth import Principal
 from server.main import listen_socket
 from server.routers import api
-from server.hub import MAX_DROPS, Client, Hub, Refusal
+from server.hub import MAX_DROPS, SEND_QUEUE, Client, Hub, Refusal
 from tests.api.conftest import OPERATOR, OPERATOR_TOKEN, REVIEWER, fake_settings, wait_for
 
 BODY = {"task": "retraction", "scene": "flap-left", "seed": 7}
@@ -157,14 +157,20 @@ def test_bad_frames_are_refused_and_the_connection_and_control_stay(client):
 def test_a_client_that_stops_reading_loses_frames_then_is_disconnected():
     async def go():
         c = Client(id="slow", ws=None, principal=None)  # no sender: nothing is ever read
-        kept = [c.offer(f"m{i}") for i in range(200)]
+        kept = [all([c.offer(f"state {i}", "state"), c.offer(b"jpeg %d" % i, "frame")]) for i in range(100)]
         return c, kept
 
     c, kept = asyncio.run(go())
-    assert c.queue.qsize() == c.queue.maxsize  # bounded: the queue never grows past its size
-    assert c.dropped == 200 - c.queue.maxsize
-    assert all(kept[: c.queue.maxsize + MAX_DROPS - 1]) and not any(kept[c.queue.maxsize + MAX_DROPS:])
-    assert c.queue.get_nowait() == f"m{200 - c.queue.maxsize}"  # the oldest were lost, the newest kept
+    assert c.pending() == 2  # bounded: one state and one frame wait, never a backlog
+    assert c.dropped == 2 * 99 and c.state == "state 99" and c.frame == b"jpeg 99"  # the newest, not stale ones
+    assert all(kept[: MAX_DROPS // 2]) and not any(kept[MAX_DROPS // 2 + 1:])  # then: disconnect it
+
+    async def urgent():
+        c = Client(id="slow", ws=None, principal=None)
+        return c, [c.offer(f"event {i}") for i in range(SEND_QUEUE + 1)]
+
+    c, kept = asyncio.run(urgent())
+    assert all(kept[:SEND_QUEUE]) and not kept[SEND_QUEUE] and len(c.urgent) == SEND_QUEUE
 
 
 def _free_port() -> int:
