@@ -105,8 +105,14 @@ class _Controller:
                 await self.send({"type": "heartbeat"})
             await asyncio.sleep(0.1)
 
+    def snap(self) -> dict:
+        return (self.state or {}).get("snapshot") or {}
+
+    def session_id(self) -> str | None:
+        return ((self.state or {}).get("session") or {}).get("id")
+
     def step(self, step_id: str) -> dict | None:
-        snap = (self.state or {}).get("snapshot") or {}
+        snap = self.snap()
         return next((s for s in snap.get("steps", []) if s["id"] == step_id), None)
 
     async def until(self, pred, timeout: float, what: str):
@@ -202,29 +208,29 @@ async def _run(args, base: str, op_token: str, rv_token: str, port: int) -> dict
             if r.status_code != 201:
                 raise RuntimeError(f"bench stop --ws: could not start a session: {r.status_code} {r.text[:200]}")
             sid = r.json()["id"]
-            await ctl.until(lambda: (ctl.state or {}).get("session", {}) and ctl.state["session"]["id"] == sid
-                            and (ctl.step("approach") or {}).get("state") == "awaiting_ack"
-                            or (ctl.state or {}).get("snapshot", {}).get("finished"), 600, "a plan")
-            if (ctl.state or {}).get("snapshot", {}).get("finished"):
+            await ctl.until(lambda: ctl.session_id() == sid and ((ctl.step("approach") or {}).get("state")
+                                                                 == "awaiting_ack" or ctl.snap().get("finished")),
+                            600, "a plan")
+            if ctl.snap().get("finished"):
                 sessions.append({"id": sid, "scene": scene, "seed": seed, "reached_retraction": False})
                 continue
             period_s = (ctl.state.get("period") or {}).get("target_ms", 5.0) / 1e3
             digest = ctl.step("approach")["digest"]
             await ctl.send({"type": "ack", "step_id": "approach", "digest": digest, "session_id": sid})
             await ctl.until(lambda: (ctl.step("retract") or {}).get("state") == "awaiting_ack"
-                            or ctl.state["snapshot"].get("finished"), 300, "the approach")
+                            or ctl.snap().get("finished"), 300, "the approach")
             n0 = len(trials)
-            while len(trials) < args.ws_trials and not ctl.state["snapshot"].get("finished"):
+            while len(trials) < args.ws_trials and not ctl.snap().get("finished"):
                 kind = KINDS[int(rng.integers(len(KINDS)))]
                 ctl.beating = True
                 await asyncio.sleep(0.15)
                 await ctl.send({"type": "pedal", "pressed": True, "source": "bench", "session_id": sid})
                 try:
-                    await ctl.until(lambda: ctl.state["snapshot"].get("moving") or ctl.state["snapshot"].get("finished"),
+                    await ctl.until(lambda: ctl.snap().get("moving") or ctl.snap().get("finished"),
                                     10, "the tool moving")
                 except TimeoutError:
                     break
-                if ctl.state["snapshot"].get("finished") or (ctl.step("retract") or {}).get("state") != "executing":
+                if ctl.snap().get("finished") or (ctl.step("retract") or {}).get("state") != "executing":
                     break
                 await asyncio.sleep(float(rng.uniform(0.05, 0.2)))
                 if kind == "release":
@@ -245,11 +251,11 @@ async def _run(args, base: str, op_token: str, rv_token: str, port: int) -> dict
                     await ctl.send({"type": "pedal", "pressed": False, "source": "bench"})
             # the emergency stop ends the session
             ctl.beating = False
-            if not ctl.state["snapshot"].get("finished"):
+            if not ctl.snap().get("finished"):
                 t0 = time.monotonic()
                 await ctl.send({"type": "estop", "session_id": sid})
                 estops.append({"session": sid, "t_stop": t0})
-            await ctl.until(lambda: ctl.state["snapshot"].get("finished"), 120, "the session to end")
+            await ctl.until(lambda: ctl.snap().get("finished"), 120, "the session to end")
             sessions.append({"id": sid, "scene": scene, "seed": seed, "reached_retraction": True,
                              "trials": len(trials) - n0})
         # read the halt instants back from the store

@@ -214,3 +214,19 @@ def test_serve_refuses_unreachable_database_url(tmp_path, capsys):
                  "--database-url", url]) == 2
     err = capsys.readouterr().err
     assert "assent:***@127.0.0.1" in err and "s3cret-pw" not in err and "refused" in err.lower()
+
+
+def test_long_strings_and_nul_fit_postgres_columns(pg_url, tmp_path):
+    """PostgreSQL refuses over-long strings in VARCHAR(n) and NUL in text and JSON: the store fits
+    what it writes, so such an event is written (not retried forever) and reads back cut and NUL-free."""
+    store = SessionStore(tmp_path, pg_url)
+    sid = store.create_session(task="t" * 500, scene="s\u0000" * 200, seed=1, versions={"x": "a\u0000b"})
+    store.submit_event(sid, kind="k" * 300, t=0.0, step_id="p\u0000" * 300, data={"v": "nul\u0000here"})
+    store.end_session(sid, outcome="error: " + "e" * 1000, metrics={"m": "x\u0000"})
+    store.flush()
+    assert store.health()["ok"] and not store.write_errors, store.write_errors
+    s = store.get_session(sid)
+    assert len(s["task"]) == 64 and len(s["scene"]) == 128 and len(s["outcome"]) == 64
+    e = store.events(sid)[0]
+    assert len(e["kind"]) == 64 and "\u0000" not in e["step_id"] and e["data"]["v"] == "nul\ufffdhere"
+    store.close()
