@@ -190,22 +190,34 @@ def principal_of(conn: Any) -> Principal | None:
 
 
 # ---------------------------------------------------------------------------------- logging
-_TOKEN_RE = re.compile(r"(?i)(token=)[^&\s\"']+")
-_BEARER_RE = re.compile(r"(?i)(bearer\s+)[^\s\"']+")
+_TOKEN_RE = re.compile(r"(?i)(token=)(?!%[sr])[^&\s\"']+")
+_BEARER_RE = re.compile(r"(?i)(bearer\s+)(?!%[sr])[^\s\"']+")
 
 
 class RedactTokens(logging.Filter):
     """Scrub ``token=…`` query values and bearer tokens from a log record (uvicorn's access log
     prints every request line with its query string)."""
 
+    @staticmethod
+    def redact(text: str) -> str:
+        return _BEARER_RE.sub(r"\1***", _TOKEN_RE.sub(r"\1***", text))
+
     def filter(self, record: logging.LogRecord) -> bool:
-        try:
-            msg = record.getMessage()
-        except Exception:  # a malformed record: leave it to the handler
-            return True
-        red = _BEARER_RE.sub(r"\1***", _TOKEN_RE.sub(r"\1***", msg))
-        if red != msg:
-            record.msg, record.args = red, ()
+        # redact in place, keeping the record's shape (uvicorn's access formatter unpacks its args)
+        if isinstance(record.msg, str):
+            record.msg = self.redact(record.msg)
+        if isinstance(record.args, tuple):
+            record.args = tuple(self.redact(a) if isinstance(a, str) else a for a in record.args)
+        elif isinstance(record.args, dict):
+            record.args = {k: self.redact(v) if isinstance(v, str) else v for k, v in record.args.items()}
+        if record.name != "uvicorn.access":  # a token split across message and arguments
+            try:
+                msg = record.getMessage()
+            except Exception:  # a malformed record: leave it to the handler
+                return True
+            red = self.redact(msg)
+            if red != msg:
+                record.msg, record.args = red, ()
         return True
 
 

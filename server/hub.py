@@ -42,7 +42,7 @@ JPEG (~10 Hz, only when a new frame exists).
 Fairness: every client has its own bounded send queue (:class:`Client`: urgent messages first,
 then only the latest state and the latest frame) drained by its own sender task, so the broadcast
 never waits on a client and a slow client gets fewer frames, not older ones. A client that stops
-reading loses states and frames; after :data:`MAX_DROPS` losses without a successful send it is
+reading loses states and frames; after :data:`MAX_STALL_S` without a completed send it is
 disconnected (the controller's connection loss stops the tool). Taking/releasing control and pedal presses are serialised by one
 lock (``Hub.control_lock``), so a release can never be lost to a race with a press or a take.
 
@@ -78,9 +78,9 @@ log = logging.getLogger(__name__)
 MAX_MESSAGE_CHARS = 8192
 #: per-client queue of urgent messages (replies, events, control changes)
 SEND_QUEUE = 256
-#: states and frames a client may lose (replaced before they were sent) without one successful
-#: send before it is disconnected: ~3 s at 10 states + 10 frames per second
-MAX_DROPS = 64
+#: a client with messages waiting and no successful send for this long (s) is disconnected: it
+#: stopped reading (a busy browser tab that merely reads slowly loses states and frames instead)
+MAX_STALL_S = 10.0
 #: longest refusal reason sent back (characters)
 MAX_REASON = 300
 
@@ -106,9 +106,11 @@ class Client:
     state: str | None = None
     frame: bytes | None = None
     ready: asyncio.Event = field(default_factory=asyncio.Event)
-    dropped: int = 0              # total messages lost
-    dropped_streak: int = 0       # lost since the last successful send
+    dropped: int = 0              # total messages lost (replaced before they were sent, or overflow)
     sent: int = 0
+    #: when the client last made progress (a send completed, or nothing was waiting)
+    since: float = field(default_factory=time.monotonic)
+    overflow: bool = False
     kicked: asyncio.Event = field(default_factory=asyncio.Event)
     sender: asyncio.Task | None = None
 
@@ -119,22 +121,24 @@ class Client:
     def pending(self) -> int:
         return len(self.urgent) + (self.state is not None) + (self.frame is not None)
 
-    def offer(self, item: str | bytes, kind: str = "urgent") -> bool:
-        """Queue ``item`` without waiting (``kind``: ``urgent``, ``state`` or ``frame``). False once
-        the client has lost :data:`MAX_DROPS` messages without one successful send, or its urgent
-        queue is full: it is not reading."""
+    def offer(self, item: str | bytes, kind: str = "urgent", now: float | None = None) -> bool:
+        """Queue ``item`` without waiting (``kind``: ``urgent``, ``state`` or ``frame``). False when
+        the client is not reading: messages have waited :data:`MAX_STALL_S` without one completed
+        send, or its urgent queue overflowed."""
+        now = time.monotonic() if now is None else now
+        if self.pending() == 0:
+            self.since = now  # it had caught up
         if kind == "state" or kind == "frame":
             if getattr(self, kind) is not None:
                 self.dropped += 1
-                self.dropped_streak += 1
             setattr(self, kind, item)
         elif len(self.urgent) >= SEND_QUEUE:
             self.dropped += 1
-            self.dropped_streak = MAX_DROPS
+            self.overflow = True
         else:
             self.urgent.append(item)
         self.ready.set()
-        return self.dropped_streak < MAX_DROPS
+        return not self.overflow and now - self.since <= MAX_STALL_S
 
     def _next(self) -> str | bytes | None:
         if self.urgent:
@@ -158,7 +162,7 @@ class Client:
             else:
                 await self.ws.send_text(item)
             self.sent += 1
-            self.dropped_streak = 0
+            self.since = time.monotonic()
 
 
 def _nesting(text: str) -> int:
@@ -286,7 +290,8 @@ class Hub:
     # ------------------------------------------------------------ sending
     def _offer(self, c: Client, item: str | bytes, kind: str = "urgent") -> None:
         if not c.offer(item, kind) and not c.kicked.is_set():
-            log.warning("live websocket %s stopped reading (%d messages lost): disconnecting it", c.id, c.dropped)
+            log.warning("live websocket %s stopped reading (nothing sent for %.0f s, %d messages lost): "
+                        "disconnecting it", c.id, MAX_STALL_S, c.dropped)
             self.kicked += 1
             c.kicked.set()
 
@@ -381,8 +386,9 @@ class Hub:
         finally:
             for t in (recv, kicked, c.sender):
                 t.cancel()
-            if c.sender.done() and not c.sender.cancelled():
-                c.sender.exception()  # retrieved: a failed send just ends this client
+            # the sender must have stopped before the close frame is written (one writer at a time)
+            with contextlib.suppress(asyncio.CancelledError, asyncio.TimeoutError, Exception):
+                await asyncio.wait_for(asyncio.shield(c.sender), 1.0)
             self.clients.pop(c.id, None)
             self._drop_control(c.id, f"connection of {c.id} lost")
             with contextlib.suppress(Exception):

@@ -69,6 +69,8 @@ class WsMessage(BaseModel):
     """Base of the live websocket's client → server messages (strict: no coercion, no extras)."""
 
     model_config = ConfigDict(extra="forbid", strict=True)
+    #: the session the page shows (required where the message acts; the page adds it to every message)
+    session_id: SessionId | None = None
     #: acts on the session: the sender must hold control and name the running session
     acts: ClassVar[bool] = False
     #: a reviewer may send it
@@ -85,7 +87,6 @@ class ReleaseControl(WsMessage):
 
 class Heartbeat(WsMessage):
     type: Literal["heartbeat"]
-    session_id: SessionId | None = None
 
 
 class Pedal(WsMessage):
@@ -96,7 +97,6 @@ class Pedal(WsMessage):
     source: Source = "console"
     step_id: StepId | None = None
     digest: Digest | None = None
-    session_id: SessionId | None = None
 
     @property
     def acts_now(self) -> bool:
@@ -109,7 +109,6 @@ class Ack(WsMessage):
     step_id: StepId
     digest: Digest
     source: Source = "console"
-    session_id: SessionId | None = None
 
 
 class Estop(WsMessage):
@@ -118,14 +117,12 @@ class Estop(WsMessage):
     reviewer: ClassVar[bool] = True
     type: Literal["estop"]
     source: Source = "key:Escape"
-    session_id: SessionId | None = None
 
 
 class Abort(WsMessage):
     acts: ClassVar[bool] = True
     type: Literal["abort"]
     source: Source = "console"
-    session_id: SessionId | None = None
 
 
 #: message type → its model; the hub validates every message against it

@@ -20,7 +20,7 @@ from server.app import create_app
 from server.auth import Principal
 from server.main import listen_socket
 from server.routers import api
-from server.hub import MAX_DROPS, SEND_QUEUE, Client, Hub, Refusal
+from server.hub import MAX_STALL_S, SEND_QUEUE, Client, Hub, Refusal
 from tests.api.conftest import OPERATOR, OPERATOR_TOKEN, REVIEWER, fake_settings, wait_for
 
 BODY = {"task": "retraction", "scene": "flap-left", "seed": 7}
@@ -157,13 +157,17 @@ def test_bad_frames_are_refused_and_the_connection_and_control_stay(client):
 def test_a_client_that_stops_reading_loses_frames_then_is_disconnected():
     async def go():
         c = Client(id="slow", ws=None, principal=None)  # no sender: nothing is ever read
-        kept = [all([c.offer(f"state {i}", "state"), c.offer(b"jpeg %d" % i, "frame")]) for i in range(100)]
+        t0 = c.since
+        # 10 states and 10 frames a second for 12 s
+        kept = [all([c.offer(f"state {i}", "state", now=t0 + i / 10), c.offer(b"jpeg %d" % i, "frame", now=t0 + i / 10)])
+                for i in range(120)]
         return c, kept
 
     c, kept = asyncio.run(go())
     assert c.pending() == 2  # bounded: one state and one frame wait, never a backlog
-    assert c.dropped == 2 * 99 and c.state == "state 99" and c.frame == b"jpeg 99"  # the newest, not stale ones
-    assert all(kept[: MAX_DROPS // 2]) and not any(kept[MAX_DROPS // 2 + 1:])  # then: disconnect it
+    assert c.dropped == 2 * 119 and c.state == "state 119" and c.frame == b"jpeg 119"  # the newest, not stale ones
+    n = int(MAX_STALL_S * 10)
+    assert all(kept[: n + 1]) and not any(kept[n + 2:])  # then: disconnect it
 
     async def urgent():
         c = Client(id="slow", ws=None, principal=None)
@@ -222,7 +226,7 @@ def test_a_stuck_client_never_delays_the_others(served):
     gaps = []
     with connect(f"ws://127.0.0.1:{port}/api/v1/live", additional_headers=OPERATOR) as ws:
         last = None
-        t_end = time.monotonic() + 20
+        t_end = time.monotonic() + MAX_STALL_S + 15
         while time.monotonic() < t_end and hub.kicked == 0:
             m = ws.recv(timeout=5)
             if isinstance(m, str) and json.loads(m)["type"] == "state":

@@ -84,7 +84,18 @@ def page(server):
 
     with sync_playwright() as p:
         browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=ARGS)
-        pg = browser.new_page(viewport={"width": 1600, "height": 900})
+        # the console's own scripts must run under its Content-Security-Policy (script-src 'self'):
+        # a plain page signs in and loads the console; no CSP violation may be reported
+        strict = browser.new_page()
+        violations = []
+        strict.on("console", lambda m: violations.append(m.text) if "Content Security Policy" in m.text else None)
+        strict.goto(f"{server}/?token={TOKEN}")
+        strict.wait_for_selector("#scene option", state="attached", timeout=30_000)
+        strict.wait_for_timeout(1000)
+        assert not violations, violations
+        strict.close()
+        # the test's own waits evaluate strings (Playwright's wait_for_function): exempt this page
+        pg = browser.new_page(viewport={"width": 1600, "height": 900}, bypass_csp=True)
         pg.errors, pg.requests = [], []
         pg.on("pageerror", lambda e: pg.errors.append(str(e)))
         pg.on("request", lambda r: pg.requests.append(r.url))
