@@ -386,6 +386,34 @@ def test_a_robot_fault_fails_the_step_with_its_reason_and_ends_the_session():
     assert np.linalg.norm(tip(rig) - p) < STILL
 
 
+def test_a_dead_renderer_is_a_fault_the_step_fails_and_the_robot_holds():
+    """The render process dying mid-step (the live view stops): the surgeon no longer sees the
+    scene, so the tool holds, the step fails with the reason and the fault is recorded."""
+    from dataclasses import replace
+
+    from core.tasks.supervisor import VIEW_FAULT
+
+    sup, rig, events = session(config=replace(CFG, live_frame_period=0.05))
+    reach_phase(sup, rig, "executing_ack")
+    assert sup.latest_frame() is not None and not sup.snapshot().finished
+
+    def died(state):
+        raise RuntimeError("render process died")
+
+    for r in rig.renderers:
+        r.render = died
+    ticks(sup, 10)
+    snap = sup.snapshot()
+    assert snap.finished and snap.outcome == "failed" and "render process died" in snap.message
+    assert set(snap.faults) == {VIEW_FAULT} and "render process died" in snap.faults[VIEW_FAULT]
+    approach = step_of(sup, "approach")
+    assert approach["state"] == "failed" and "render process died" in approach["reason"]
+    assert [e.data["robot"] for e in events if e.kind == "fault"] == [VIEW_FAULT]
+    p = tip(rig)
+    ticks(sup, 10)
+    assert np.linalg.norm(tip(rig) - p) < STILL
+
+
 def test_a_failing_executor_fails_its_step_and_the_robot_holds():
     sup, rig, events = session()
     to_approach(sup, rig)
