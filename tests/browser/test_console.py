@@ -27,7 +27,9 @@ REPO = Path(__file__).resolve().parents[2]
 CHROMIUM = os.environ.get("ASSENT_CHROMIUM", "/usr/bin/chromium")
 ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
         "--use-gl=swiftshader", "--enable-unsafe-swiftshader"]
-SCREENSHOT = REPO / "docs" / "console.png"
+#: ``ASSENT_SCREENSHOT=1`` refreshes the README's screenshot (docs/console.png); otherwise it goes to a
+#: temporary file, so a test run never changes a tracked file
+SCREENSHOT = REPO / "docs" / "console.png" if os.environ.get("ASSENT_SCREENSHOT") else None
 #: the operator token of the console under test (the page signs in through the login URL)
 TOKEN = os.environ.get("ASSENT_OPERATOR_TOKEN") or "browser-test-operator-token-0123456789"
 
@@ -128,7 +130,7 @@ def banner(pg) -> str:
     return pg.inner_text("#banner-title").lower()
 
 
-def test_console_retraction_by_keys(page, server):
+def test_console_retraction_by_keys(page, server, tmp_path):
     pg = page
     pg.wait_for_function("document.querySelectorAll('#scene option').length >= 3")
     pg.select_option("#scene", "flap-left")
@@ -154,8 +156,9 @@ def test_console_retraction_by_keys(page, server):
                          timeout=120_000)  # approach done: retract awaits a fresh press
     pg.wait_for_timeout(800)  # let a live frame with the tool above the flap arrive
     close_viser_notice(pg)
-    SCREENSHOT.parent.mkdir(exist_ok=True)
-    pg.screenshot(path=str(SCREENSHOT))
+    shot = SCREENSHOT or tmp_path / "console.png"
+    pg.screenshot(path=str(shot))
+    assert shot.stat().st_size > 10_000
 
     # hold the key inside the viser iframe (same origin): the tool moves
     box = pg.locator("#viser").bounding_box()
