@@ -173,7 +173,9 @@ function render() {
   const T = snap.tool && (snap.tool.T_cam_tool_estimate || null);
   $("tool-pos").textContent = T ? `cam [${[T[0][3], T[1][3], T[2][3]].map((v) => (1000 * v).toFixed(1)).join(", ")}] mm` : "—";
   // banner
+  const faults = Object.entries(snap.faults || {});
   if (snap.estopped) setBanner("stopped", "Emergency stop", snap.message);
+  else if (faults.length) setBanner("fault", `Fault: ${faults.map(([n]) => n).join(", ")} — the tool holds`, faults.map(([n, r]) => `${n}: ${r}`).join("; "));
   else if (snap.finished) setBanner(snap.outcome === "done" ? "done" : "stopped", snap.outcome === "done" ? `${sess.task} complete` : `Ended: ${snap.outcome}`, snap.message);
   else if (snap.input && snap.input.kind === "click") setBanner("await", "Click", `${snap.input.prompt} — on the live image or in the 3D view` + (snap.input.error ? ` (last click refused: ${snap.input.error})` : ""));
   else if (cur && cur.state === "awaiting_ack") setBanner("await", cur.kind === "hold_to_run" ? `Hold ${keyName(keys.hold0)} to run: ${cur.name}` : `Acknowledge: ${cur.name}`, `${cur.description || ""} — press ${keyName(keys.hold0)} / ${keyName(keys.hold1)} or the button`);
