@@ -56,6 +56,8 @@ def _steps(base):
     return {s["id"]: s for s in snap.get("steps", [])}
 
 
+# the killed server resets the websocket client's socket under its reader thread: expected here
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")
 def test_kill_9_during_hold_to_run_then_restart(tmp_path):
     if not DEFAULT_MODEL.is_file():
         pytest.fail(f"the shipped flap model {DEFAULT_MODEL} is missing")
