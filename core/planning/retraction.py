@@ -43,6 +43,11 @@ and the tool is inside the bounds.)
 
 No flap pixels → :class:`NoPlan` with "no tissue flap detected" (Alg. 1 line 1). A plan is a frozen
 :class:`RetractionPlan` whose ``digest`` hashes its numbers: an acknowledgement must name it.
+
+Which arm (issue 16): on a rig with two PSMs :func:`with_arm` adds the choice of
+:func:`core.planning.retraction_arms.choose_arm` — the arm whose instrument, projected at the
+planned final pose, leaves the most background and ROI visible — to the plan (``arm``,
+``arm_choice``, in the digest and the view).
 """
 
 from __future__ import annotations
@@ -146,6 +151,7 @@ class RetractionPlan:
     T_cam_final: np.ndarray
     bounds_px: np.ndarray
     margin_px: float = 0.0
+    arm_choice: object | None = None     # core.planning.retraction_arms.ArmChoice (None: the main robot)
     digest: str = field(default="")
 
     def __post_init__(self) -> None:
@@ -166,7 +172,14 @@ class RetractionPlan:
         h.update(np.round(np.array([self.Z_CT, self.Z_CB, self.Z_GP, self.margin_px]), 9).tobytes())
         h.update(np.packbits(self.flap_mask).tobytes())
         h.update(repr(sorted(self.camera.to_dict().items())).encode())
+        if self.arm_choice is not None:
+            h.update(repr(self.arm_choice.to_dict()).encode())
         return h.hexdigest()[:16]
+
+    @property
+    def arm(self) -> str | None:
+        """The PSM that retracts (None: the gesture's main robot; the plan was made without a choice)."""
+        return None if self.arm_choice is None else self.arm_choice.arm
 
     @property
     def retraction_length(self) -> float:
@@ -188,6 +201,8 @@ class RetractionPlan:
             "T_cam_approach": lst(self.T_cam_approach), "T_cam_contact": lst(self.T_cam_contact),
             "T_cam_final": lst(self.T_cam_final), "direction_cam": lst(self.direction_cam),
             "flap_fraction": round(float(self.flap_mask.mean()), 6),
+            "arm": self.arm,
+            "arm_choice": None if self.arm_choice is None else self.arm_choice.to_dict(),
             "display": {
                 "depth_CT_mm": round(self.Z_CT * 1e3, 1),
                 "depth_CB_mm": round(self.Z_CB * 1e3, 1),
@@ -213,6 +228,30 @@ class RetractionPlan:
         labels = {"depth_CT_mm": "depth CT", "depth_CB_mm": "depth CB", "depth_GP_mm": "depth GP",
                   "approach_depth_mm": "approach depth", "approach_above_flap_mm": "approach above flap",
                   "descent_mm": "descent", "retraction_length_mm": "retraction length", "GP_to_CB_mm": "GP → CB"}
+        figures = [Figure(label=labels[k], value=v, unit="mm") for k, v in d.items()]
+        arm_prims = []
+        if self.arm_choice is not None:
+            c = self.arm_choice
+            for p in c.predictions:
+                mark = " (chosen)" if p.arm == c.arm else ""
+                if p.reachable:
+                    figures += [
+                        Figure(label=f"predicted visible background at the end, whole image, {p.arm}{mark}",
+                               value=100 * p.visible_whole, unit="%"),
+                        Figure(label=f"predicted visible background at the end, central ROI, {p.arm}{mark}",
+                               value=100 * p.visible_roi, unit="%"),
+                        Figure(label=f"predicted instrument cover of the ROI, {p.arm}{mark}",
+                               value=100 * p.tool_roi_fraction, unit="%")]
+                else:
+                    figures.append(Figure(label=f"{p.arm} cannot reach the plan: {p.reason}", value=None))
+            figures.append(Figure(label=f"arm: {c.arm} — {c.reason}", value=None))
+            chosen = c.prediction()
+            arm_prims.append(Mask(id="tool_final", label=f"{c.arm} at the end (predicted)", array=chosen.tool_mask,
+                                  color_rgba=(200, 200, 210, 120)))
+            for p in c.predictions:
+                if p.arm != c.arm and p.reachable:
+                    arm_prims.append(Mask(id=f"tool_final_{p.arm}", label=f"{p.arm} at the end, not chosen (predicted)",
+                                          array=p.tool_mask, color_rgba=(255, 140, 60, 60)))
         return PlanView(primitives=(
             Mask(id="flap_mask", label="flap mask", array=self.flap_mask, color_rgba=(80, 200, 255, 110)),
             Polyline(id="bounds", label="bounds −5 %", uv=[[u0, v0], [u1, v0], [u1, v1], [u0, v1]], closed=True,
@@ -229,7 +268,8 @@ class RetractionPlan:
                   marker="ring"),
             Point(id="final", label="final", uv=self.final_px, xyz_cam=p_final, color=(230, 120, 255),
                   marker="diamond"),
-        ), figures=tuple(Figure(label=labels[k], value=v, unit="mm") for k, v in d.items()))
+            *arm_prims,
+        ), figures=tuple(figures))
 
 
 def _check_mask(mask: np.ndarray) -> np.ndarray:
@@ -391,3 +431,17 @@ def plan_retraction(mask: np.ndarray, disparity: np.ndarray, camera: StereoCamer
         p_GP=camera.backproject(GP, Z_GP)[0],
         T_cam_approach=make_T(R, p_approach), T_cam_contact=make_T(R, p_contact), direction_cam=direction,
         T_cam_final=make_T(R, p_final), bounds_px=bounds, margin_px=margin_px)
+
+
+def with_arm(plan: RetractionPlan, arms, cfg_tie: float = 0.005) -> RetractionPlan | NoPlan:
+    """``plan`` with the arm that leaves the most background visible at its end
+    (:func:`core.planning.retraction_arms.choose_arm` over ``arms``, a list of ``ArmModel``), or
+    :class:`NoPlan` when no arm can reach it."""
+    from dataclasses import replace
+
+    from core.planning.retraction_arms import choose_arm
+
+    choice = choose_arm(list(arms), plan, plan.camera, tie=cfg_tie)
+    if isinstance(choice, str):
+        return NoPlan(message=choice)
+    return replace(plan, arm_choice=choice)

@@ -409,7 +409,8 @@ class SimPSM(SimArm):
 
     def __init__(self, *, client: int, T_world_base: np.ndarray, q0, jaw0: float, T_world_cam: np.ndarray,
                  seed: int, floor_z: float = 0.0, floor_margin: float = 0.0005, world=None,
-                 handeye_deg: float = 0.5, handeye_mm: tuple[float, float] = (1.0, 2.0)):
+                 handeye_deg: float = 0.5, handeye_mm: tuple[float, float] = (1.0, 2.0), name: str = "psm",
+                 handeye_stream: int | None = None):
         from core.robots.psm import PITCH_TO_YAW, SHAFT_RADIUS
 
         d4 = 0.4162
@@ -423,7 +424,7 @@ class SimPSM(SimArm):
         jaws = [{"parent": 5, "shapes": [("box", half, make_T(p=(half[0], half[1], 0)))]},
                 {"parent": 5, "shapes": [("box", half, make_T(p=(-half[0], half[1], 0)))]}]
         self.floor_z, self.floor_margin = float(floor_z), float(floor_margin)
-        super().__init__(name="psm", kinematics=PSMKinematics(), client=client, T_world_base=T_world_base, q0=q0,
+        super().__init__(name=name, kinematics=PSMKinematics(), client=client, T_world_base=T_world_base, q0=q0,
                          link_shapes=shapes, extra_links=jaws, world=world)
         self.jaw = SimJaw(self, jaw0)
         pb.resetJointState(self.uid, self.n, -jaw0 / 2, physicsClientId=client)
@@ -432,7 +433,9 @@ class SimPSM(SimArm):
             pb.changeDynamics(self.uid, j, lateralFriction=0.3, physicsClientId=client)
         self.jaw.update(0.0)
         # hand-eye calibration error (seeded)
-        rng = np.random.default_rng([int(seed) & 0x7FFFFFFF, 0x4E1])
+        # (a second PSM of the same world draws its own error: ``handeye_stream``)
+        rng = np.random.default_rng([int(seed) & 0x7FFFFFFF, 0x4E1] + ([] if handeye_stream is None
+                                                                       else [int(handeye_stream)]))
         axis = rng.normal(size=3)
         axis /= np.linalg.norm(axis)
         tdir = rng.normal(size=3)

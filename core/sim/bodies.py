@@ -25,8 +25,8 @@ import numpy as np
 
 from core.robots.ecm import ECMKinematics, SCOPE_RADIUS, T_tip_cam_left
 from core.robots.psm import JAW_LENGTH, PITCH_TO_YAW, PSMKinematics, SHAFT_RADIUS
-from core.sim.scenes import FlapSpec, SceneSpec
-from core.sim.textures import background_texture, tissue_texture
+from core.sim.scenes import CHECKER_SQUARES, FlapSpec, SceneSpec
+from core.sim.textures import background_texture, checkerboard_overlay, tissue_texture
 
 #: segmentation ids of the labels (0 = nothing)
 LABEL_IDS: Mapping[str, int] = MappingProxyType({"none": 0, "background": 1, "flap": 2, "tool": 3, "ecm": 4,
@@ -261,21 +261,26 @@ def _T(R=None, p=None) -> np.ndarray:
     return T
 
 
-def psm_visuals(shaft_length: float = 0.35) -> list[BodyVisual]:
-    """Large Needle Driver: shaft on DH frame 3, housing on 4, clevis on 5, jaws on 6 (∓ jaw/2)."""
+#: visual body name of each PSM (link keys "psm/shaft", "psm2/shaft", …; psm1 keeps its old name)
+PSM_BODIES: Mapping[str, str] = MappingProxyType({"psm1": "psm", "psm2": "psm2"})
+
+
+def psm_visuals(shaft_length: float = 0.35, name: str = "psm") -> list[BodyVisual]:
+    """Large Needle Driver: shaft on DH frame 3, housing on 4, clevis on 5, jaws on 6 (∓ jaw/2).
+    ``name``: the body's name (:data:`PSM_BODIES`)."""
     d4 = 0.4162
     rot_y90 = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])   # shape z → link x
     jaw_half = (0.0011, JAW_LENGTH / 2, 0.0018)
     return [
-        BodyVisual(name="psm", link="shaft", kind="cylinder", label="tool", rgba=METAL, radius=SHAFT_RADIUS,
+        BodyVisual(name=name, link="shaft", kind="cylinder", label="tool", rgba=METAL, radius=SHAFT_RADIUS,
                    length=shaft_length, T_link_shape=_frozen(_T(p=(0, 0, d4 - 0.008 - shaft_length / 2)))),
-        BodyVisual(name="psm", link="housing", kind="cylinder", label="tool", rgba=DARK, radius=SHAFT_RADIUS,
+        BodyVisual(name=name, link="housing", kind="cylinder", label="tool", rgba=DARK, radius=SHAFT_RADIUS,
                    length=0.008, T_link_shape=_frozen(_T(p=(0, 0, -0.004)))),
-        BodyVisual(name="psm", link="clevis", kind="cylinder", label="tool", rgba=DARK, radius=0.0022,
+        BodyVisual(name=name, link="clevis", kind="cylinder", label="tool", rgba=DARK, radius=0.0022,
                    length=PITCH_TO_YAW + 0.003, T_link_shape=_frozen(_T(rot_y90, (PITCH_TO_YAW / 2, 0, 0)))),
-        BodyVisual(name="psm", link="jaw1", kind="box", label="tool", rgba=METAL, half_extents=jaw_half,
+        BodyVisual(name=name, link="jaw1", kind="box", label="tool", rgba=METAL, half_extents=jaw_half,
                    T_link_shape=_frozen(_T(p=(jaw_half[0], jaw_half[1], 0)))),
-        BodyVisual(name="psm", link="jaw2", kind="box", label="tool", rgba=METAL, half_extents=jaw_half,
+        BodyVisual(name=name, link="jaw2", kind="box", label="tool", rgba=METAL, half_extents=jaw_half,
                    T_link_shape=_frozen(_T(p=(-jaw_half[0], jaw_half[1], 0)))),
     ]
 
@@ -285,16 +290,17 @@ def _rot_z(a: float) -> np.ndarray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
-def psm_link_poses(T_world_base: np.ndarray, q: np.ndarray, jaw: float) -> dict[str, np.ndarray]:
-    """World poses of the PSM's visual links for joints q (6,) and jaw angle (rad)."""
+def psm_link_poses(T_world_base: np.ndarray, q: np.ndarray, jaw: float, name: str = "psm") -> dict[str, np.ndarray]:
+    """World poses of the PSM's visual links for joints q (6,) and jaw angle (rad); ``name``: the
+    body's name (:data:`PSM_BODIES`)."""
     F = PSMKinematics().chain.frames(q)
     T6 = T_world_base @ F[5]
     return {
-        "psm/shaft": T_world_base @ F[2],
-        "psm/housing": T_world_base @ F[3],
-        "psm/clevis": T_world_base @ F[4],
-        "psm/jaw1": T6 @ _T(_rot_z(-jaw / 2)),
-        "psm/jaw2": T6 @ _T(_rot_z(jaw / 2)),
+        f"{name}/shaft": T_world_base @ F[2],
+        f"{name}/housing": T_world_base @ F[3],
+        f"{name}/clevis": T_world_base @ F[4],
+        f"{name}/jaw1": T6 @ _T(_rot_z(-jaw / 2)),
+        f"{name}/jaw2": T6 @ _T(_rot_z(jaw / 2)),
     }
 
 
@@ -327,11 +333,15 @@ def scene_visuals(spec: SceneSpec) -> list[BodyVisual]:
         return thread_scene_visuals(spec)
     half = spec.background_size / 2
     bg_tex = background_texture(spec.seed * 2 + 1, spec.background_rgb, vessels=spec.vessels, fat=spec.fat)
+    if spec.checkerboard:
+        bg_tex = checkerboard_overlay(bg_tex, CHECKER_SQUARES)
     V = np.array([[-half, -half, 0.0], [half, -half, 0.0], [half, half, 0.0], [-half, half, 0.0]])
     out = [BodyVisual(name="background", link="plane", kind="mesh", label="background",
                       vertices=V, faces=np.array([[0, 1, 2], [0, 2, 3]]),
                       uvs=np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]]),
                       normals=np.tile([0.0, 0.0, 1.0], (4, 1)), texture=bg_tex)]
+    if spec.flap is None:
+        return out
     flap_tex = tissue_texture(spec.seed * 2 + 2, spec.flap_rgb)
     for seg in flap_segments(spec.flap):
         out.append(BodyVisual(name="flap", link=f"seg{seg.index}", kind="mesh", label="flap", vertices=seg.vertices,
@@ -375,9 +385,13 @@ def tube_mesh(radius: float, length: float, sides: int = 12) -> tuple[np.ndarray
 
 
 def all_visuals(spec: SceneSpec) -> list[BodyVisual]:
-    """Every visual of a scene's world: background, flap, PSM and ECM. (A state without PSM
-    poses — ``rest_state`` of a scene whose tool is not in view — renders without the tool.)"""
-    return scene_visuals(spec) + psm_visuals() + ecm_visuals()
+    """Every visual of a scene's world: background, flap, PSM, ECM, and the second PSM where the rig
+    has one (last, so that the bodies before it keep their ids in a renderer). (A state without a
+    PSM's poses — ``rest_state`` of a scene whose tool is not in view — renders without that tool.)"""
+    out = scene_visuals(spec) + psm_visuals() + ecm_visuals()
+    if spec.psm2 is not None:
+        out += psm_visuals(name=PSM_BODIES["psm2"])
+    return out
 
 
 def rest_state(spec: SceneSpec) -> WorldState:
@@ -391,13 +405,17 @@ def rest_state(spec: SceneSpec) -> WorldState:
             poses[f"thread/link{k}"] = T
     else:
         poses = {"background/plane": np.eye(4)}
-        Tf = T_world_flap(spec.flap)
-        for seg in flap_segments(spec.flap):
-            poses[f"flap/seg{seg.index}"] = Tf @ seg.T_flap_link
-    q = np.asarray(spec.psm.q_home, dtype=float)
-    if spec.psm.in_view:
-        poses.update(psm_link_poses(spec.psm.T_world_base(), q, spec.psm.jaw_home))
+        if spec.flap is not None:
+            Tf = T_world_flap(spec.flap)
+            for seg in flap_segments(spec.flap):
+                poses[f"flap/seg{seg.index}"] = Tf @ seg.T_flap_link
+    joints, jaws = {}, {}
+    for robot, placement in spec.psms.items():
+        q = np.asarray(placement.q_home, dtype=float)
+        joints[robot], jaws[robot] = q, placement.jaw_home
+        if placement.in_view:
+            poses.update(psm_link_poses(placement.T_world_base(), q, placement.jaw_home, PSM_BODIES[robot]))
     T_eb, q_ecm = ecm_placement(spec)
     poses.update(ecm_link_poses(T_eb, q_ecm))
-    return WorldState.make(t=0.0, link_poses=poses, joints={"psm1": q, "ecm": q_ecm},
-                           jaws={"psm1": spec.psm.jaw_home}, T_world_cam=spec.T_world_cam())
+    joints["ecm"] = q_ecm
+    return WorldState.make(t=0.0, link_poses=poses, joints=joints, jaws=jaws, T_world_cam=spec.T_world_cam())

@@ -50,7 +50,7 @@ import pybullet as pb
 
 from core.geometry.camera import StereoCameraModel, StereoFrame
 from core.geometry.se3 import quat_wxyz_from_R, quat_wxyz_to_xyzw
-from core.sim.bodies import LABEL_IDS, BodyVisual, WorldState, all_visuals, rest_state
+from core.sim.bodies import LABEL_IDS, PSM_BODIES, BodyVisual, WorldState, all_visuals, rest_state
 from core.sim.scenes import SceneSpec
 
 _GL_FROM_CV = np.diag([1.0, -1.0, -1.0, 1.0])
@@ -235,13 +235,14 @@ class StereoRenderer:
         if state is None:
             state = rest_state(self.spec)
         c = self._client
-        missing = [k for k in self._uids if k not in state.link_poses and k.split("/")[0] not in ("background", "psm")]
+        missing = [k for k in self._uids if k not in state.link_poses
+                   and k.split("/")[0] not in ("background", *PSM_BODIES.values())]
         if missing:
             raise ValueError(f"world state lacks poses for {missing[:4]}…; was it made from another scene?")
         for key, uid in self._uids.items():
             T = state.link_poses.get(key)
             if T is None:                     # no pose for the tool: it is not in this picture
-                T = _HIDDEN if key.startswith("psm/") else np.eye(4)
+                T = _HIDDEN if key.split("/")[0] in PSM_BODIES.values() else np.eye(4)
             pb.resetBasePositionAndOrientation(uid, list(T[:3, 3]), list(quat_wxyz_to_xyzw(quat_wxyz_from_R(T[:3, :3]))),
                                                physicsClientId=c)
         T_wc = np.asarray(state.T_world_cam, dtype=float)

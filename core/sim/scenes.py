@@ -3,18 +3,25 @@
 A :class:`SceneSpec` says everything needed to rebuild a scene bit for bit:
 
 * ``task`` — the gesture kind it is built for (``retraction``, ``thread-grasp``, …);
-* ``robots`` — the rig's robots by name (:data:`ROBOT_NAMES`; the simulator builds ``psm1`` and
-  ``ecm`` today), each placed by its own section (``psm`` for psm1, ``ecm_rcm_distance``);
+* ``robots`` — the rig's robots by name (:data:`ROBOT_NAMES`; the simulator builds ``psm1``,
+  ``psm2`` and ``ecm`` today), each placed by its own section (``psm`` for psm1, ``psm2`` for
+  psm2, ``ecm_rcm_distance``); the retraction scenes have two PSMs entering from either side,
+  as on a dVRK (paper 003 §IV: "a clinical DVSS, including … two PSMs");
 * its objects — ``flap`` (retraction: the flap's shape and placement on a textured background
-  plane) or ``thread`` on ``tissue`` (thread grasping: a suture lying on a smooth textured
-  surface, see :class:`ThreadSpec`, :class:`TissueSpec` and :mod:`core.sim.thread_body`);
+  plane; a retraction scene may have none — "no flap, no plan") or ``thread`` on ``tissue``
+  (thread grasping: a suture lying on a smooth textured surface, see :class:`ThreadSpec`,
+  :class:`TissueSpec` and :mod:`core.sim.thread_body`);
+* ``checkerboard`` — the background carries paper 003's green checkerboard (Fig. 10b), the
+  target of its HSV visible-background filter (:func:`core.metrics.visibility.hsv_green`);
 * the seeds of the procedural textures, colours, the lighting, the endoscope (left-camera) pose;
 * ``calibration`` — the calibration error model of the rig (:class:`CalibrationSpec`; None: the
   PSM's default hand-eye error and an exact stereo model, as the retraction scenes have).
 
 Files live in ``scenes/<name>.json``; :func:`load_scene` reads one, :func:`list_scenes` lists
 them, :func:`sample_flap_scene` draws a domain-randomised scene for training the flap U-Net
-(paper 003 §II-B); :func:`core.sim.thread_scenes.sample_thread_scene` draws thread scenes.
+(paper 003 §II-B), :func:`sample_retraction_scene` a randomised scene for the retraction
+benchmark (a flap obstructing the centre, two PSMs); :func:`core.sim.thread_scenes.sample_thread_scene`
+draws thread scenes.
 
 Frames (metres): world z up, the background's top surface is z = 0. The camera looks down at
 the scene like the endoscope in paper 003 Fig. 1/9. The flap frame has its origin at the middle
@@ -37,11 +44,15 @@ import numpy as np
 
 SCENES_DIR = Path(__file__).resolve().parents[2] / "scenes"
 PLACEMENTS = ("left", "right", "bottom", "top", "oblique")
-#: gesture kinds a scene may name, and the object each needs
-TASKS = {"retraction": "flap", "thread-grasp": "thread", "suturing": None}
-#: robot names a rig may have (the simulated rig builds :data:`BUILT_ROBOTS` today)
+#: gesture kinds a scene may name, and the object each needs (retraction: a flap, or none at all)
+TASKS = {"retraction": None, "thread-grasp": "thread", "suturing": None}
+#: robot names a rig may have (the simulated rig builds :data:`BUILT_ROBOTS` today; psm1 and the
+#: ECM always, psm2 when the scene names it and places it)
 ROBOT_NAMES = ("psm1", "psm2", "ecm", "raven_left", "raven_right")
-BUILT_ROBOTS = ("psm1", "ecm")
+BUILT_ROBOTS = ("psm1", "psm2", "ecm")
+#: squares per side of the checkerboard background (odd: the pattern is the same under any flip
+#: of the texture's axes, so its ground truth does not depend on the renderer's texture convention)
+CHECKER_SQUARES = 21
 #: the thread U-Net's tissue kinds (core.sim.thread_images.TISSUES) and thread shapes
 TISSUE_KINDS = ("mucosa", "muscle", "fat", "phantom")
 THREAD_SHAPES = ("curved", "one_crossing", "two_crossings")
@@ -301,7 +312,7 @@ class SceneSpec:
     task: str = "retraction"         # the gesture kind the scene is built for (GET /api/v1/scenes)
     description: str = ""
     seed: int = 0
-    robots: tuple[str, ...] = BUILT_ROBOTS
+    robots: tuple[str, ...] = ("psm1", "ecm")
     flap: FlapSpec | None = None
     thread: ThreadSpec | None = None
     tissue: TissueSpec | None = None
@@ -314,7 +325,9 @@ class SceneSpec:
     lighting: LightingSpec = LightingSpec()
     camera: CameraSpec = CameraSpec()
     psm: PSMPlacement = PSMPlacement()
+    psm2: PSMPlacement | None = None  # the second PSM (robot "psm2"), when the rig has one
     ecm_rcm_distance: float = 0.06   # ECM RCM above the camera along −optical axis (m)
+    checkerboard: bool = False       # paper 003 Fig. 10b: a green checkerboard on the background
 
     def __post_init__(self) -> None:
         if self.task not in TASKS:
@@ -325,15 +338,35 @@ class SceneSpec:
         need = TASKS[self.task]
         if need is not None and getattr(self, need) is None:
             raise ValueError(f"a {self.task!r} scene needs a {need!r} section")
-        if (self.flap is None) == (self.thread is None):
-            raise ValueError("a scene has exactly one of the objects 'flap' and 'thread'")
+        if self.flap is not None and self.thread is not None:
+            raise ValueError("a scene has one of the objects 'flap' and 'thread', not both")
+        if self.task == "retraction" and self.thread is not None:
+            raise ValueError("a 'retraction' scene has a 'flap' section (or no object at all), not a thread")
+        if self.flap is None and self.thread is None and self.task != "retraction":
+            raise ValueError(f"a {self.task!r} scene needs a 'thread' section (only a retraction scene may "
+                             "have no object: a background without a flap)")
+        if ("psm2" in self.robots) != (self.psm2 is not None):
+            raise ValueError("a scene names robot 'psm2' exactly when it has a 'psm2' section placing it")
+        if "psm2" in self.robots and self.thread is not None:
+            raise ValueError("the thread worlds have one PSM: robot 'psm2' is for retraction scenes")
+        if self.checkerboard and self.thread is not None:
+            raise ValueError("the checkerboard background is for retraction scenes")
         if self.thread is not None and self.tissue is None:
             raise ValueError("a scene with a thread needs a 'tissue' section (the surface it lies on)")
 
     @property
     def kind(self) -> str:
-        """"flap" or "thread": which object world the scene builds."""
-        return "flap" if self.flap is not None else "thread"
+        """"flap" or "thread": which object world the scene builds (a flap-free retraction scene:
+        "flap", the flap world without its flap)."""
+        return "thread" if self.thread is not None else "flap"
+
+    @property
+    def psms(self) -> dict[str, PSMPlacement]:
+        """The PSMs' placements by robot name (``psm1``, and ``psm2`` when the rig has one)."""
+        out = {"psm1": self.psm}
+        if self.psm2 is not None:
+            out["psm2"] = self.psm2
+        return out
 
     def T_world_cam(self) -> np.ndarray:
         return self.camera.T_world_cam()
@@ -346,11 +379,11 @@ class SceneSpec:
         if not isinstance(d, dict):
             raise ValueError("a scene must be a JSON object")
         d = dict(d)
-        if "flap" not in d and "thread" not in d:
+        if "flap" not in d and "thread" not in d and d.get("task", "retraction") != "retraction":
             raise ValueError("scene has neither a 'flap' nor a 'thread' section")
         for key, typ in (("flap", FlapSpec), ("thread", ThreadSpec), ("tissue", TissueSpec),
                          ("calibration", CalibrationSpec), ("lighting", LightingSpec), ("camera", CameraSpec),
-                         ("psm", PSMPlacement)):
+                         ("psm", PSMPlacement), ("psm2", PSMPlacement)):
             if d.get(key) is not None:
                 d[key] = _build(typ, d[key], key)
         return _build(cls, d, "scene")

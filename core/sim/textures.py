@@ -8,6 +8,9 @@ texel), so that semi-global matching finds a disparity on the flap and on the ba
 * :func:`background_texture` — a laparoscopic-looking field: red/pink parenchyma with value
   noise, yellow fat patches (thresholded low-frequency noise) and a branching vessel tree drawn
   as random walks with tapering width.
+* :func:`checkerboard_overlay` — paper 003 Fig. 10b: a green checkerboard superimposed on the
+  background, whose green squares its HSV filter counts (the squares keep the texture's
+  brightness variation, so stereo matching still finds a disparity on them).
 """
 
 from __future__ import annotations
@@ -85,3 +88,53 @@ def background_texture(seed: int, rgb, size: int = 1024, vessels: int = 14, fat:
     _draw_vessels(img, rng, count=vessels, rgb=(110, 20, 35), width_px=size / 180, alpha=0.75)
     _draw_vessels(img, rng, count=vessels // 2, rgb=(90, 40, 90), width_px=size / 260, alpha=0.5)
     return np.clip(img, 0, 255).astype(np.uint8)
+
+
+#: the checkerboard's green (RGB at the texture's mean brightness)
+CHECKER_GREEN = (40, 185, 70)
+
+
+def checkerboard_overlay(img: np.ndarray, squares: int, rgb=CHECKER_GREEN) -> np.ndarray:
+    """``img`` (size×size×3 uint8) with every other square of a ``squares``×``squares`` board made
+    green: square (i, j) (column i, row j from the texture's first corner) is green when i + j is
+    even; a green pixel is ``rgb`` scaled by the pixel's brightness relative to the image mean."""
+    if img.ndim != 3 or img.shape[0] != img.shape[1] or img.shape[2] != 3:
+        raise ValueError(f"checkerboard_overlay needs a square H×W×3 texture, got {img.shape}")
+    if squares < 1:
+        raise ValueError(f"squares must be ≥ 1, got {squares}")
+    size = img.shape[0]
+    idx = np.minimum((np.arange(size) * squares) // size, squares - 1)
+    green = (idx[:, None] + idx[None, :]) % 2 == 0
+    grey = img.astype(np.float32).mean(axis=2)
+    shade = grey / max(float(grey.mean()), 1.0)
+    out = img.astype(np.float32)
+    out[green] = np.asarray(rgb, np.float32)[None, :] * shade[green][:, None]
+    return np.clip(out, 0, 255).astype(np.uint8)
+
+
+def checker_green_at(xy: np.ndarray, size: float, squares: int) -> np.ndarray:
+    """Ground truth of :func:`checkerboard_overlay` on the background plane: whether the points
+    ``xy`` (N×2, m, world frame; the plane is ``size`` m square, centred at the origin) lie on a
+    green square. With an odd ``squares`` the answer is the same for any flip of the texture's axes."""
+    xy = np.asarray(xy, dtype=float).reshape(-1, 2)
+    k = np.floor((xy + size / 2) / size * squares).astype(np.int64)
+    inside = np.all((k >= 0) & (k < squares), axis=1)
+    return inside & ((k[:, 0] + k[:, 1]) % 2 == 0)
+
+
+def checkerboard_truth(frame, size: float, squares: int) -> np.ndarray:
+    """Ground truth of the green squares seen in a rendered frame (H×W bool): pixels whose
+    segmentation is the background and whose ray meets the background plane z = 0 (world) on a
+    green square of :func:`checker_green_at`."""
+    cam = frame.camera
+    h, w = cam.height, cam.width
+    u, v = np.meshgrid(np.arange(w, dtype=float), np.arange(h, dtype=float))
+    rays = np.stack([(u - cam.cx) / cam.fx, (v - cam.cy) / cam.fy, np.ones_like(u)], axis=-1).reshape(-1, 3)
+    T = np.asarray(frame.T_world_cam, dtype=float)
+    d = rays @ T[:3, :3].T
+    o = T[:3, 3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = -o[2] / d[:, 2]
+    xy = o[None, :2] + t[:, None] * d[:, :2]
+    green = checker_green_at(np.where(np.isfinite(xy), xy, 1e9), size, squares) & (t > 0)
+    return green.reshape(h, w) & frame.mask("background")

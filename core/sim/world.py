@@ -1,8 +1,9 @@
 """The simulated dVRK rig (pybullet, DIRECT, one client per World): a retraction or a thread world.
 
-``World.from_scene`` builds the scene's objects — a flap on a background plane (retraction) or a
-thread on a tissue surface (thread grasping, :mod:`core.sim.thread_body`, grasped by the jaws
-through :mod:`core.sim.grasp`) — and its robots (``world.robots`` by name: ``psm1``, ``ecm``).
+``World.from_scene`` builds the scene's objects — a flap on a background plane (retraction; or
+the plane alone, a scene without a flap) or a thread on a tissue surface (thread grasping,
+:mod:`core.sim.thread_body`, grasped by the jaws through :mod:`core.sim.grasp`) — and its robots
+(``world.robots`` by name: ``psm1``, ``psm2`` where the scene has it, ``ecm``).
 
 Retraction bodies
 -----------------
@@ -18,10 +19,11 @@ Retraction bodies
   printed background in paper 003 Fig. 1: the tool, lowered to the background depth beside the
   free edge, pushes it toward the image border and it slides, bends and partly leaves the view.
   This is stable at a 1 ms physics step (5 sub-steps per 5 ms control period).
-* **PSM**: the Large Needle Driver built from the DH chain (:class:`~core.sim.arms.SimPSM`),
-  RCM above the scene on the left (paper 003 Fig. 1: "the PSM is positioned on the left side of
-  the surgical scene"), shaft aimed at the scene centre at q = 0. Shaft, wrist, clevis and both
-  jaws collide with the flap.
+* **PSMs**: the Large Needle Driver built from the DH chain (:class:`~core.sim.arms.SimPSM`).
+  ``psm1``'s RCM is above the scene on the left (paper 003 Fig. 1: "the PSM is positioned on the
+  left side of the surgical scene"), ``psm2``'s (the scene's ``psm2`` section) on the right, as the
+  two PSMs of a dVRK; shafts aimed at the scene centre at q = 0, homes outside the view. Shaft,
+  wrist, clevis and both jaws collide with the flap. Each draws its own hand-eye error.
 * **ECM**: holds the stereo endoscope; its base is placed so that the left camera is exactly at
   the scene's camera pose (:func:`core.sim.bodies.ecm_placement`), looking down at the scene.
 
@@ -71,12 +73,13 @@ from core.geometry.camera import StereoCameraModel, StereoFrame
 from core.geometry.se3 import inv_T, make_T, transform_points
 from core.robots.ecm import T_tip_cam_left
 from core.sim.arms import SimECM, SimPSM
-from core.sim.bodies import (BodyVisual, WorldState, all_visuals, ecm_placement, flap_segments,
+from core.sim.bodies import (PSM_BODIES, BodyVisual, WorldState, all_visuals, ecm_placement, flap_segments,
                              T_world_flap)
 from core.sim.render import StereoRenderer, camera_model, perceived_camera_model
 from core.sim.scenes import BUILT_ROBOTS, SceneSpec, load_scene
 
-PSM_LINK_KEYS = {2: "psm/shaft", 3: "psm/housing", 4: "psm/clevis", 6: "psm/jaw1", 7: "psm/jaw2"}
+#: pybullet link index → visual link of a PSM (keys "<body>/<link>", body from PSM_BODIES)
+PSM_LINK_KEYS = {2: "shaft", 3: "housing", 4: "clevis", 6: "jaw1", 7: "jaw2"}
 
 
 #: per-trial variation (paper 003 repeats each case five times with the phantom laid by hand and
@@ -97,14 +100,23 @@ def trial_spec(spec: SceneSpec, seed: int) -> SceneSpec:
     if spec.thread is not None:
         return _thread_trial_spec(spec, seed, rng)
     r, a = TRIAL_FLAP_SHIFT * np.sqrt(rng.random()), rng.uniform(-np.pi, np.pi)
-    root = (spec.flap.root_xy[0] + r * np.cos(a), spec.flap.root_xy[1] + r * np.sin(a))
-    flap = replace(spec.flap, root_xy=(float(root[0]), float(root[1])),
-                   yaw=float(spec.flap.yaw + rng.uniform(-TRIAL_FLAP_TURN, TRIAL_FLAP_TURN)))
+    turn = rng.uniform(-TRIAL_FLAP_TURN, TRIAL_FLAP_TURN)
+    flap = None
+    if spec.flap is not None:
+        root = (spec.flap.root_xy[0] + r * np.cos(a), spec.flap.root_xy[1] + r * np.sin(a))
+        flap = replace(spec.flap, root_xy=(float(root[0]), float(root[1])), yaw=float(spec.flap.yaw + turn))
     dq = np.zeros(6)
     dq[:2] = rng.uniform(-TRIAL_TOOL_ANGLE, TRIAL_TOOL_ANGLE, 2)
     dq[2] = rng.uniform(-TRIAL_TOOL_INSERTION, TRIAL_TOOL_INSERTION)
     q_home = tuple(float(x) for x in np.asarray(spec.psm.q_home, float) + dq)
-    return replace(spec, flap=flap, psm=replace(spec.psm, q_home=q_home))
+    spec = replace(spec, flap=flap if spec.flap is not None else None, psm=replace(spec.psm, q_home=q_home))
+    if spec.psm2 is not None:     # drawn after everything psm1's scenes drew, which stay as they were
+        dq2 = np.zeros(6)
+        dq2[:2] = rng.uniform(-TRIAL_TOOL_ANGLE, TRIAL_TOOL_ANGLE, 2)
+        dq2[2] = rng.uniform(-TRIAL_TOOL_INSERTION, TRIAL_TOOL_INSERTION)
+        q2 = tuple(float(x) for x in np.asarray(spec.psm2.q_home, float) + dq2)
+        spec = replace(spec, psm2=replace(spec.psm2, q_home=q2))
+    return spec
 
 
 def _thread_trial_spec(spec: SceneSpec, seed: int, rng: np.random.Generator) -> SceneSpec:
@@ -183,9 +195,9 @@ class World:
         self._visuals: list[BodyVisual] | None = None
         spec = self.spec
         missing = [r for r in spec.robots if r not in BUILT_ROBOTS]
-        if missing or set(BUILT_ROBOTS) - set(spec.robots):
+        if missing or {"psm1", "ecm"} - set(spec.robots):
             raise ValueError(f"scene {spec.name!r} names robots {list(spec.robots)}; the simulated rig builds "
-                             f"exactly {list(BUILT_ROBOTS)} today")
+                             f"psm1 and the ecm, and psm2 where the scene places it ({list(BUILT_ROBOTS)}) today")
         self.thread = None
         self.grasp = None
         self.tissue_uid = None
@@ -201,7 +213,8 @@ class World:
             col = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=[half, half, 0.005], physicsClientId=c)
             self.background_uid = pb.createMultiBody(0, col, -1, basePosition=[0, 0, -0.005], physicsClientId=c)
             pb.changeDynamics(self.background_uid, -1, lateralFriction=1.0, physicsClientId=c)
-            self._build_flap()
+            if spec.flap is not None:
+                self._build_flap()
             floor_z = 0.0
         else:
             floor_z = self._build_thread_world()
@@ -210,6 +223,12 @@ class World:
         self.psm = SimPSM(client=c, T_world_base=spec.psm.T_world_base(), q0=np.asarray(spec.psm.q_home, float),
                           jaw0=spec.psm.jaw_home, T_world_cam=self.T_world_cam(), seed=self.seed, world=self,
                           floor_z=floor_z)
+        self.psm2: SimPSM | None = None
+        if spec.psm2 is not None:
+            self.psm2 = SimPSM(client=c, T_world_base=spec.psm2.T_world_base(),
+                               q0=np.asarray(spec.psm2.q_home, float), jaw0=spec.psm2.jaw_home,
+                               T_world_cam=self.T_world_cam(), seed=self.seed, world=self, floor_z=floor_z,
+                               name="psm2", handeye_stream=2)
         self.camera_true: StereoCameraModel = camera_model(spec)
         #: the camera model the perception is given (the true one unless the scene has a calibration error)
         self.camera: StereoCameraModel = perceived_camera_model(spec)
@@ -238,8 +257,17 @@ class World:
 
     @property
     def robots(self) -> dict:
-        """The rig's robots by name (``psm1``, ``ecm``), each behind the CRTK robot protocol."""
-        return {"psm1": self.psm, "ecm": self.ecm}
+        """The rig's robots by name (``psm1``, ``psm2`` where the scene has it, ``ecm``), each behind
+        the CRTK robot protocol."""
+        out = {"psm1": self.psm}
+        if self.psm2 is not None:
+            out["psm2"] = self.psm2
+        out["ecm"] = self.ecm
+        return out
+
+    def psms(self) -> dict:
+        """The PSMs by robot name."""
+        return {k: v for k, v in self.robots.items() if k in PSM_BODIES}
 
     # -------------------------------------------------------------------------- thread
     #: contact-breaking threshold of the thread worlds (m; Bullet's default is 0.02)
@@ -360,6 +388,8 @@ class World:
         for _ in range(int(n)):
             self.psm.update(self.control_period)
             self.ecm.update(self.control_period)
+            if self.psm2 is not None:
+                self.psm2.update(self.control_period)
             if self.grasp is not None:
                 self.grasp.update(self.time)
                 if self._steps % SLEEP_CHECK_PERIODS == 0:
@@ -381,8 +411,9 @@ class World:
         """True PSM tip pose (measured joints) in the world."""
         return self.psm.T_world_base @ self.psm.measured_cp()
 
-    def T_cam_psm_base_true(self) -> np.ndarray:
-        return inv_T(self.T_world_cam()) @ self.psm.T_world_base
+    def T_cam_psm_base_true(self, name: str = "psm1") -> np.ndarray:
+        """True pose of PSM ``name``'s base in the left camera frame (truth, for metrics)."""
+        return inv_T(self.T_world_cam()) @ self.psms()[name].T_world_base
 
     def flap_link_poses(self) -> dict[str, np.ndarray]:
         c = self._c
@@ -398,13 +429,15 @@ class World:
         self._claim()
         if self.thread is None:
             poses = {"background/plane": np.eye(4)}
-            poses.update(self.flap_link_poses())
+            if self.flap_uid is not None:
+                poses.update(self.flap_link_poses())
         else:
             poses = {"tissue/surface": np.eye(4)}
             poses.update({f"thread/link{k}": T for k, T in enumerate(self.thread.link_poses())})
-        frames = self.psm.link_frames_world()
-        for j, key in PSM_LINK_KEYS.items():
-            poses[key] = frames[j]
+        for name, arm in self.psms().items():
+            frames = arm.link_frames_world()
+            for j, link in PSM_LINK_KEYS.items():
+                poses[f"{PSM_BODIES[name]}/{link}"] = frames[j]
         poses["ecm/scope"] = self.ecm.link_frames_world()[3]
         return WorldState.make(t=self.time, link_poses=poses,
                                joints={name: r.measured_jp() for name, r in self.robots.items()},

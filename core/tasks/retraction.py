@@ -3,6 +3,7 @@
 ```
 1  if tissue not detected then return                       Perceive(perceive) → "no tissue flap detected"
 3-8  CT, CB, GP, 3D, approach point, Z = 0.9·Z_CT             perceive() → plan_retraction() → Propose
+   which PSM (two on a dVRK): the one leaving most view      with_arm(): predicted from kinematics + camera
 9  moveTo(X, Y, Z)                                          Run "approach" (acknowledge):  above
 10 align(Z)                                                                                   align
 11 OpenGripper()                                                                             open
@@ -11,11 +12,18 @@
    (Fig. 12) visible background after, the tool holding     Perceive(measure) → Metrics
 ```
 
-The plan is in the left camera frame; the executors command the robot in its base frame through
-the *estimated* hand-eye transform ``robot.T_cam_base_estimate`` (as a real dVRK would: the true
-transform is unknown to it). Motions are streamed with ``servo_cp`` one control period at a time,
-at bounded linear and angular speeds, so every step can be halted within one period
-(``robot.hold()``).
+The plan is in the left camera frame; the executors command the plan's arm (``plan.arm``, psm1 or
+psm2; the other stays parked outside the view) in its base frame through the *estimated*
+hand-eye transform ``robot.T_cam_base_estimate`` (as a real dVRK would: the true transform is
+unknown to it). Motions are streamed with ``servo_cp`` one control period at a time, at bounded
+linear and angular speeds, so every step can be halted within one period (``robot.hold()``).
+
+Visible background (paper 003 §III, Fig. 12), measured on the simulator's ground truth: the
+headline reading counts the instrument as an occluder as the paper's HSV filter on the
+endoscope's image does — the reference is the same view with nothing in front of the background
+(:func:`clear_view`); the ``*_tool_excluded`` reading compares with the view without the tissue
+but with the tool (:func:`tissue_free`). On a checkerboard scene the paper's own instrument runs
+beside them: the HSV filter on the left image (``hsv_*``), with its agreement with the ground truth.
 """
 
 from __future__ import annotations
@@ -25,12 +33,13 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial.transform import Rotation, Slerp
+from scipy.spatial.transform import Rotation
 
 from core.geometry.se3 import rotation_angle
-from core.metrics.visibility import VisibleBackground, gain_points, visible_background
-from core.planning.retraction import RetractionConfig, RetractionPlan, in_bounds, plan_retraction
-from core.robots.psm import JAW_LENGTH, tip_pose_from_direction
+from core.metrics.visibility import VisibleBackground, gain_points, hsv_green, mask_agreement, visible_background
+from core.planning.retraction import RetractionConfig, RetractionPlan, in_bounds, plan_retraction, with_arm
+from core.planning.retraction_arms import ArmModel, tool_goals
+from core.robots.psm import JAW_LENGTH
 from core.tasks.gesture import (ExecContext, Interrupted, Metrics, Outcome, Perceive, PerceiveContext, Propose,
                                 Record, Run)
 from core.tasks.steps import Step, StepKind
@@ -83,8 +92,7 @@ class PerceptionResult:
     plan: RetractionPlan | None
     message: str
     timings_ms: dict
-    visible_before: VisibleBackground | None
-    visible_before_raw: VisibleBackground | None = None
+    visible_before: "Visibility | None"
 
     def detection_data(self) -> dict:
         det = self.detection
@@ -107,11 +115,15 @@ class PerceptionResult:
         return {}
 
 
-def perceive(frame, model, cfg: RetractionConfig = RetractionConfig(), reference=None) -> PerceptionResult:
-    """Alg. 1 lines 1–8 on a rendered ``StereoFrame``: detect the flap, then plan (or say why not).
+def perceive(frame, model, cfg: RetractionConfig = RetractionConfig(), references: "References | None" = None,
+             arms: list[ArmModel] | tuple[ArmModel, ...] = ()) -> PerceptionResult:
+    """Alg. 1 lines 1–8 on a rendered ``StereoFrame``: detect the flap, then plan (or say why not);
+    with ``arms`` (the rig's PSMs as the planner knows them) the plan names the arm that leaves
+    the most background visible at its end (:func:`~core.planning.retraction.with_arm`).
 
-    ``reference``: the same view rendered without the tissue (:func:`tissue_free`), for the
-    visible-background metric; only the ground-truth segmentation of both frames is read for it.
+    ``references``: the same view rendered with nothing in front of the background and without
+    the tissue (:class:`References`), for the visible-background metric; only the ground-truth
+    segmentation of the frames (and, on a checkerboard, the left images) is read for it.
     """
     from core.perception.flap import detect_flap
 
@@ -123,47 +135,105 @@ def perceive(frame, model, cfg: RetractionConfig = RetractionConfig(), reference
         message = det.message
     else:
         out = plan_retraction(det.mask, det.disparity, frame.camera, cfg)
+        if isinstance(out, RetractionPlan) and arms:
+            out = with_arm(out, arms)
         if isinstance(out, RetractionPlan):
-            plan, message = out, "plan ready"
+            plan, message = out, "plan ready" if out.arm is None else f"plan ready: {out.arm} retracts"
         else:
             message = out.message
     t2 = time.perf_counter()
-    truth = frame.segmentation is not None and "background" in frame.labels
-    before = visible(frame, reference) if truth else None
-    before_raw = visible(frame) if truth else None
+    truth = frame.segmentation is not None and "background" in frame.labels and references is not None
+    before = measure_visibility(frame, references) if truth else None
     return PerceptionResult(frame=frame, detection=det, plan=plan, message=message, visible_before=before,
-                            visible_before_raw=before_raw,
                             timings_ms={"detect": (t1 - t0) * 1e3, "plan": (t2 - t1) * 1e3})
 
 
-def visible(frame, reference=None) -> VisibleBackground:
-    """Visible background of a rendered frame, from its ground-truth segmentation (paper 003 Fig. 12).
+@dataclass(frozen=True, kw_only=True)
+class References:
+    """The same state rendered twice more, for the visible-background metric: ``clear`` with
+    nothing in front of the background (:func:`clear_view`: paper 003's "image where no tissue
+    occludes the scene", the instrument gone too) and ``no_tissue`` without the tissue but with the
+    tool (:func:`tissue_free`); ``checker`` (optional): ground truth of the green squares seen in a
+    frame, ``frame → H×W bool``, on a checkerboard scene."""
 
-    Paper 003 compares the visible background with "an image where no tissue occludes the scene":
-    ``reference`` is that image (the same state rendered by :func:`tissue_free`), so the figure is
-    the share of the background the *tissue* hides — the tool, which stays in view holding the
-    flap, is in both. Without a reference the denominator is the whole image (tool included).
+    clear: object
+    no_tissue: object
+    checker: object = None
+
+
+@dataclass(frozen=True, kw_only=True)
+class Visibility:
+    """Visible background of one frame (fractions of the reference; paper 003 Fig. 12).
+
+    counted: the instrument occludes like the tissue (the paper's reading, the headline);
+    tool_excluded: against the view without the tissue (the tool never counts);
+    hsv: the paper's own instrument, the HSV filter's green pixels against those of the clear
+    view (checkerboard scenes; None elsewhere), and hsv_agreement: its pixel agreement with the
+    ground truth of the green squares seen (``iou``, ``pixel_agreement``).
     """
+
+    counted: VisibleBackground
+    tool_excluded: VisibleBackground
+    hsv: VisibleBackground | None = None
+    hsv_agreement: dict | None = None
+
+    def as_dict(self, when: str) -> dict:
+        out = dict(self.counted.as_dict(when))
+        out.update({f"{k}_tool_excluded": v for k, v in self.tool_excluded.as_dict(when).items()})
+        if self.hsv is not None:
+            out.update({f"hsv_{k}": v for k, v in self.hsv.as_dict(when).items()})
+            out.update({f"hsv_{k}_{when}": v for k, v in self.hsv_agreement.items()})
+        return out
+
+
+def measure_visibility(frame, refs: References) -> Visibility:
+    """:class:`Visibility` of a rendered frame against its :class:`References`."""
+    bg = frame.mask("background")
+    counted = visible_background(bg, refs.clear.mask("background"))
+    excluded = visible_background(bg, refs.no_tissue.mask("background"))
+    if refs.checker is None:
+        return Visibility(counted=counted, tool_excluded=excluded)
+    seen = hsv_green(frame.left)
+    hsv = visible_background(seen, hsv_green(refs.clear.left))
+    return Visibility(counted=counted, tool_excluded=excluded, hsv=hsv,
+                      hsv_agreement=mask_agreement(seen, refs.checker(frame)))
+
+
+def visible(frame, reference=None) -> VisibleBackground:
+    """Visible background of a rendered frame from its ground-truth segmentation against a
+    ``reference`` frame's (default: every pixel of the image)."""
     ref = None if reference is None else reference.mask("background")
     return visible_background(frame.mask("background"), ref)
 
 
-def tissue_free(state):
-    """A copy of a ``WorldState`` with the tissue (flap links) moved 10 m below the scene, out of view."""
+def _moved_below(state, prefixes: tuple[str, ...]):
     below = np.eye(4)
     below[2, 3] = -10.0
-    poses = {k: (below @ np.asarray(v) if k.startswith("flap/") else v) for k, v in state.link_poses.items()}
+    poses = {k: (below @ np.asarray(v) if k.split("/")[0] in prefixes else v) for k, v in state.link_poses.items()}
     return state.replace_poses(poses)
 
 
-def metrics_dict(before: VisibleBackground, after: VisibleBackground, before_raw: VisibleBackground | None = None,
-                 after_raw: VisibleBackground | None = None) -> dict:
-    """Before/after fractions and the gains in percentage points; ``*_raw``: the same against the
-    whole image (the tool's own occlusion counted too), for comparison."""
-    out = {**before.as_dict("before"), **after.as_dict("after"), **gain_points(before, after)}
-    if before_raw is not None and after_raw is not None:
-        out.update({f"{k}_raw": v for k, v in {**before_raw.as_dict("before"), **after_raw.as_dict("after"),
-                                               **gain_points(before_raw, after_raw)}.items()})
+def tissue_free(state):
+    """A copy of a ``WorldState`` with the tissue (flap links) moved 10 m below the scene, out of view."""
+    return _moved_below(state, ("flap",))
+
+
+def clear_view(state):
+    """A copy of a ``WorldState`` with the tissue and every PSM's links moved 10 m below the scene:
+    the background with nothing in front of it."""
+    from core.sim.bodies import PSM_BODIES
+
+    return _moved_below(state, ("flap", *PSM_BODIES.values()))
+
+
+def metrics_dict(before: Visibility, after: Visibility) -> dict:
+    """Before/after fractions and the gains in percentage points: the instrument counted
+    (``visible_*``, ``gain_*_pp``), the tool excluded (``*_tool_excluded``), and the HSV filter's
+    reading with its agreement where there is a checkerboard (``hsv_*``)."""
+    out = {**before.as_dict("before"), **after.as_dict("after"), **gain_points(before.counted, after.counted)}
+    out.update({f"{k}_tool_excluded": v for k, v in gain_points(before.tool_excluded, after.tool_excluded).items()})
+    if before.hsv is not None and after.hsv is not None:
+        out.update({f"hsv_{k}": v for k, v in gain_points(before.hsv, after.hsv).items()})
     return out
 
 
@@ -267,8 +337,17 @@ class CartesianMove:
         return T, s >= 1.0
 
 
+def _arm(plan: RetractionPlan, ctx: ExecContext):
+    """The robot that carries out ``plan`` and its estimated camera pose in its base frame: the
+    plan's arm (``plan.arm``), or the gesture's main robot for a plan made without a choice."""
+    if plan.arm is None:
+        return ctx.robot, ctx.T_base_cam
+    return ctx.robots[plan.arm], ctx.T_base_cam_of(plan.arm)
+
+
 class ApproachExecutor:
-    """Alg. 1 lines 9–13: above the flap → align with the camera's z → open the jaws → descend."""
+    """Alg. 1 lines 9–13: above the flap → align with the camera's z → open the jaws → descend
+    (the goals: :func:`core.planning.retraction_arms.tool_goals`, which the arm choice predicted)."""
 
     phases = ("above", "align", "open", "descend")
 
@@ -284,98 +363,28 @@ class ApproachExecutor:
         self._T_goal: np.ndarray | None = None
 
     def _goals(self, ctx: ExecContext) -> dict[str, np.ndarray]:
-        T_above = ctx.T_base_cam @ self.plan.T_cam_approach
-        T_straight = self._straight_wrist(T_above[:3, 3])
-        # the smallest rotation taking the jaws' axis onto the camera's z (no roll about it)
-        z_s, z_c = T_straight[:3, 2], T_above[:3, 2]
-        axis = np.cross(z_s, z_c)
-        angle = float(np.arctan2(np.linalg.norm(axis), z_s @ z_c))
-        R_min = Rotation.from_rotvec(axis / max(np.linalg.norm(axis), 1e-12) * angle).as_matrix()
-        T_cam_z = T_above.copy()
-        T_cam_z[:3, :3] = R_min @ T_straight[:3, :3]
-        T_cam_z = self._pitch_roll(ctx.robot, T_cam_z)
-        T_align = self._reachable_alignment(ctx.robot, T_straight, T_cam_z)
-        T_descend = ctx.T_base_cam @ self.plan.T_cam_contact
-        T_descend[:3, :3] = T_align[:3, :3]
-        return {"above": T_straight, "align": T_align, "descend": T_descend}
-
-    def _pitch_roll(self, robot, T_tcp: np.ndarray) -> np.ndarray:
-        """Among the rolls about the jaws' axis, the one that aligns with the wrist pitch alone
-        (PSM wrist yaw q6 nearest 0, then the least roll change): a 2-DOF pointing, tried on a 5° grid."""
-        kin = getattr(robot, "kin", None)
-        if kin is None or not hasattr(kin, "solve"):
-            return T_tcp
-        q_now = np.asarray(robot.measured_jp(), dtype=float)
-        T_tcp_tip = np.eye(4)
-        T_tcp_tip[2, 3] = -self.cfg.tool_reach
-        best, best_cost = T_tcp, np.inf
-        for psi in np.radians(np.arange(-180.0, 180.0, 5.0)):
-            T = T_tcp.copy()
-            T[:3, :3] = T_tcp[:3, :3] @ Rotation.from_rotvec([0.0, 0.0, psi]).as_matrix()
-            try:
-                sol = kin.solve(T @ T_tcp_tip)
-            except ValueError:
-                continue
-            if not sol.within_limits:
-                continue
-            cost = abs(sol.q[5]) + 0.05 * abs(np.angle(np.exp(1j * (sol.q[3] - q_now[3]))))
-            if cost < best_cost:
-                best, best_cost = T, cost
-        return best
-
-    def _reachable_alignment(self, robot, T_from: np.ndarray, T_to: np.ndarray) -> np.ndarray:
-        """Line 10, align(Z): rotate from the straight wrist toward the camera's z as far as the joint
-        limits allow (bisection on the slerp fraction, checked with the robot's closed-form IK)."""
-        kin = getattr(robot, "kin", None)
-        if kin is None or not hasattr(kin, "solve"):
-            return T_to
-        slerp = Slerp([0.0, 1.0], Rotation.from_matrix(np.stack([T_from[:3, :3], T_to[:3, :3]])))
-        T_tcp_tip = np.eye(4)
-        T_tcp_tip[2, 3] = -self.cfg.tool_reach
-
-        def at(frac: float) -> np.ndarray:
-            T = T_to.copy()
-            T[:3, :3] = slerp([frac]).as_matrix()[0]
-            return T
-
-        def ok(frac: float) -> bool:
-            try:
-                return bool(kin.solve(at(frac) @ T_tcp_tip).within_limits)
-            except ValueError:
-                return False
-
-        if ok(1.0):
-            return T_to
-        lo, hi = 0.0, 1.0
-        for _ in range(20):
-            mid = 0.5 * (lo + hi)
-            lo, hi = (mid, hi) if ok(mid) else (lo, mid)
-        self.alignment_fraction = lo
-        return at(lo)
-
-    def _straight_wrist(self, p_tcp: np.ndarray) -> np.ndarray:
-        """TCP pose at ``p_tcp`` (base frame) with the jaws along the shaft, which passes through the
-        remote centre of motion at the base origin: reachable with a straight wrist (line 9)."""
-        r = float(np.linalg.norm(p_tcp))
-        T_tip = tip_pose_from_direction(p_tcp * (r - self.cfg.tool_reach) / r)
-        T_tip_tcp = np.eye(4)
-        T_tip_tcp[2, 3] = self.cfg.tool_reach
-        return T_tip @ T_tip_tcp
+        robot, T_base_cam = _arm(self.plan, ctx)
+        q_now = np.asarray(robot.measured_jp(), dtype=float) if hasattr(robot, "measured_jp") else np.zeros(6)
+        g = tool_goals(getattr(robot, "kin", None), q_now, T_base_cam, self.plan.T_cam_approach,
+                       self.plan.T_cam_contact, self.cfg.tool_reach)
+        self.alignment_fraction = g.alignment_fraction
+        return {"above": g.above, "align": g.align, "descend": g.descend}
 
     def start(self, ctx: ExecContext) -> None:
         self._enter("above", ctx)
 
     def _enter(self, phase: str, ctx: ExecContext) -> None:
         self.phase, self._t_phase, self._t_reached = phase, ctx.t, None
+        robot = _arm(self.plan, ctx)[0]
         if phase == "open":
-            ctx.robot.jaw.open()
+            robot.jaw.open()
             self._move, self._T_goal = None, None
             return
         if self._goal_cache is None:
             self._goal_cache = self._goals(ctx)
         goals = self._goal_cache
         speed = self.cfg.descent_speed if phase == "descend" else self.cfg.approach_speed
-        T_from = _Tool(ctx.robot, self.cfg.tool_reach).setpoint()
+        T_from = _Tool(robot, self.cfg.tool_reach).setpoint()
         self._T_goal = goals[phase]
         self._move = CartesianMove(T_from, self._T_goal, speed, self.cfg.angular_speed)
 
@@ -385,7 +394,7 @@ class ApproachExecutor:
             if ctx.t - self._t_phase >= self.cfg.jaw_open_time:
                 self._enter("descend", ctx)
             return "running", ""
-        tool = _Tool(ctx.robot, self.cfg.tool_reach)
+        tool = _Tool(_arm(self.plan, ctx)[0], self.cfg.tool_reach)
         T_set, last = self._move.setpoint(ctx.dt)
         clamped = tool.servo(T_set)
         self.moving = not last
@@ -412,7 +421,7 @@ class ApproachExecutor:
 
     def halt(self, ctx: ExecContext) -> None:
         self.moving = False
-        ctx.robot.hold()
+        _arm(self.plan, ctx)[0].hold()
 
 
 class RetractExecutor:
@@ -430,7 +439,8 @@ class RetractExecutor:
     def start(self, ctx: ExecContext) -> None:
         """Begin at the contact point, keeping the orientation the approach reached."""
         self.s = 0.0
-        T_cam_tool = np.linalg.inv(ctx.T_base_cam) @ _Tool(ctx.robot, self.cfg.tool_reach).setpoint()
+        robot, T_base_cam = _arm(self.plan, ctx)
+        T_cam_tool = np.linalg.inv(T_base_cam) @ _Tool(robot, self.cfg.tool_reach).setpoint()
         self._R_cam = T_cam_tool[:3, :3].copy()
 
     def _T_cam(self, s: float) -> np.ndarray:
@@ -454,8 +464,9 @@ class RetractExecutor:
         if not in_bounds(uv, self.plan.bounds_px, tol=1e-3)[0]:   # guard: never command outside the bounds
             self.halt(ctx)
             return "done", "reached the image bounds cropped by 5 %"
-        T_set = ctx.T_base_cam @ T_cam
-        if _Tool(ctx.robot, self.cfg.tool_reach).servo(T_set) > self.cfg.clamp_tolerance:
+        robot, T_base_cam = _arm(self.plan, ctx)
+        T_set = T_base_cam @ T_cam
+        if _Tool(robot, self.cfg.tool_reach).servo(T_set) > self.cfg.clamp_tolerance:
             self.halt(ctx)
             return "failed", "retraction line leaves the robot's workspace"
         self.s = s
@@ -464,10 +475,11 @@ class RetractExecutor:
 
     def halt(self, ctx: ExecContext) -> None:
         """Stop now (``robot.hold()``) and resume later from where the tool actually is on the line."""
-        ctx.robot.hold()
+        robot, T_base_cam = _arm(self.plan, ctx)
+        robot.hold()
         self.moving = False
         self.halts += 1
-        T_cam = np.linalg.inv(ctx.T_base_cam) @ _Tool(ctx.robot, self.cfg.tool_reach).measured()
+        T_cam = np.linalg.inv(T_base_cam) @ _Tool(robot, self.cfg.tool_reach).measured()
         along = float((T_cam[:3, 3] - self.plan.T_cam_contact[:3, 3]) @ self.plan.direction_cam)
         self.s = float(np.clip(along, 0.0, self.s))
 
@@ -475,7 +487,8 @@ class RetractExecutor:
 # ----------------------------------------------------------------------------- the gesture
 
 def visible_figures(m: dict) -> tuple[Figure, ...]:
-    """The visible-background metrics (paper 003 Fig. 12) as the console shows them (%, pp)."""
+    """The visible-background metrics (paper 003 Fig. 12) as the console shows them (%, pp): the
+    instrument counted (the paper's reading), then the HSV filter's where there is a checkerboard."""
     out = []
     for part, name in (("whole", "whole image"), ("roi", "central ROI")):
         for when in ("before", "after"):
@@ -484,19 +497,53 @@ def visible_figures(m: dict) -> tuple[Figure, ...]:
                 out.append(Figure(label=f"visible background, {name}, {when}", value=100.0 * m[k], unit="%"))
         if f"gain_{part}_pp" in m:
             out.append(Figure(label=f"visible background gain, {name}", value=m[f"gain_{part}_pp"], unit="pp"))
+    for part, name in (("whole", "whole image"), ("roi", "central ROI")):
+        if f"hsv_gain_{part}_pp" in m:
+            out.append(Figure(label=f"visible background gain, {name}, HSV filter on the image",
+                              value=m[f"hsv_gain_{part}_pp"], unit="pp"))
+    for when in ("before", "after"):
+        if f"hsv_iou_{when}" in m:
+            out.append(Figure(label=f"HSV filter vs ground truth, IoU of the green squares seen, {when}",
+                              value=m[f"hsv_iou_{when}"], unit="", digits=3))
     return tuple(out)
 
 
+def arm_models(rig) -> list[ArmModel]:
+    """The rig's PSMs as the planner knows them before anything moves (robots named ``psm…`` with
+    closed-form kinematics and an estimated registration), psm1 first."""
+    out = []
+    for name in sorted(rig.robots):
+        robot = rig.robots[name]
+        kin, T = getattr(robot, "kin", None), getattr(robot, "T_cam_base_estimate", None)
+        if name.startswith("psm") and T is not None and hasattr(kin, "solve"):
+            out.append(ArmModel(name=name, T_cam_base=np.asarray(T, dtype=float),
+                                q=np.asarray(robot.measured_jp(), dtype=float), kin=kin))
+    return out
+
+
+def checker_truth(rig):
+    """On a checkerboard scene, the ground truth of the green squares seen in a frame (else None)."""
+    spec = getattr(rig, "spec", None)
+    if not getattr(spec, "checkerboard", False):
+        return None
+    from functools import partial
+
+    from core.sim.scenes import CHECKER_SQUARES
+    from core.sim.textures import checkerboard_truth
+
+    return partial(checkerboard_truth, size=spec.background_size, squares=CHECKER_SQUARES)
+
+
 class RetractionGesture:
-    """Paper 003's tissue retraction on the dVRK PSM (``psm1``), as a program the supervisor drives.
+    """Paper 003's tissue retraction on a dVRK with one or two PSMs, as a program the supervisor drives.
 
     Owns its model (the flap U-Net, ``model_path``, default ``models/flap_unet.pt``) and its
     settings: ``planner`` (:class:`~core.planning.retraction.RetractionConfig`, §II-E) and
-    ``execution`` (:class:`ExecutionConfig`: speeds, tolerances).
+    ``execution`` (:class:`ExecutionConfig`: speeds, tolerances). ``main_robot`` is ``psm1`` until
+    the plan has chosen its arm, then that arm (the console follows it).
     """
 
     name = "retraction"
-    main_robot = "psm1"
 
     def __init__(self, *, model_path: str | Path | None = None, planner: RetractionConfig = RetractionConfig(),
                  execution: ExecutionConfig = ExecutionConfig()) -> None:
@@ -505,25 +552,34 @@ class RetractionGesture:
         self.model_path = Path(model_path) if model_path is not None else DEFAULT_MODEL_PATH
         self.model = FlapModel.load(self.model_path)
         self.planner, self.execution = planner, execution
+        self.main_robot = "psm1"
+        self._arms: list[ArmModel] = []
+        self._checker = None
 
     def versions(self) -> dict:
         """The flap U-Net's weights: path relative to the repository, sha256."""
         return {"flap_unet": model_version(self.model_path)}
 
     # jobs for the perception worker
-    def _perceive(self, ctx: PerceiveContext) -> PerceptionResult:
-        """Alg. 1 lines 1–8 on a fresh render, with the tissue-free reference of the same state."""
-        frame = ctx.render()
-        reference = ctx.render(tissue_free(ctx.state))
-        return perceive(frame, self.model, self.planner, reference=reference)
+    def _references(self, ctx: PerceiveContext) -> References:
+        return References(clear=ctx.render(clear_view(ctx.state)), no_tissue=ctx.render(tissue_free(ctx.state)),
+                          checker=self._checker)
 
-    @staticmethod
-    def _measure(ctx: PerceiveContext):
-        return ctx.render(), ctx.render(tissue_free(ctx.state))
+    def _perceive(self, ctx: PerceiveContext) -> PerceptionResult:
+        """Alg. 1 lines 1–8 on a fresh render (and the arm choice), with the references of the same state."""
+        frame = ctx.render()
+        return perceive(frame, self.model, self.planner, references=self._references(ctx), arms=self._arms)
+
+    def _measure(self, ctx: PerceiveContext):
+        return ctx.render(), self._references(ctx)
 
     def program(self, rig):
-        """Alg. 1: perceive → propose (approach, retract) → approach → retract → visible background
-        after (also after an abort, an emergency stop or a failed step: the tool stays where it is)."""
+        """Alg. 1: perceive (and choose the arm) → propose (approach, retract) → approach → retract →
+        visible background after (also after an abort, an emergency stop or a failed step: the
+        tool stays where it is)."""
+        self.main_robot = "psm1"
+        self._arms = arm_models(rig)
+        self._checker = checker_truth(rig)
         res = yield Perceive(self._perceive, "perceiving: rendering the stereo pair, disparity, flap U-Net, planning")
         yield Record("detection", res.detection_data(), res.detection_images())
         if res.visible_before is not None:
@@ -533,6 +589,8 @@ class RetractionGesture:
             yield Record("message", {"message": res.message})
             return Outcome("nothing_detected", res.message)
         plan = res.plan
+        if plan.arm is not None:
+            self.main_robot = plan.arm
         proposed = steps(plan)
         yield Propose(plan, proposed, data={"timings_ms": res.timings_ms})
         try:
@@ -547,17 +605,22 @@ class RetractionGesture:
         if res.visible_before is None:                         # no ground truth: nothing to measure
             return outcome
         try:
-            frame, reference = yield Perceive(self._measure, "measuring the visible background", phase="measuring")
+            frame, refs = yield Perceive(self._measure, "measuring the visible background", phase="measuring")
         except Interrupted:
             return outcome
         except Exception as exc:  # noqa: BLE001 - the retraction's outcome stands without the after-figures
             yield Record("error", {"where": "metrics render", "error": repr(exc)})
             return outcome
-        m = metrics_dict(res.visible_before, visible(frame, reference), res.visible_before_raw, visible(frame))
+        m = metrics_dict(res.visible_before, measure_visibility(frame, refs))
+        if plan.arm_choice is not None:
+            pred = plan.arm_choice.prediction()
+            m.update(arm=plan.arm, predicted_visible_after_whole=pred.visible_whole,
+                     predicted_visible_after_roi=pred.visible_roi)
         yield Metrics(m, figures=visible_figures(m), images={"after_left": frame.left})
         return outcome
 
 
-__all__ = ["RetractionGesture", "ExecutionConfig", "ExecContext", "PerceptionResult", "perceive", "visible",
-           "tissue_free", "metrics_dict", "visible_figures", "steps", "executor_for", "ApproachExecutor",
-           "RetractExecutor", "CartesianMove"]
+__all__ = ["RetractionGesture", "ExecutionConfig", "ExecContext", "PerceptionResult", "References", "Visibility",
+           "perceive", "visible", "measure_visibility", "tissue_free", "clear_view", "metrics_dict", "visible_figures",
+           "arm_models", "checker_truth", "steps", "executor_for", "ApproachExecutor", "RetractExecutor",
+           "CartesianMove"]

@@ -229,8 +229,7 @@ class Supervisor:
         self._robots: dict[str, Any] = dict(rig.robots)
         if not self._robots:
             raise ValueError("the rig has no robots")
-        main = getattr(gesture, "main_robot", None)
-        self._main = main if main in self._robots else next(iter(self._robots))
+        self._first_robot = next(iter(self._robots))
 
         self._lock = threading.RLock()
         self._commands: deque[tuple[str, float, Any, str]] = deque()
@@ -315,6 +314,13 @@ class Supervisor:
         except BaseException:
             rig.close()
             raise
+
+    @property
+    def _main(self) -> str:
+        """The gesture's main robot now (``gesture.main_robot``, read each time: a gesture may name
+        the arm its plan chose), the rig's first robot when it names none of the rig's."""
+        main = getattr(self.gesture, "main_robot", None)
+        return main if main in self._robots else self._first_robot
 
     # ------------------------------------------------------------------ views
     def now(self) -> float:

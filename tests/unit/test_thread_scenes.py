@@ -45,7 +45,7 @@ def test_scene_files_name_task_robots_and_objects():
     assert {"curved", "one_crossing", "two_crossings"} == {shape for _, shape in seen}
     for name in ("flap-left", "flap-right", "flap-bottom"):
         spec = load_scene(name)
-        assert spec.task == "retraction" and spec.robots == ("psm1", "ecm") and spec.kind == "flap"
+        assert spec.task == "retraction" and spec.robots == ("psm1", "psm2", "ecm") and spec.kind == "flap"
 
 
 def test_bad_scenes_are_refused_with_the_reason():
@@ -54,7 +54,9 @@ def test_bad_scenes_are_refused_with_the_reason():
         (dict(task="knitting"), "task"),
         (dict(robots=["psm1", "ecm", "psm9"]), "robots"),
         (dict(tissue=None), "tissue"),
-        (dict(flap=load_scene("flap-left").to_dict()["flap"]), "exactly one"),
+        (dict(flap=load_scene("flap-left").to_dict()["flap"]), "not both"),
+        (dict(task="suturing", thread=None), "needs a 'thread'"),
+        (dict(robots=["psm1", "psm2", "ecm"]), "'psm2' section"),
         (dict(task="retraction"), "flap"),
     ]
     for change, reason in cases:
@@ -79,8 +81,11 @@ def test_bad_scenes_are_refused_with_the_reason():
 def test_world_refuses_robots_it_does_not_build():
     from core.sim.world import World
 
-    spec = replace(load_scene("thread-110-curved"), robots=("psm1", "psm2", "ecm"))
-    with pytest.raises(ValueError, match="builds exactly"):
+    spec = replace(load_scene("thread-110-curved"), robots=("psm1", "ecm", "raven_left"))
+    with pytest.raises(ValueError, match="builds"):
+        World(spec)
+    spec = replace(load_scene("flap-left"), robots=("psm2", "ecm"), psm2=load_scene("flap-left").psm2)
+    with pytest.raises(ValueError, match="psm1"):
         World(spec)
 
 
