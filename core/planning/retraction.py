@@ -23,9 +23,15 @@ Approach, Alg. 1 lines 7–13 and the list after Fig. 8:
   that it avoids contact with the tissue";
 - the tool is aligned with the camera's z axis (instruments "approach the surgical area following
   the direction of the endoscopic view"), opens its jaws, and descends along z to the background
-  depth Z_CB ("Z = getQuote(CB)"), keeping X, Y. ``background_clearance`` (default 1 mm) keeps the
+  depth ("Z = getQuote(CB)"), keeping X, Y. ``background_clearance`` (default 1 mm) keeps the
   tool's end that much above the estimated background (at Z ≈ 0.1 m one pixel of disparity is
   ≈ 2.3 mm): a tool commanded into the background would press on it instead of pushing the flap.
+  The background's depth is read where the tool is, not at CB: the background's disparity is
+  fitted as a plane in the image (:func:`core.perception.background.background_plane`; a plane's
+  disparity is affine in u, v) and evaluated below the approach point and below the final
+  position. With the camera looking square at the background (paper 003's bench) this is Z_CB
+  everywhere; with a tilted view the depth at CB can lie millimetres below the background under
+  the tool, and the tool would be sent into it. Without a usable fit, Z_CB.
 
 Retraction direction (our decision where the paper is ambiguous): the tool starts on the
 background side just past the flap border (between GP and CB) at background depth and moves along
@@ -35,11 +41,13 @@ tissue towards the border of the image". The motion stays in the plane Z = Z_con
 X–Y plane, Alg. 1 line 15 ``moveAlong(slope)``), where a straight 3D line images as the straight
 pixel line of the same direction. The final position is where that line meets the image bounds
 cropped by ``crop`` (5 % of the width/height on every side, §II "the boundaries correspond to the
-full-size image cropped by 5 %"), projected at the tool's depth — less ``calibration_margin``
+full-size image cropped by 5 %"), projected at the background's depth there — less ``calibration_margin``
 (3 mm at the tool's depth, ≈ 26 px at 0.1 m): the robot moves through an *estimated* hand-eye
 transform, and the tool must stay inside the cropped bounds even where the estimate is off. (Alg. 1 line 14's
 ``toolVisible() ∨ commandPressed()`` reads as a garbled ∧: the motion runs while the pedal is held
-and the tool is inside the bounds.)
+and the tool is inside the bounds.) The line runs from the contact point to the final position,
+both at the background's depth less the clearance: in the camera's X–Y plane when the background
+faces the camera, along the background when it is tilted.
 
 No flap pixels → :class:`NoPlan` with "no tissue flap detected" (Alg. 1 line 1). A plan is a frozen
 :class:`RetractionPlan` whose ``digest`` hashes its numbers: an acknowledgement must name it.
@@ -59,6 +67,7 @@ import numpy as np
 
 from core.geometry.camera import StereoCameraModel
 from core.geometry.se3 import make_T
+from core.perception.background import background_plane, plane_disparity
 
 NO_FLAP_MESSAGE = "no tissue flap detected"
 
@@ -126,7 +135,7 @@ class RetractionPlan:
     p_CT, p_CB, p_GP: 3D points (m); Z_CT, Z_CB, Z_GP: depths Z = f·b/d (m);
     T_cam_approach: 4×4 tool pose above the flap (Z = 0.9·Z_CT), tool z along camera z;
     T_cam_contact: the same X, Y at background depth (less the clearance);
-    direction_cam: unit retraction direction (CB → CT, in the camera X–Y plane);
+    direction_cam: unit retraction direction (CB → CT in the image; contact point → final position);
     T_cam_final: where the tool stops: the line's exit from the cropped image bounds;
     bounds_px: (u_min, v_min, u_max, v_max) of the cropped image; margin_px: the calibration margin
     in pixels at the tool's depth (the line ends that far inside bounds_px); digest: hash of all the numbers.
@@ -398,7 +407,18 @@ def plan_retraction(mask: np.ndarray, disparity: np.ndarray, camera: StereoCamer
     if not all(np.isfinite(x) and x > 0 for x in (d_CT, d_GP, d_CB)):
         return NoPlan(message="no valid disparity on the flap or the background: cannot place the tool in 3D")
     Z_CT, Z_GP, Z_CB = (float(camera.depth_from_disparity(d)) for d in (d_CT, d_GP, d_CB))
-    Z_contact = Z_CB - cfg.background_clearance
+    approach_px = GP + cfg.approach_fraction * (CB - GP)
+    plane = background_plane(disparity, background)
+
+    def background_depth(uv: np.ndarray) -> float:
+        """The background's depth (m) below pixel ``uv``: the fitted plane, else Z_CB."""
+        if plane is not None:
+            d = float(plane_disparity(plane, uv)[0])
+            if np.isfinite(d) and d > 0:
+                return float(camera.depth_from_disparity(d))
+        return Z_CB
+
+    Z_contact = background_depth(approach_px) - cfg.background_clearance
     Z_approach = cfg.approach_depth_factor * Z_CT
     if not Z_approach < Z_contact:
         return NoPlan(message=f"the flap (Z_CT = {Z_CT * 1e3:.1f} mm) is not in front of the background "
@@ -407,7 +427,6 @@ def plan_retraction(mask: np.ndarray, disparity: np.ndarray, camera: StereoCamer
     bounds = crop_bounds(camera, cfg.crop)
     margin_px = cfg.calibration_margin * camera.fx / Z_contact
     limit = bounds + np.array([margin_px, margin_px, -margin_px, -margin_px])
-    approach_px = GP + cfg.approach_fraction * (CB - GP)
     if limit[0] >= limit[2] or limit[1] >= limit[3] or not in_bounds(approach_px, limit)[0]:
         return NoPlan(message="the approach point lies outside the image bounds cropped by "
                               f"{cfg.crop * 100:.0f} %")
@@ -416,13 +435,14 @@ def plan_retraction(mask: np.ndarray, disparity: np.ndarray, camera: StereoCamer
     final_px = approach_px + _exit_distance(approach_px, du, limit) * du
 
     p_contact = camera.backproject(approach_px, Z_contact)[0]
-    p_final = camera.backproject(final_px, Z_contact)[0]
+    p_final = camera.backproject(final_px, background_depth(final_px) - cfg.background_clearance)[0]
     p_approach = np.array([p_contact[0], p_contact[1], Z_approach])
-    direction = np.array([du[0] / camera.fx, du[1] / camera.fy, 0.0])
+    direction = p_final - p_contact
     direction /= np.linalg.norm(direction)
-    # tool frame: z along the camera's z (the view direction), x along the retraction direction
+    # tool frame: z along the camera's z (the view direction), x along the retraction direction's
+    # image-plane part (the open jaws then spread across the push, along y)
     z_t = np.array([0.0, 0.0, 1.0])
-    x_t = direction
+    x_t = np.array([direction[0], direction[1], 0.0]) / np.linalg.norm(direction[:2])
     R = np.column_stack([x_t, np.cross(z_t, x_t), z_t])
     return RetractionPlan(
         flap_mask=mask, camera=camera, CT=CT, CB=CB, GP=GP, approach_px=approach_px, final_px=final_px,

@@ -8,8 +8,11 @@ arm, from the kinematics and the camera model only:
 
 1. the tool poses the executor will command (:func:`tool_goals`, the same code the
    :class:`~core.tasks.retraction.ApproachExecutor` runs): above the approach point with a straight
-   wrist (Alg. 1 line 9), aligned with the camera's z as far as the joint limits allow (line 10,
-   wrist pitch only where it can, :func:`pitch_roll`, bisection :func:`reachable_alignment`),
+   wrist (Alg. 1 line 9), aligned with the camera's z (line 10) in the plan's own orientation —
+   the open jaws spread across the retraction direction, a wide front that pushes the flap's edge
+   with the instrument's side (§II-E: "mobilised by using the rounded side of the instrument") and
+   never lands a jaw on it — or, where the joint limits forbid that, pointed by the wrist pitch
+   alone as far as they allow (:func:`pitch_roll`, bisection :func:`reachable_alignment`),
    lowered to the contact point (line 13), then moved along the retraction line (line 15);
 2. whether those poses are reachable within the joint limits (the approach goals and samples along
    the line, closed-form IK);
@@ -77,12 +80,14 @@ class ArmModel:
 class ToolGoals:
     """The executor's goals for one arm, TCP poses in the arm's base frame (m): ``above`` (straight
     wrist), ``align`` (as close to the camera's z as reachable; ``alignment_fraction`` of the way),
-    ``descend`` (the contact point, aligned)."""
+    ``descend`` (the contact point, aligned); ``jaws_across``: aligned in the plan's orientation
+    (the jaws spread across the retraction direction)."""
 
     above: np.ndarray
     align: np.ndarray
     descend: np.ndarray
     alignment_fraction: float
+    jaws_across: bool = False
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -104,6 +109,7 @@ class ArmPrediction:
     visible_whole: float | None = None
     visible_roi: float | None = None
     alignment_fraction: float | None = None
+    jaws_across: bool | None = None
 
     @property
     def score(self) -> float:
@@ -117,7 +123,7 @@ class ArmPrediction:
                 "q_final": None if self.q_final is None else np.round(self.q_final, 6).tolist(),
                 "tool_fraction": r(self.tool_fraction), "tool_roi_fraction": r(self.tool_roi_fraction),
                 "visible_whole": r(self.visible_whole), "visible_roi": r(self.visible_roi),
-                "alignment_fraction": r(self.alignment_fraction)}
+                "alignment_fraction": r(self.alignment_fraction), "jaws_across": self.jaws_across}
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -203,13 +209,27 @@ def reachable_alignment(kin, T_from: np.ndarray, T_to: np.ndarray, reach: float)
     return at(lo), lo
 
 
+def _within_limits(kin, T_tcps, reach: float) -> bool:
+    T_tcp_tip = _T_tcp_tip(reach)
+    try:
+        return all(kin.solve(T @ T_tcp_tip).within_limits for T in T_tcps)
+    except ValueError:
+        return False
+
+
 def tool_goals(kin, q_now: np.ndarray, T_base_cam: np.ndarray, T_cam_approach: np.ndarray,
-               T_cam_contact: np.ndarray, reach: float) -> ToolGoals:
+               T_cam_contact: np.ndarray, reach: float, T_cam_final: np.ndarray | None = None) -> ToolGoals:
     """The approach's goals (Alg. 1 lines 9–13) for an arm with kinematics ``kin`` at ``q_now``
     whose estimated camera pose in its base frame is ``T_base_cam`` (``kin`` None: a robot without
     closed-form IK, aligned with the camera's z at once)."""
     T_above = T_base_cam @ T_cam_approach
     T_straight = straight_wrist(T_above[:3, 3], reach)
+    if kin is not None and hasattr(kin, "solve"):
+        ends = [T_above, T_base_cam @ T_cam_contact] + ([] if T_cam_final is None else [T_base_cam @ T_cam_final])
+        if _within_limits(kin, ends, reach):          # the plan's orientation: jaws across the push
+            T_descend = T_base_cam @ T_cam_contact
+            return ToolGoals(above=T_straight, align=T_above, descend=T_descend, alignment_fraction=1.0,
+                             jaws_across=True)
     # the smallest rotation taking the jaws' axis onto the camera's z (no roll about it)
     z_s, z_c = T_straight[:3, 2], T_above[:3, 2]
     axis = np.cross(z_s, z_c)
@@ -338,7 +358,8 @@ def predict_arm(arm: ArmModel, plan, camera: StereoCameraModel, flap_after: np.n
     predicted from kinematics and camera model alone (see module docstring)."""
     T_base_cam = arm.T_base_cam
     try:
-        goals = tool_goals(arm.kin, arm.q, T_base_cam, plan.T_cam_approach, plan.T_cam_contact, arm.reach)
+        goals = tool_goals(arm.kin, arm.q, T_base_cam, plan.T_cam_approach, plan.T_cam_contact, arm.reach,
+                           plan.T_cam_final)
     except ValueError as e:
         return ArmPrediction(arm=arm.name, reachable=False, reason=str(e))
     q, why = _reach_check(arm, goals, T_base_cam, plan.T_cam_contact, plan.T_cam_final, samples)
@@ -350,7 +371,7 @@ def predict_arm(arm: ArmModel, plan, camera: StereoCameraModel, flap_after: np.n
     rows, cols = central_roi(*tool.shape)
     return ArmPrediction(arm=arm.name, reachable=True, q_final=q, tool_mask=tool, tool_fraction=float(tool.mean()),
                          tool_roi_fraction=float(tool[rows, cols].mean()), visible_whole=whole, visible_roi=roi,
-                         alignment_fraction=goals.alignment_fraction)
+                         alignment_fraction=goals.alignment_fraction, jaws_across=goals.jaws_across)
 
 
 def choose_arm(arms: list[ArmModel] | tuple[ArmModel, ...], plan, camera: StereoCameraModel,

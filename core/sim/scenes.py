@@ -513,6 +513,99 @@ def sample_flap_scene(rng: np.random.Generator, name: str = "random") -> SceneSp
                      fat=u(0.0, 0.45), lighting=lighting, camera=camera, psm=psm)
 
 
+def _psm_home_out_of_view(placement: PSMPlacement, camera: CameraSpec, margin_px: float = 60.0) -> PSMPlacement:
+    """``placement`` with its home insertion shortened (5 mm steps) until the tool's tip and wrist
+    project at least ``margin_px`` outside the image (or lie behind the camera): parked outside the view."""
+    from core.robots.psm import PSMKinematics
+
+    kin = PSMKinematics()
+    T_cam_world = np.linalg.inv(camera.T_world_cam())
+    T_wb = placement.T_world_base()
+    q = np.asarray(placement.q_home, dtype=float).copy()
+    f = camera.fx
+    while q[2] > 0.03:
+        F = kin.frames(q)
+        pts = np.array([(T_cam_world @ T_wb @ F[k])[:3, 3] for k in (3, 6)])
+        inside = False
+        for X, Y, Z in pts:
+            if Z <= 0:
+                continue
+            u, v = f * X / Z + (camera.width - 1) / 2, f * Y / Z + (camera.height - 1) / 2
+            inside |= (-margin_px < u < camera.width + margin_px) and (-margin_px < v < camera.height + margin_px)
+        if not inside:
+            break
+        q[2] -= 0.005
+    return replace(placement, q_home=tuple(float(x) for x in q))
+
+
+def sample_retraction_scene(rng: np.random.Generator, name: str = "random-retraction",
+                            checkerboard: bool = False) -> SceneSpec:
+    """A randomised retraction scene for ``assent bench retraction --random`` (issue 16): a flap that
+    obstructs the centre of the view — from the left, right, bottom or top border or obliquely from
+    a corner, its heading turned by up to ±20°, its free edge reaching 50–65 % of the way across
+    (past the image centre), 0.9–1.4 times as wide as the view across — with random shape (taper,
+    bulge, skew, thickness), stiffness and friction, colours, textures, lighting, camera height
+    (0.105–0.135 m), tilt (≤ 8°) and roll (≤ ±20°), and the two PSMs of a dVRK entering from the
+    left (psm1) and the right (psm2), their remote centres jittered, parked outside the view.
+
+    A different generator from :func:`sample_flap_scene` (the U-Net's training scenes): the same
+    seed gives another scene.
+    """
+    if not isinstance(rng, np.random.Generator):
+        raise ValueError("sample_retraction_scene needs a numpy.random.Generator")
+    u = rng.uniform
+    height = u(0.105, 0.135)
+    tilt, tilt_dir, roll = np.radians(u(0, 8)), u(-np.pi, np.pi), np.radians(u(-20, 20))
+    target = np.array([0.0, 0.0, 0.0])
+    eye = target + height * np.array([np.sin(tilt) * np.cos(tilt_dir), np.sin(tilt) * np.sin(tilt_dir),
+                                      np.cos(tilt)])
+    up = np.array([-np.sin(roll), np.cos(roll), 0.0])
+    camera = CameraSpec(eye=tuple(float(x) for x in eye), target=tuple(target), up=tuple(float(x) for x in up))
+    hx, hy = _footprint_half(camera)
+
+    placement = PLACEMENTS[int(rng.integers(len(PLACEMENTS)))]
+    if placement == "oblique":
+        corner = np.array([rng.choice([-1.0, 1.0]) * hx, rng.choice([-1.0, 1.0]) * hy])
+        heading = float(np.arctan2(-corner[1], -corner[0]))
+        half_extent, across = float(np.hypot(hx, hy)), float(2 * np.hypot(hx, hy) * 0.8)
+    else:
+        heading = {"left": 0.0, "right": np.pi, "bottom": np.pi / 2, "top": -np.pi / 2}[placement]
+        half_extent = hx if placement in ("left", "right") else hy
+        across = 2 * (hy if placement in ("left", "right") else hx)
+    heading += np.radians(u(-20, 20))
+    d = np.array([np.cos(heading), np.sin(heading)])
+    outside = u(0.01, 0.02)
+    root = -d * (half_extent + outside)
+    length = float(outside + 2 * half_extent * u(0.5, 0.65))
+    width = float(across * u(0.9, 1.4))
+    thickness = u(0.009, 0.015)
+    flap = FlapSpec(root_xy=(float(root[0]), float(root[1])), yaw=float(heading), length=length, width=width,
+                    taper=u(0.0, 0.3), bulge=u(0.1, 0.3) * length, skew=u(-0.2, 0.2), thickness=thickness,
+                    edge_thickness=thickness * u(0.3, 0.45), rounding=u(0.006, 0.01), segments=8,
+                    friction=u(0.5, 0.7), hinge_moment=u(0.015, 0.025), placement=placement)
+
+    def colour(lo, hi):
+        return tuple(int(c) for c in rng.integers(lo, hi))
+
+    flap_rgb = colour((190, 120, 100), (245, 190, 170))
+    bg_rgb = colour((130, 40, 35), (200, 95, 85))
+    lighting = LightingSpec(direction=(u(-0.4, 0.4), u(-0.4, 0.4), 1.0), ambient=u(0.45, 0.65), diffuse=u(0.35, 0.55),
+                            specular=u(0.05, 0.25), gain=u(0.85, 1.15), vignette=u(0.15, 0.4),
+                            tint=(1.0, u(0.92, 1.02), u(0.88, 1.02)))
+    psms = []
+    for side in (-1.0, 1.0):
+        rcm = (side * u(0.09, 0.11), u(-0.02, 0.02), u(0.13, 0.15))
+        aim = (u(-0.01, 0.01), u(-0.01, 0.01), 0.0)
+        p = PSMPlacement(rcm=tuple(float(x) for x in rcm), aim=aim, q_home=(0.0, 0.0, 0.1, 0.0, 0.0, 0.0),
+                         jaw_home=0.0, in_view=True)
+        psms.append(_psm_home_out_of_view(p, camera))
+    return SceneSpec(name=name, description=f"randomised retraction scene: {placement} flap, two PSMs",
+                     seed=int(rng.integers(2**31)), robots=("psm1", "psm2", "ecm"), flap=flap, flap_rgb=flap_rgb,
+                     background_rgb=bg_rgb, vessels=int(rng.integers(6, 22)), fat=u(0.05, 0.4), lighting=lighting,
+                     camera=camera, psm=psms[0], psm2=psms[1], checkerboard=bool(checkerboard))
+
+
 __all__ = ["SceneSpec", "FlapSpec", "ThreadSpec", "TissueSpec", "CalibrationSpec", "LightingSpec", "CameraSpec",
-           "PSMPlacement", "load_scene", "list_scenes", "save_scene", "sample_flap_scene", "SCENES_DIR", "PLACEMENTS",
+           "PSMPlacement", "load_scene", "list_scenes", "save_scene", "sample_flap_scene", "sample_retraction_scene",
+           "SCENES_DIR", "PLACEMENTS", "CHECKER_SQUARES",
            "TASKS", "ROBOT_NAMES", "BUILT_ROBOTS", "TISSUE_KINDS", "THREAD_SHAPES", "replace"]

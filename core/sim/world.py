@@ -36,8 +36,7 @@ Thread bodies
 * **PSM**, **ECM** as above; the PSM's workspace floor lies 1 mm below the tissue's lowest point.
   The clevis and shaft collide with the tissue, the jaw fingers sink into it (no collision: a
   rigid static tissue clamps closing fingers open, and a tool stopped dead at the surface slides
-  sideways along its shaft). The wrist-yaw link gets an inertia (SimPSM leaves it at zero, so q6
-  never moves; the retraction worlds keep the arm as it was, for their recorded figures).
+  sideways along its shaft).
   Physics: contact-breaking threshold 0.3 mm (Bullet's 2 cm default makes every link a contact
   candidate of many triangles), joint ERP 0.9 and ``thread.solver_iterations`` iterations.
 
@@ -154,7 +153,8 @@ SLEEP_CHECK_PERIODS = 10
 #: the colliding surface is the drawn one
 TISSUE_MARGIN = 0.0005
 
-#: inertia (kg·m²) given to the PSM's wrist-yaw link in the thread worlds (≈ m·l²/12 of its 20 g, 9 mm)
+#: inertia (kg·m²) given to every PSM's wrist-yaw link (≈ m·l²/12 of its 20 g, 9 mm): SimPSM's yaw link
+#: (DH frame 6) has no collision shape, so pybullet gives it zero inertia and q6 would never move
 WRIST_YAW_INERTIA = 1.4e-7
 
 #: Bullet inflates convex hulls by a collision margin of about 1 mm (measured: a hull rests
@@ -249,11 +249,11 @@ class World:
             # tool stopped dead at the surface slides sideways along its shaft
             for j in (self.psm.n, self.psm.n + 1):
                 pb.setCollisionFilterPair(self.psm.uid, self.tissue_uid, j, -1, 0, physicsClientId=c)
-            # SimPSM's wrist-yaw link (DH frame 6) has no collision shape, so pybullet gives it zero
-            # inertia and q6 never moves; the thread grasp needs the wrist's yaw (the retraction
-            # worlds keep the arm as it was, for their recorded figures)
             pb.changeDynamics(self.psm.uid, 5, localInertiaDiagonal=[WRIST_YAW_INERTIA] * 3, physicsClientId=c)
             self.grasp = JawGrasp(c, self.psm, self.thread)
+        else:          # the wrist yaw moves: the retraction spreads the open jaws across the push
+            for arm in self.psms().values():
+                pb.changeDynamics(arm.uid, 5, localInertiaDiagonal=[WRIST_YAW_INERTIA] * 3, physicsClientId=c)
 
     @property
     def robots(self) -> dict:

@@ -301,9 +301,14 @@ class _Tool:
         return _pose(src) @ self.T_tip_tcp
 
     def servo(self, T_tcp: np.ndarray) -> float:
-        """Stream the TCP pose; returns the joint-limit clamp (m)."""
+        """Stream the TCP pose; returns the joint-limit clamp (m). ``floor_sent``: the TCP pose the
+        robot was sent when its workspace floor lifted the command (None otherwise)."""
         T_tip = T_tcp @ self.T_tcp_tip
-        return _limited_by_joints(self.robot.servo_cp(T_tip), T_tip)
+        result = self.robot.servo_cp(T_tip)
+        self.floor_sent = None
+        if bool(getattr(result, "workspace_clamped", False)):
+            self.floor_sent = _pose(result.sent) @ self.T_tip_tcp
+        return _limited_by_joints(result, T_tip)
 
 
 def _rodrigues(w: np.ndarray) -> np.ndarray:
@@ -366,7 +371,7 @@ class ApproachExecutor:
         robot, T_base_cam = _arm(self.plan, ctx)
         q_now = np.asarray(robot.measured_jp(), dtype=float) if hasattr(robot, "measured_jp") else np.zeros(6)
         g = tool_goals(getattr(robot, "kin", None), q_now, T_base_cam, self.plan.T_cam_approach,
-                       self.plan.T_cam_contact, self.cfg.tool_reach)
+                       self.plan.T_cam_contact, self.cfg.tool_reach, self.plan.T_cam_final)
         self.alignment_fraction = g.alignment_fraction
         return {"above": g.above, "align": g.align, "descend": g.descend}
 
@@ -406,8 +411,11 @@ class ApproachExecutor:
         if self._t_reached is None:
             self._t_reached = ctx.t
         T_meas = tool.measured()
-        err_p = float(np.linalg.norm(T_meas[:3, 3] - self._T_goal[:3, 3]))
-        err_a = rotation_angle(T_meas[:3, :3], self._T_goal[:3, :3])
+        # a goal below the robot's workspace floor (the background estimated a little too deep): the
+        # tool has arrived where the floor lets it, resting just above the background
+        T_goal = self._T_goal if tool.floor_sent is None else tool.floor_sent
+        err_p = float(np.linalg.norm(T_meas[:3, 3] - T_goal[:3, 3]))
+        err_a = rotation_angle(T_meas[:3, :3], T_goal[:3, :3])
         if err_p <= self.cfg.position_tolerance and err_a <= self.cfg.angle_tolerance:
             nxt = self.phases.index(self.phase) + 1
             if nxt == len(self.phases):
