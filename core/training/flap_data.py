@@ -10,8 +10,11 @@ scene ``i`` of a set is ``sample_flap_scene(numpy.random.default_rng(seed + i))`
 size, placement, colour, lighting, background texture and a tool in view drawn at random —
 rendered as a stereo pair (in 8 % of the scenes the flap is moved out of view, see
 :func:`scene_spec`); its DM goes through the same SGBM pipeline as at run time and its
-mask is the simulator's ground-truth ``frame.mask("flap")``. Seeds 9001…9200 are the held-out
-evaluation scenes (``assent eval flap --scenes 200 --seed 9001``): training refuses them.
+mask is the simulator's ground-truth ``frame.mask("flap")``. A *flap-free* scene of a seed is the
+same scene with no flap at all (:func:`scene_spec` with ``flap_free=True``; files ``free-<seed>``):
+what a detector must answer "no flap" to. Seeds 9001…9200 are the held-out evaluation scenes
+(``assent eval flap --scenes 200 --seed 9001``), 9201…9400 the held-out flap-free ones
+(``--flap-free 100 --flap-free-seed 9201``): training refuses both.
 """
 
 from __future__ import annotations
@@ -31,8 +34,9 @@ from core.geometry.camera import StereoFrame
 from core.perception.stereo import StereoConfig, colour_depth_map, compute_disparity
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".gif")
-#: scene seeds reserved for held-out evaluation
+#: scene seeds reserved for held-out evaluation (mixed scenes; flap-free scenes)
 HELD_OUT_SEEDS = range(9001, 9201)
+HELD_OUT_FLAP_FREE_SEEDS = range(9201, 9401)
 #: fraction of rendered scenes whose flap is out of view
 NO_FLAP_FRACTION = 0.08
 
@@ -101,49 +105,55 @@ def load_folder(data_dir: str | Path, input_size: tuple[int, int],
     return X, Y, [ip.stem for ip, _ in pairs]
 
 
-def scene_spec(seed: int):
+def scene_spec(seed: int, flap_free: bool = False):
     """The randomised scene of one seed: ``sample_flap_scene(default_rng(seed))``; then, with
     probability ``NO_FLAP_FRACTION`` (the next draw of that generator), the same scene with its
-    flap moved out of view, so that the network also learns to answer "no flap"."""
+    flap moved out of view, so that the network also learns to answer "no flap".
+    ``flap_free``: the same scene with no flap at all (background, and the tool where it is in view)."""
     from core.sim.scenes import replace, sample_flap_scene
 
     rng = np.random.default_rng(seed)
     spec = sample_flap_scene(rng)
+    if flap_free:
+        return replace(spec, name="random-flap-free", flap=None)
     if rng.random() < NO_FLAP_FRACTION:
         spec = replace(spec, name="random-no-flap", flap=replace(spec.flap, root_xy=(1.0, 1.0)))
     return spec
 
 
-def render_scene(seed: int) -> StereoFrame:
-    """The randomised flap scene of one seed (H1's ``sample_flap_scene`` + ``StereoRenderer``)."""
+def render_scene(seed: int, flap_free: bool = False) -> StereoFrame:
+    """The randomised flap scene of one seed (``sample_flap_scene`` + ``StereoRenderer``; see :func:`scene_spec`)."""
     from core.sim.render import StereoRenderer
 
-    renderer = StereoRenderer(scene_spec(seed))
+    renderer = StereoRenderer(scene_spec(seed, flap_free))
     try:
         return renderer.render()
     finally:
         renderer.close()
 
 
-def render_frames(seeds: range, desc: str = "rendering flap scenes") -> Iterator[tuple[int, StereoFrame]]:
+def render_frames(seeds: range, desc: str = "rendering flap scenes",
+                  flap_free: bool = False) -> Iterator[tuple[int, StereoFrame]]:
     """``(seed, frame)`` for each seed, with a progress bar."""
     for seed in progress(seeds, desc, total=len(seeds)):
-        yield seed, render_scene(seed)
+        yield seed, render_scene(seed, flap_free)
 
 
 def check_training_seeds(seeds: range) -> None:
-    overlap = set(seeds) & set(HELD_OUT_SEEDS)
-    if overlap:
-        raise ValueError(f"training seeds {seeds.start}…{seeds.stop - 1} overlap the held-out evaluation "
-                         f"seeds {HELD_OUT_SEEDS.start}…{HELD_OUT_SEEDS.stop - 1} (e.g. {min(overlap)})")
+    """Refuse training seeds that are held out (mixed or flap-free evaluation scenes)."""
+    for held, what in ((HELD_OUT_SEEDS, "held-out evaluation"), (HELD_OUT_FLAP_FREE_SEEDS, "held-out flap-free")):
+        overlap = set(seeds) & set(held)
+        if overlap:
+            raise ValueError(f"training seeds {seeds.start}…{seeds.stop - 1} overlap the {what} "
+                             f"seeds {held.start}…{held.stop - 1} (e.g. {min(overlap)})")
 
 
-def seed_stems(seeds: range) -> list[str]:
-    """File stems of rendered scenes: the seed, five digits."""
-    return [f"{s:05d}" for s in seeds]
+def seed_stems(seeds: range, flap_free: bool = False) -> list[str]:
+    """File stems of rendered scenes: the seed, five digits (``free-`` before it for flap-free scenes)."""
+    return [f"{'free-' if flap_free else ''}{s:05d}" for s in seeds]
 
 
-def render_folder(out_dir: str | Path, seeds: range, stereo: StereoConfig) -> Path:
+def render_folder(out_dir: str | Path, seeds: range, stereo: StereoConfig, flap_free: bool = False) -> Path:
     """Render the scenes of ``seeds`` into a flap folder of DMs and masks (skips those there).
 
     Next to ``images/`` (DM) and ``masks/`` it keeps ``disparity/`` (SGBM's 16-bit fixed point,
@@ -155,15 +165,15 @@ def render_folder(out_dir: str | Path, seeds: range, stereo: StereoConfig) -> Pa
     for sub in ("images", "masks", "disparity", "left"):
         (out_dir / sub).mkdir(parents=True, exist_ok=True)
     (out_dir / "source.json").write_text(json.dumps(
-        {"files": "<seed:05d>.*, scene = sample_flap_scene(numpy.random.default_rng(seed))",
+        {"files": "<seed:05d>.*, scene = sample_flap_scene(numpy.random.default_rng(seed)); "
+                  "free-<seed:05d>.*: the same scene without its flap",
          "stereo": asdict(stereo),
          "generator": "core.sim.scenes.sample_flap_scene + core.sim.render.StereoRenderer"}, indent=2))
-    todo = [s for s in seeds if not (out_dir / "masks" / f"{s:05d}.png").exists()]
-    for seed in progress(todo, f"rendering scenes into {out_dir}", total=len(todo)):
-        frame = render_scene(seed)
+    todo = [(s, n) for s, n in zip(seeds, seed_stems(seeds, flap_free)) if not (out_dir / "masks" / f"{n}.png").exists()]
+    for seed, name in progress(todo, f"rendering scenes into {out_dir}", total=len(todo)):
+        frame = render_scene(seed, flap_free)
         d = compute_disparity(frame.left, frame.right, frame.camera, stereo)
         dm = colour_depth_map(d, frame.camera, stereo)
-        name = f"{seed:05d}"
         Image.fromarray(dm).save(out_dir / "images" / f"{name}.png")
         d16 = np.where(np.isfinite(d), np.clip(np.rint(d * 16), 1, 65535), 0).astype(np.uint16)
         cv2.imwrite(str(out_dir / "disparity" / f"{name}.png"), d16)

@@ -86,6 +86,35 @@ def test_the_tool_never_leaves_the_cropped_bounds(left_session):
     assert in_bounds(uv, plan.bounds_px).all(), (uv[:, 0].min(), uv[:, 0].max(), uv[:, 1].min(), uv[:, 1].max())
 
 
+@pytest.fixture(scope="module")
+def right_session():
+    """A whole retraction on flap-right: the flap is pushed toward psm2's side."""
+    sup = Supervisor.for_scene("retraction", "flap-right", 8, config=CONFIG)
+    q1 = np.array(sup.world.psm.measured_jp())
+    snap = run_session(sup, ScriptedSurgeon(), max_time=60.0)
+    yield sup, snap, q1
+    sup.close()
+
+
+def test_on_the_right_flap_psm2_retracts_psm1_stays_parked_and_the_instrument_counted_gain_holds(right_session):
+    """Issue 16: with psm1 alone the instrument ended across the ROI (+22.2 / +2.9 pp counted); the
+    plan chooses psm2, predicted from kinematics and camera model, and the prediction holds."""
+    from core.planning.retraction_arms import tool_silhouette
+
+    sup, snap, q1 = right_session
+    assert snap.outcome == "done", snap.message
+    assert sup.plan.arm == "psm2" and snap.plan["arm"] == "psm2" and snap.tool["robot"] == "psm2"
+    np.testing.assert_allclose(sup.world.psm.measured_jp(), q1, atol=1e-5)         # psm1 never moved
+    assert not tool_silhouette(sup.plan.camera, sup.world.T_cam_psm_base_true("psm1"), q1).any()  # out of view
+    m = snap.metrics
+    assert m["gain_whole_pp"] >= 35.0 and m["gain_roi_pp"] >= 45.0
+    assert m["gain_whole_pp"] <= m["gain_whole_pp_tool_excluded"] + 1e-9         # the tool only ever hides
+    assert abs(m["predicted_visible_after_whole"] - m["visible_after_whole"]) < 0.05
+    assert abs(m["predicted_visible_after_roi"] - m["visible_after_roi"]) < 0.05
+    labels = [f["label"] for f in snap.measurements]
+    assert "visible background gain, central ROI" in labels
+
+
 def tip(sup) -> np.ndarray:
     return np.asarray(sup.robot.measured_cp())[:3, 3].copy()
 

@@ -169,3 +169,28 @@ def test_digest_binds_the_numbers_and_the_plan_is_immutable():
     with pytest.raises(ValueError):
         a.T_cam_final[0, 3] = 1.0                       # arrays are read-only
     assert a.compute_digest() == a.digest
+
+
+def test_on_a_tilted_background_the_tool_meets_the_background_below_it_not_at_CB(rng):
+    """Alg. 1's Z = getQuote(CB) is the background's depth at CB; with a tilted view the background
+    below the tool lies elsewhere (here 5 mm nearer at the final position): the plan reads it from the
+    plane fitted to the background's disparity, under the approach point and under the final point."""
+    v, u = np.mgrid[0:480, 0:640].astype(float)
+    k = np.tan(np.radians(12.0))                          # the plane Z = 0.11 + k·X, tilted by 12°
+
+    def plane_Z(uu):
+        return 0.11 / (1.0 - k * (uu - CAM.cx) / CAM.fx)
+
+    Z_bg = plane_Z(u)
+    mask = u < 280
+    Z = np.where(mask, Z_bg - 0.01, Z_bg)
+    d = CAM.disparity_from_depth(Z) + rng.normal(0.0, 0.2, Z.shape)
+    cfg = RetractionConfig()
+    plan = plan_retraction(mask, d, CAM, cfg)
+    for T, px in ((plan.T_cam_contact, plan.approach_px), (plan.T_cam_final, plan.final_px)):
+        Z_true = plane_Z(px[0])
+        assert T[2, 3] == pytest.approx(Z_true - cfg.background_clearance, abs=0.3e-3)
+    assert plan.T_cam_final[2, 3] < plan.Z_CB - 0.005             # far from the depth at CB
+    s = np.linspace(0.0, plan.retraction_length, 50)               # the line still images inside the bounds
+    pts = plan.T_cam_contact[:3, 3] + s[:, None] * plan.direction_cam
+    assert in_bounds(CAM.project(pts), plan.bounds_px, tol=1e-6).all()

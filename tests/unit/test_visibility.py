@@ -48,3 +48,72 @@ def test_gain_in_percentage_points():
 def test_bad_input_is_refused(bg, ref, match):
     with pytest.raises(ValueError, match=match):
         visible_background(bg, ref)
+
+
+def test_hsv_filter_counts_the_checkerboard_green_and_nothing_else():
+    """Paper 003 §III-A: the HSV filter's green. The checkerboard's green at any brightness the
+    scenes show passes; the tissue, background, fat and instrument colours do not."""
+    from core.metrics.visibility import hsv_green
+    from core.sim.textures import CHECKER_GREEN
+
+    greens = [tuple(int(c * s) for c in CHECKER_GREEN) for s in (0.5, 0.8, 1.0, 1.3)]
+    others = [(224, 164, 142), (172, 62, 56), (225, 190, 110), (158, 160, 168), (40, 38, 43), (110, 20, 35),
+              (120, 140, 110)]                                   # flap, background, fat, metal, dark, vessel, grey-green
+    img = np.array([greens + others], dtype=np.uint8)
+    got = hsv_green(img)[0]
+    assert got[:len(greens)].all() and not got[len(greens):].any()
+    with pytest.raises(ValueError, match="uint8"):
+        hsv_green(img.astype(float))
+
+
+def test_mask_agreement_iou_and_pixel_agreement():
+    from core.metrics.visibility import mask_agreement
+
+    a = np.zeros((10, 10), bool)
+    b = np.zeros((10, 10), bool)
+    a[:, :5] = True
+    b[:, 2:6] = True
+    g = mask_agreement(a, b)
+    assert g["iou"] == pytest.approx(30 / 60) and g["pixel_agreement"] == pytest.approx(70 / 100)
+    assert mask_agreement(np.zeros_like(a), np.zeros_like(a))["iou"] == 1.0
+    with pytest.raises(ValueError, match="bool"):
+        mask_agreement(a.astype(np.uint8), b)
+
+
+def test_checkerboard_texture_and_its_ground_truth_agree():
+    """The overlay's green squares are where ``checker_green_at`` says, for an odd board under both
+    flips of the texture's axes (so the truth does not depend on the renderer's convention)."""
+    from core.sim.textures import checker_green_at, checkerboard_overlay
+
+    size, squares, px = 0.2, 21, 420
+    tex = checkerboard_overlay(np.full((px, px, 3), 150, np.uint8), squares)
+    green = (tex[..., 1] > tex[..., 0] + 40)
+    centres = (np.arange(squares) + 0.5) / squares
+    for flip in (lambda t: t, np.flipud, np.fliplr):
+        g = flip(green)
+        for i in range(squares):
+            for j in range(squares):
+                row, col = int(centres[j] * px), int(centres[i] * px)
+                xy = np.array([[centres[i] * size - size / 2, centres[j] * size - size / 2]])
+                assert g[row, col] == checker_green_at(xy, size, squares)[0]
+
+
+def test_bench_summary_reads_the_instrument_counted_gains_and_the_worst_scene():
+    """``assent bench retraction``'s summary: the headline is the instrument-counted gain, the
+    tool-excluded reading beside it, the worst scene's mean for whole and ROI, a failed trial counts 0."""
+    from core.bench.retraction import summarise
+
+    def t(scene, gw, gr, gwx, grx, arm="psm1", done=True):
+        d = {"scene": scene, "outcome": "done" if done else "failed", "arm": arm, "visible_before_whole": 48.0}
+        if done:
+            d.update(gain_whole=gw, gain_roi=gr, gain_whole_tool_excluded=gwx, gain_roi_tool_excluded=grx)
+        return d
+
+    trials = [t("a", 40, 60, 45, 60), t("a", 50, 50, 52, 50), t("b", 30, 40, 48, 58, "psm2"),
+              t("b", 0, 0, 0, 0, "psm2", done=False)]
+    s, per = summarise(trials, ["a", "b"])
+    assert s["gain_whole_mean"] == pytest.approx(30.0) and s["gain_roi_mean"] == pytest.approx(37.5)
+    assert s["gain_whole_mean_tool_excluded"] == pytest.approx(36.25)
+    assert s["gain_whole_min_scenario"] == pytest.approx(15.0) and s["gain_roi_min_scenario"] == pytest.approx(20.0)
+    assert s["gain_roi_min_scenario_tool_excluded"] == pytest.approx(29.0)
+    assert s["arm_counts"] == "psm1 2, psm2 2" and per["b"]["done"] == 1
