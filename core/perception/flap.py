@@ -10,7 +10,13 @@ The pipeline of :func:`detect_flap`:
 3. the likelihood resized back to the left image's full resolution and binarised: pixels with a
    confidence below 80 % are background (paper 003 §II-D, to limit false positives);
 4. connected flap regions smaller than ``min_area`` (a fraction of the image) are dropped as
-   noise; when none is left the answer is :class:`NothingDetected` ("no tissue flap detected").
+   noise, and — where the model sets ``min_relief`` (m) — so are regions that do not stand out of
+   the background by that much: a flap is tissue lying on the background, so its median height
+   above the plane fitted to the rest of the background's disparity
+   (:func:`core.perception.background.background_plane`) must reach ``min_relief`` (issue 16:
+   the U-Net alone answered "flap" on a third of flap-free views, mostly a tilted background nearer
+   the camera on one side); when none is left the answer is :class:`NothingDetected`
+   ("no tissue flap detected", with what was dropped and why).
 
 The figures returned for planning are the median disparities (px) and depths Z = f·b/d (m)
 over the flap and over the rest of the image (background), on valid disparities only.
@@ -59,13 +65,15 @@ class FlapDetection:
 
 @dataclass(frozen=True, kw_only=True)
 class NothingDetected:
-    """No flap region survived the threshold and the minimum area."""
+    """No flap region survived the threshold, the minimum area and the relief rule; ``dropped``:
+    the candidate regions set aside, each ``{"area": fraction, "relief_m": height or None, "why": …}``."""
 
     message: str = NO_FLAP_MESSAGE
     probability: np.ndarray
     disparity: np.ndarray
     depth_map: np.ndarray
     threshold: float
+    dropped: tuple = ()
 
 
 def prepare_input(depth_map: np.ndarray, input_size: tuple[int, int]) -> torch.Tensor:
@@ -80,7 +88,8 @@ def prepare_input(depth_map: np.ndarray, input_size: tuple[int, int]) -> torch.T
 class FlapModel:
     """The flap U-Net with what its pipeline needs: input size (w, h), stereo settings, threshold.
 
-    ``min_area`` is the smallest flap region kept, as a fraction of the image.
+    ``min_area`` is the smallest flap region kept, as a fraction of the image; ``min_relief`` (m)
+    the least median height above the background a region needs (0: no relief rule).
     """
 
     net: UNet
@@ -88,6 +97,7 @@ class FlapModel:
     stereo: StereoConfig
     threshold: float = PAPER_THRESHOLD
     min_area: float = 0.005
+    min_relief: float = 0.0
     metadata: dict | None = None
 
     def __post_init__(self) -> None:
@@ -97,10 +107,14 @@ class FlapModel:
             raise ValueError(f"input size {w}×{h} must be a multiple of {m} for this U-Net")
         if not (0.0 < self.threshold < 1.0):
             raise ValueError(f"threshold must be in (0, 1), got {self.threshold}")
+        if not (0.0 <= self.min_area < 1.0 and self.min_relief >= 0.0):
+            raise ValueError(f"min_area must be in [0, 1) and min_relief ≥ 0 m, got {self.min_area}, {self.min_relief}")
 
     @classmethod
-    def load(cls, path: str | Path = DEFAULT_MODEL_PATH, *, threshold: float | None = None) -> FlapModel:
-        """Read weights written by ``assent train flap`` (``save_unet`` with the pipeline in metadata)."""
+    def load(cls, path: str | Path = DEFAULT_MODEL_PATH, *, threshold: float | None = None,
+             min_area: float | None = None, min_relief: float | None = None) -> FlapModel:
+        """Read weights written by ``assent train flap`` (``save_unet`` with the pipeline in metadata);
+        ``threshold``, ``min_area``, ``min_relief`` override the metadata's."""
         path = Path(path)
         if not path.is_file():
             raise ValueError(f"flap model not found: {path}")
@@ -110,7 +124,8 @@ class FlapModel:
         stereo = StereoConfig(**meta.get("stereo", {}))
         return cls(net=net, input_size=tuple(meta["input_size"]), stereo=stereo,
                    threshold=meta.get("threshold", PAPER_THRESHOLD) if threshold is None else threshold,
-                   min_area=meta.get("min_area", 0.005), metadata=meta)
+                   min_area=meta.get("min_area", 0.005) if min_area is None else min_area,
+                   min_relief=meta.get("min_relief", 0.0) if min_relief is None else min_relief, metadata=meta)
 
     def predict(self, depth_map: np.ndarray) -> np.ndarray:
         """Per-pixel flap likelihood (H×W float32 in [0, 1]) at the DM's own resolution."""
@@ -119,13 +134,54 @@ class FlapModel:
             p = torch.sigmoid(self.net(prepare_input(depth_map, self.input_size)))[0, 0].numpy()
         return np.clip(cv2.resize(p, (w, h), interpolation=cv2.INTER_LINEAR), 0.0, 1.0)
 
-    def segment(self, probability: np.ndarray) -> np.ndarray:
-        """Binarise at the threshold and drop regions smaller than ``min_area`` (H×W bool)."""
+    def segment(self, probability: np.ndarray, disparity: np.ndarray | None = None,
+                focal_baseline: float | None = None) -> np.ndarray:
+        """Binarise at the threshold, drop regions smaller than ``min_area`` and — with the
+        ``disparity`` (px) and f·b (px·m) — those standing less than ``min_relief`` out of the
+        background (H×W bool). See :meth:`regions` for the reasons."""
+        return self.regions(probability, disparity, focal_baseline)[0]
+
+    def regions(self, probability: np.ndarray, disparity: np.ndarray | None = None,
+                focal_baseline: float | None = None) -> tuple[np.ndarray, tuple[dict, ...]]:
+        """(mask, dropped): :meth:`segment`'s mask and the candidate regions it set aside."""
         mask = (probability >= self.threshold).astype(np.uint8)
         n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
         keep = np.zeros(n, dtype=bool)
-        keep[1:] = stats[1:, cv2.CC_STAT_AREA] >= self.min_area * mask.size
-        return keep[labels]
+        areas = stats[:, cv2.CC_STAT_AREA] / mask.size
+        keep[1:] = areas[1:] >= self.min_area
+        dropped = [{"area": float(areas[i]), "relief_m": None, "why": f"smaller than {self.min_area:.1%} of the image"}
+                   for i in range(1, n) if not keep[i] and areas[i] >= 0.001]
+        if self.min_relief > 0 and disparity is not None and focal_baseline is not None and keep.any():
+            candidates = keep[labels]
+            for i in np.nonzero(keep)[0]:
+                h = region_relief(disparity, labels == i, ~candidates, focal_baseline)
+                if h is None or h < self.min_relief:
+                    keep[i] = False
+                    dropped.append({"area": float(areas[i]), "relief_m": h,
+                                    "why": ("no background plane or no disparity to measure its relief" if h is None
+                                            else f"stands {h * 1e3:.1f} mm out of the background, less than "
+                                                 f"{self.min_relief * 1e3:.1f} mm")})
+        return keep[labels], tuple(dropped)
+
+
+def region_relief(disparity: np.ndarray, region: np.ndarray, background: np.ndarray,
+                  focal_baseline: float) -> float | None:
+    """Median height (m, toward the camera) of ``region`` above the plane fitted to the
+    ``background``'s disparity: Z_plane − Z over the region's valid disparities (Z = f·b/d); None
+    when there is no plane or fewer than 50 valid disparities in the region."""
+    from core.perception.background import background_plane, plane_disparity
+
+    coef = background_plane(disparity, background)
+    v, u = np.nonzero(region)
+    d = np.asarray(disparity, dtype=float)[v, u]
+    ok = np.isfinite(d) & (d > 0)
+    if coef is None or ok.sum() < 50:
+        return None
+    dp = plane_disparity(coef, np.stack([u[ok], v[ok]], axis=1))
+    good = dp > 0
+    if good.sum() < 50:
+        return None
+    return float(np.median(focal_baseline / dp[good] - focal_baseline / d[ok][good]))
 
 
 def flap_depths(mask: np.ndarray, disparity: np.ndarray, camera) -> tuple[float, float, float, float]:
@@ -152,10 +208,10 @@ def detect_flap(frame: StereoFrame, model: FlapModel) -> FlapDetection | Nothing
     disparity = compute_disparity(frame.left, frame.right, frame.camera, model.stereo)
     dm = colour_depth_map(disparity, frame.camera, model.stereo)
     probability = model.predict(dm)
-    mask = model.segment(probability)
+    mask, dropped = model.regions(probability, disparity, frame.camera.fx * frame.camera.baseline)
     if not mask.any():
         return NothingDetected(probability=probability, disparity=disparity, depth_map=dm,
-                               threshold=model.threshold)
+                               threshold=model.threshold, dropped=dropped)
     d_flap, d_bg, Z_flap, Z_bg = flap_depths(mask, disparity, frame.camera)
     return FlapDetection(mask=mask, probability=probability, disparity=disparity, depth_map=dm,
                          threshold=model.threshold, flap_fraction=float(mask.mean()),

@@ -128,22 +128,36 @@ def sha256(path: str | Path) -> str:
 
 
 def add_arguments(parser) -> None:
-    parser.add_argument("--data", metavar="DIR", help="train on DIR/images/* + DIR/masks/* instead of rendered scenes")
+    parser.add_argument("--data", metavar="DIR",
+                        help="train on your own frames: DIR/<recording>/images/* + masks/* (+ tools/*), or a flat "
+                             "DIR/images + DIR/masks; the small-set recipe (core.training.flap_recipe), no simulator")
     parser.add_argument("--scenes", type=int, default=320, help="rendered training scenes (default 320)")
+    parser.add_argument("--flap-free", type=int, default=0, metavar="M",
+                        help="also M rendered scenes without a flap (seeds after the --scenes ones)")
     parser.add_argument("--seed", type=int, default=1, help="first scene seed; also seeds the training (default 1)")
     parser.add_argument("--datasets", default="datasets", help="where rendered data is kept (git-ignored)")
-    parser.add_argument("--epochs", type=int, default=80)
+    parser.add_argument("--epochs", type=int, default=None, help="epochs (default 80; with --data: at most 200)")
     parser.add_argument("--batch-size", type=int, default=8)
     parser.add_argument("--lr", type=float, default=1e-3)
     parser.add_argument("--base", type=int, default=8, help="U-Net width of the first encoder")
     parser.add_argument("--input", default="64x64", help="network input W×H, multiples of 32 (default 64x64, as paper 003)")
     parser.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     parser.add_argument("--no-augment", action="store_true")
-    parser.add_argument("--out", default="models/flap_unet.pt")
+    parser.add_argument("--min-area", type=float, default=0.005,
+                        help="smallest flap region kept, fraction of the image (default 0.005)")
+    parser.add_argument("--min-relief", type=float, default=0.0,
+                        help="least median height (m) a region must stand out of the background (default 0: no rule)")
+    parser.add_argument("--val-recordings", default=None,
+                        help="with --data: validation recordings, a count or comma-separated names (default: a fifth)")
+    parser.add_argument("--test-recordings", default="0",
+                        help="with --data: recordings held out for the final figures, a count or names (default 0)")
+    parser.add_argument("--patience", type=int, default=25, help="with --data: epochs without a better validation score")
+    parser.add_argument("--out", default=None, help="weights (default models/flap_unet.pt; required with --data)")
     parser.add_argument("--card", default=None, help="model card path (default: --out with .md)")
     parser.add_argument("--no-card", action="store_true", help="write no card and skip the held-out evaluation")
     parser.add_argument("--eval-scenes", type=int, default=200, help="held-out scenes for the card (default 200)")
     parser.add_argument("--eval-seed", type=int, default=9001)
+    parser.add_argument("--eval-flap-free", type=int, default=100, help="held-out flap-free scenes for the card")
     parser.add_argument("--fresh-eval", action="store_true",
                         help="render the held-out scenes afresh instead of reusing those cached in --datasets")
 
@@ -158,34 +172,43 @@ def parse_size(text: str) -> tuple[int, int]:
     return w, h
 
 
+def _command() -> str:
+    return "assent train flap " + shlex.join(sys.argv[3:] if sys.argv[1:3] == ["train", "flap"] else sys.argv[1:])
+
+
 def run(args) -> int:
     torch.set_num_threads(args.threads)
     input_size = parse_size(args.input)
+    if args.data:
+        return run_recordings(args, input_size)
     stereo = StereoConfig()
     t0 = time.perf_counter()
-    if args.data:
-        data_dir = Path(args.data)
-        data_desc = f"folder {data_dir} (DM images + masks)"
-        seeds = None
-    else:
-        seeds = range(args.seed, args.seed + args.scenes)
-        flap_data.check_training_seeds(seeds)
-        data_dir = flap_data.render_folder(flap_data.cache_folder(args.datasets, stereo), seeds, stereo)
-        data_desc = (f"{args.scenes} rendered scenes, seeds {seeds.start}…{seeds.stop - 1} "
-                     f"(core.sim.scenes.sample_flap_scene, domain randomised)")
-    X, Y, stems = flap_data.load_folder(data_dir, input_size,
-                                        None if seeds is None else flap_data.seed_stems(seeds))
-    net, history = train_unet(X, Y, epochs=args.epochs, seed=args.seed, base=args.base,
+    epochs = 80 if args.epochs is None else args.epochs
+    seeds = range(args.seed, args.seed + args.scenes)
+    free = range(seeds.stop, seeds.stop + args.flap_free)
+    flap_data.check_training_seeds(range(seeds.start, free.stop))
+    folder = flap_data.cache_folder(args.datasets, stereo)
+    flap_data.render_folder(folder, seeds, stereo)
+    stems = flap_data.seed_stems(seeds)
+    data_desc = (f"{args.scenes} rendered scenes, seeds {seeds.start}…{seeds.stop - 1} "
+                 f"(core.sim.scenes.sample_flap_scene, domain randomised)")
+    if args.flap_free:
+        flap_data.render_folder(folder, free, stereo, flap_free=True)
+        stems += flap_data.seed_stems(free, flap_free=True)
+        data_desc += f", and {args.flap_free} flap-free scenes, seeds {free.start}…{free.stop - 1} (the same generator, no flap)"
+    X, Y, stems = flap_data.load_folder(folder, input_size, stems)
+    net, history = train_unet(X, Y, epochs=epochs, seed=args.seed, base=args.base,
                               batch_size=args.batch_size, lr=args.lr, augment=not args.no_augment)
     train_s = time.perf_counter() - t0
     meta = {"input_size": list(input_size), "stereo": asdict(stereo), "threshold": PAPER_THRESHOLD,
-            "min_area": 0.005, "data": data_desc, "n_images": len(stems),
-            "train": {"epochs": args.epochs, "batch_size": args.batch_size, "lr": args.lr, "seed": args.seed,
+            "min_area": args.min_area, "min_relief": args.min_relief, "data": data_desc, "n_images": len(stems),
+            "n_flap_free": int(sum((Y.reshape(len(Y), -1) > 0.5).any(axis=1) == 0)),
+            "train_seeds": [seeds.start, free.stop],
+            "train": {"epochs": epochs, "batch_size": args.batch_size, "lr": args.lr, "seed": args.seed,
                       "augment": not args.no_augment, "base": args.base, "threads": args.threads,
                       "wall_s": round(train_s, 1), "history": history},
-            "command": "assent train flap " + shlex.join(sys.argv[3:] if sys.argv[1:3] == ["train", "flap"]
-                                                         else sys.argv[1:])}
-    out = Path(args.out)
+            "command": _command()}
+    out = Path(args.out or "models/flap_unet.pt")
     out.parent.mkdir(parents=True, exist_ok=True)
     save_unet(net, out, metadata=meta)
     print(f"wrote {out} ({out.stat().st_size / 1e6:.2f} MB) after {train_s / 60:.1f} min; "
@@ -194,11 +217,106 @@ def run(args) -> int:
         from core.training.flap_eval import evaluate_scenes
 
         metrics = evaluate_scenes(FlapModel.load(out), args.eval_scenes, args.eval_seed,
-                                  cache=None if args.fresh_eval else args.datasets, other_thresholds=(0.5, 0.9))
+                                  cache=None if args.fresh_eval else args.datasets, other_thresholds=(0.5, 0.9),
+                                  flap_free=args.eval_flap_free)
         card = write_card(out, Path(args.card) if args.card else None, metrics, args.eval_scenes, args.eval_seed,
                           "(evaluated by the training command itself)")
         print(f"wrote {card}")
     return 0
+
+
+def _recordings_arg(text: str | None, default: int):
+    if text is None:
+        return default
+    text = str(text).strip()
+    return int(text) if text.isdigit() else [t for t in text.split(",") if t]
+
+
+#: paper 003 §II-D, over its K = 10 folds: pixel accuracy 80.9 ± 1.3 %, precision 72.6 ± 1.9 %
+PAPER_ACCURACY, PAPER_PRECISION = 0.809, 0.726
+
+
+def run_recordings(args, input_size: tuple[int, int]) -> int:
+    """``assent train flap --data DIR``: the small-set recipe of :mod:`core.training.flap_recipe`
+    on a user's recordings; writes only ``--out`` and its card."""
+    from core.training.flap_recipe import load_recordings, split_recordings, train_on_recordings
+
+    if not args.out:
+        raise ValueError("with --data, say where the weights go: --out PATH (the shipped model is not overwritten "
+                         "by default)")
+    t0 = time.perf_counter()
+    data = load_recordings(args.data, input_size)
+    n_rec = len(data.recordings)
+    train_r, val_r, test_r = split_recordings(data, _recordings_arg(args.val_recordings, max(1, n_rec // 5)),
+                                              _recordings_arg(args.test_recordings, 0), seed=args.seed)
+    res = train_on_recordings(data, train_r, val_r, test_r, epochs=200 if args.epochs is None else args.epochs,
+                              patience=args.patience, seed=args.seed, base=args.base, batch_size=args.batch_size,
+                              lr=args.lr, min_area=args.min_area, augment_on=not args.no_augment)
+    train_s = time.perf_counter() - t0
+    frames = {name: int(data.select(r).sum()) for name, r in (("train", train_r), ("validation", val_r),
+                                                                 ("test", test_r))}
+    meta = {"input_size": list(input_size), "stereo": asdict(StereoConfig()), "threshold": float(res.threshold),
+            "min_area": args.min_area, "min_relief": 0.0, "data": f"recordings in {args.data}",
+            "n_images": len(data.names),
+            "recordings": {"train": train_r, "validation": val_r, "test": test_r, "frames": frames},
+            "validation": res.validation, "test": res.test, "best_epoch": res.best_epoch,
+            "train": {"recipe": "core.training.flap_recipe", "epochs_run": len(res.history), "patience": args.patience,
+                      "batch_size": args.batch_size, "lr": args.lr, "seed": args.seed, "augment": not args.no_augment,
+                      "base": args.base, "threads": args.threads, "wall_s": round(train_s, 1), "history": res.history},
+            "command": _command()}
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    save_unet(res.net, out, metadata=meta)
+    print(f"wrote {out} ({out.stat().st_size / 1e6:.2f} MB) after {train_s / 60:.1f} min: best epoch {res.best_epoch}, "
+          f"threshold {res.threshold:g} (validation: {', '.join(val_r)})")
+    if res.test is not None:
+        t = res.test
+        print(f"held-out recordings {', '.join(test_r)}: pixel accuracy {100 * t['pixel_accuracy']:.1f} % "
+              f"(paper {100 * PAPER_ACCURACY:.1f} %), precision {100 * t['precision']:.1f} % "
+              f"(paper {100 * PAPER_PRECISION:.1f} %), IoU {t['iou']:.3f}, false alarms {t['false_alarms']} of "
+              f"{t['frames_without_flap']} flap-free frames")
+    if not args.no_card:
+        card = Path(args.card) if args.card else out.with_suffix(".md")
+        card.write_text(recordings_card(out, meta))
+        print(f"wrote {card}")
+    return 0
+
+
+def recordings_card(weights: Path, meta: dict) -> str:
+    """The card of a model trained on recordings (``--data``)."""
+    r, t = meta["recordings"], meta["train"]
+
+    def fig(m, k):
+        return "—" if m is None or m.get(k) is None or not np.isfinite(m[k]) else f"{100 * m[k]:.1f} %"
+
+    rows = "\n".join(f"| {name} | {', '.join(r[key]) or '—'} | {r['frames'][key]} | {fig(m, 'pixel_accuracy')} | "
+                     f"{fig(m, 'precision')} | {fig(m, 'recall')} | {fig(m, 'iou')} | "
+                     f"{'—' if m is None else str(m['false_alarms']) + ' / ' + str(m['frames_without_flap'])} |"
+                     for name, key, m in (("validation", "validation", meta["validation"]),
+                                          ("test (held out)", "test", meta["test"])))
+    return f"""# Tissue-flap U-Net trained on recordings (`{weights.name}`)
+
+- **sha256**: `{sha256(weights)}`
+- **size**: {weights.stat().st_size / 1e6:.2f} MB (float16 weights)
+- **data**: {meta['data']}; {meta['n_images']} frames; recordings for training: {', '.join(r['train'])}
+  ({r['frames']['train']} frames).
+- **recipe** (`core.training.flap_recipe`): split by recording; Dice loss, Adam (lr {t['lr']}, cosine), batch
+  {t['batch_size']}, augmentation {'rotation ±20°, flips, zoom 80–100 %, pasted instrument' if t['augment'] else 'none'};
+  threshold and early stopping (patience {t['patience']}) chosen on the validation recordings, flap-free
+  frames scored as false alarms; best epoch {meta['best_epoch']} of {t['epochs_run']}, threshold {meta['threshold']:g},
+  regions under {meta['min_area'] * 100:.1f} % of the image dropped; {t['wall_s'] / 60:.1f} min on {t['threads']} thread(s).
+
+| split | recordings | frames | pixel accuracy | precision | recall | IoU | false alarms / flap-free frames |
+|---|---|---|---|---|---|---|---|
+{rows}
+| paper 003 §II-D (K-fold validation) | — | — | {100 * PAPER_ACCURACY:.1f} % | {100 * PAPER_PRECISION:.1f} % | — | — | — |
+
+## Command
+
+```
+{meta['command']}
+```
+"""
 
 
 def write_card(weights: Path, card: Path | None, metrics: dict, eval_scenes: int, eval_seed: int,
@@ -208,8 +326,15 @@ def write_card(weights: Path, card: Path | None, metrics: dict, eval_scenes: int
 
     _, meta = load_unet(weights)
     card = card or Path(weights).with_suffix(".md")
-    card.write_text(model_card(Path(weights), meta, metrics, eval_scenes, eval_seed,
-                               meta.get("command", "?"), eval_command))
+    prereg = ""
+    if card.is_file():                       # a pre-registration written before scoring is kept as it was
+        old = card.read_text()
+        if "## Pre-registration" in old:
+            prereg = "## Pre-registration" + old.split("## Pre-registration", 1)[1].split("\n## ", 1)[0].rstrip() + "\n\n"
+    text = model_card(Path(weights), meta, metrics, eval_scenes, eval_seed, meta.get("command", "?"), eval_command)
+    if prereg:
+        text = text.replace("## Metrics", prereg + "## Metrics", 1)
+    card.write_text(text)
     return card
 
 
@@ -219,8 +344,13 @@ def model_card(weights: Path, meta: dict, metrics: dict, eval_scenes: int, eval_
     best = max(t["history"], key=lambda h: h["val_iou"])
     metrics = dict(metrics)
     by_threshold = metrics.pop("by_threshold", {})
-    rows = "\n".join(f"| {th} | {m['iou']:.3f} | {m['precision']:.3f} | {m['recall']:.3f} | {m['false_alarms']} |"
+    rows = "\n".join(f"| {th} | {m['iou']:.3f} | {m['precision']:.3f} | {m['recall']:.3f} | {m['false_alarms']} | "
+                     f"{m.get('flap_free_false_alarms', '—')} |"
                      for th, m in sorted({**by_threshold, f"{meta['threshold']:g}": metrics}.items()))
+    free_n = metrics.get("flap_free_scenes", 0)
+    relief = meta.get("min_relief", 0.0)
+    rule = (f"; regions standing less than {relief * 1e3:.1f} mm out of the background (median height above the "
+            "plane fitted to the background's disparity) are dropped too" if relief else "")
     w, h = meta["input_size"]
     return f"""# Tissue-flap U-Net (`{weights.name}`)
 
@@ -230,21 +360,23 @@ def model_card(weights: Path, meta: dict, metrics: dict, eval_scenes: int, eval_
   (OpenCV SGBM disparity, JET over the disparities of depths {meta['stereo']['min_depth']}–{meta['stereo']['max_depth']} m,
   invalid = black; `core.perception.stereo`), resized to {w}×{h}. Output: per-pixel flap likelihood,
   resized to the left image's resolution and binarised at {meta['threshold']} (the paper's 80 %);
-  regions smaller than {meta['min_area'] * 100:.1f} % of the image are dropped (`core.perception.flap`).
+  regions smaller than {meta['min_area'] * 100:.1f} % of the image are dropped{rule} (`core.perception.flap`).
 - **architecture**: `core.perception.unet.UNet(base={t['base']})`, five encoder/decoder blocks,
   batch norm, ReLU, dropout on the three blocks nearest the centre, sigmoid output.
 
 ## Data
 
-- **training**: {meta['data']}; {meta['n_images']} images, every 10th kept aside as validation
+- **training**: {meta['data']}; {meta['n_images']} images ({meta.get('n_flap_free', '?')} without a flap), every 10th kept aside as validation
   (the weights of the epoch with the best validation IoU at the threshold are kept).
 - **training recipe**: Dice loss, Adam (lr {t['lr']}, cosine decay to 5 %), batch {t['batch_size']}, {t['epochs']} epochs,
   augmentation {'vertical flips + zoom 80–100 %' if t['augment'] else 'none'}, seed {t['seed']},
   torch threads {t['threads']}, {t['wall_s'] / 60:.1f} min wall time (with any rendering it had to do).
   Best validation IoU {best['val_iou']:.3f} at epoch {best['epoch']}.
 - **held-out protocol**: scene seeds {eval_seed}…{eval_seed + eval_scenes - 1}, never used for
-  training (the trainer refuses seeds 9001…9200), rendered by the same generator (8 % of scenes
-  with the flap out of view: `images_without_flap`; a detection there is a `false_alarm`) and run
+  training (the trainer refuses seeds 9001…9400), rendered by the same generator (8 % of scenes
+  with the flap out of view: `images_without_flap`; a detection there is a `false_alarm`), and
+  {free_n} flap-free scenes (seeds from 9201: the same generator without any flap; any detection is a
+  `flap_free_false_alarm`; `false_alarm_rate` pools both kinds of flap-less images), run
   through the whole pipeline (SGBM → DM → U-Net → threshold → small regions dropped) at full
   640×480 resolution against the simulator's ground-truth flap mask. Pixel counts are pooled over
   all scenes; `iou_mean`/`iou_min` are over per-scene IoUs (a false alarm scores 0).
@@ -258,8 +390,8 @@ def model_card(weights: Path, meta: dict, metrics: dict, eval_scenes: int, eval_
 
 Threshold check (same scenes; the shipped threshold is the paper's {meta['threshold']}):
 
-| threshold | IoU | precision | recall | false alarms (scenes) |
-|---|---|---|---|---|
+| threshold | IoU | precision | recall | false alarms (mixed scenes) | false alarms (flap-free scenes) |
+|---|---|---|---|---|---|
 {rows}
 
 ## Commands that made it
@@ -269,5 +401,5 @@ Threshold check (same scenes; the shipped threshold is the paper's {meta['thresh
 {eval_command}
 ```
 
-Re-check: `assent eval flap --scenes {eval_scenes} --seed {eval_seed} --model {weights.as_posix()} --json OUT`.
+Re-check: `assent eval flap --scenes {eval_scenes} --seed {eval_seed} --flap-free {free_n} --model {weights.as_posix()} --json OUT`.
 """

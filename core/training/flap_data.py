@@ -167,7 +167,7 @@ def render_folder(out_dir: str | Path, seeds: range, stereo: StereoConfig, flap_
     (out_dir / "source.json").write_text(json.dumps(
         {"files": "<seed:05d>.*, scene = sample_flap_scene(numpy.random.default_rng(seed)); "
                   "free-<seed:05d>.*: the same scene without its flap",
-         "stereo": asdict(stereo),
+         "stereo": asdict(stereo), "focal_baseline_px_m": _scene_focal_baseline(),
          "generator": "core.sim.scenes.sample_flap_scene + core.sim.render.StereoRenderer"}, indent=2))
     todo = [(s, n) for s, n in zip(seeds, seed_stems(seeds, flap_free)) if not (out_dir / "masks" / f"{n}.png").exists()]
     for seed, name in progress(todo, f"rendering scenes into {out_dir}", total=len(todo)):
@@ -180,6 +180,33 @@ def render_folder(out_dir: str | Path, seeds: range, stereo: StereoConfig, flap_
         Image.fromarray(frame.left).save(out_dir / "left" / f"{name}.jpg", quality=92)
         Image.fromarray((frame.mask("flap") * 255).astype(np.uint8)).save(out_dir / "masks" / f"{name}.png")
     return out_dir
+
+
+def _scene_focal_baseline() -> float:
+    from core.sim.scenes import CameraSpec
+
+    return CameraSpec().fx * CameraSpec().baseline
+
+
+def read_disparity(data_dir: str | Path, stem: str) -> np.ndarray | None:
+    """``DIR/disparity/<stem>.png`` (16-bit, d·16, 0 = invalid) as px with NaN for invalid, or None."""
+    path = Path(data_dir) / "disparity" / f"{stem}.png"
+    if not path.is_file():
+        return None
+    d16 = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if d16 is None or d16.dtype != np.uint16:
+        raise ValueError(f"{path} is not a 16-bit disparity image (d·16, 0 = invalid)")
+    return np.where(d16 > 0, d16.astype(np.float32) / 16.0, np.nan).astype(np.float32)
+
+
+def source_focal_baseline(data_dir: str | Path) -> float | None:
+    """f·b (px·m) of the camera a flap folder was recorded with (``source.json``'s
+    ``focal_baseline_px_m``), or None when the folder does not say."""
+    path = Path(data_dir) / "source.json"
+    if not path.is_file():
+        return None
+    value = json.loads(path.read_text()).get("focal_baseline_px_m")
+    return None if value is None else float(value)
 
 
 def cache_folder(root: str | Path, stereo: StereoConfig) -> Path:

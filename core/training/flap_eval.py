@@ -7,11 +7,15 @@ Two sources of ground truth:
   the whole pipeline :func:`core.perception.flap.detect_flap` (SGBM → DM → U-Net → threshold,
   at the left image's full resolution) against the simulator's ground-truth flap mask;
 * ``--data DIR``: a flap folder of DM images and masks; the model predicts at each image's
-  resolution.
+  resolution (the relief rule needs the disparity: it applies where the folder has ``disparity/``);
+* ``--flap-free N --flap-free-seed S`` (with ``--scenes``): also N rendered scenes without any flap
+  (held out: seeds 9201…9400), where any detection is a false alarm (issue 16: "no flap, no plan").
 
 Pixel counts (TP, FP, FN, TN) are pooled over all images for ``iou`` = TP/(TP+FP+FN),
 ``precision`` = TP/(TP+FP) (paper 003 §II-D), ``recall`` = TP/(TP+FN) and ``pixel_accuracy``;
-``iou_mean``/``iou_min`` are over per-image IoUs (an image with no flap and no detection counts 1).
+``iou_mean``/``iou_min`` are over per-image IoUs (an image with no flap and no detection counts 1);
+``false_alarm_rate`` is the share of the images without a flap (the flap-free scenes, and the mixed
+set's scenes with the flap out of view) where something was detected.
 """
 
 from __future__ import annotations
@@ -67,58 +71,100 @@ class Confusion:
 
 
 def evaluate_scenes(model: FlapModel, n: int, seed: int, cache: str | Path | None = None,
-                    other_thresholds: tuple[float, ...] = ()) -> dict:
-    """Metrics of the whole pipeline on rendered scenes ``seed … seed + n − 1``.
+                    other_thresholds: tuple[float, ...] = (), flap_free: int = 0,
+                    flap_free_seed: int | None = None) -> dict:
+    """Metrics of the whole pipeline on rendered scenes ``seed … seed + n − 1`` and, with
+    ``flap_free``, on that many flap-free scenes from ``flap_free_seed`` (their false alarms).
 
-    With ``cache`` (a datasets root), the scenes' DMs and masks are rendered once into
-    ``cache_folder(cache, model.stereo)`` and read back: the same SGBM → DM → U-Net → threshold
-    computation as :func:`detect_flap`, without rendering again on the next evaluation.
+    With ``cache`` (a datasets root), the scenes' DMs, disparities and masks are rendered once into
+    ``cache_folder(cache, model.stereo)`` and read back: the same SGBM → DM → U-Net → threshold →
+    area and relief computation as :func:`detect_flap`, without rendering again next time.
     """
-    from core.training.flap_data import cache_folder, render_folder, render_frames, seed_stems
+    from core.training.flap_data import HELD_OUT_FLAP_FREE_SEEDS, cache_folder, render_folder, seed_stems
 
-    if n < 1:
-        raise ValueError(f"need at least one scene, got {n}")
+    if n < 1 or flap_free < 0:
+        raise ValueError(f"need at least one scene and a non-negative number of flap-free ones, got {n}, {flap_free}")
     seeds = range(seed, seed + n)
+    free = range(HELD_OUT_FLAP_FREE_SEEDS.start if flap_free_seed is None else flap_free_seed,
+                 (HELD_OUT_FLAP_FREE_SEEDS.start if flap_free_seed is None else flap_free_seed) + flap_free)
     if cache is not None:
-        folder = render_folder(cache_folder(cache, model.stereo), seeds, model.stereo)
-        return evaluate_folder(model, folder, seed_stems(seeds), other_thresholds)
+        folder = cache_folder(cache, model.stereo)
+        render_folder(folder, seeds, model.stereo)
+        out = evaluate_folder(model, folder, seed_stems(seeds), other_thresholds)
+        if flap_free:
+            render_folder(folder, free, model.stereo, flap_free=True)
+            _merge_flap_free(out, evaluate_folder(model, folder, seed_stems(free, True), other_thresholds))
+        return out
+    out = _evaluate_rendered(model, seeds, other_thresholds, flap_free=False)
+    if flap_free:
+        _merge_flap_free(out, _evaluate_rendered(model, free, other_thresholds, flap_free=True))
+    return out
+
+
+def _evaluate_rendered(model: FlapModel, seeds: range, other_thresholds, flap_free: bool) -> dict:
+    from core.training.flap_data import render_frames
+
     c = Confusion()
     others = {t: (replace(model, threshold=t), Confusion()) for t in other_thresholds}
-    for _, frame in render_frames(seeds, "evaluating flap U-Net"):
+    for _, frame in render_frames(seeds, "evaluating flap U-Net", flap_free=flap_free):
         det = detect_flap(frame, model)
         gt = frame.mask("flap")
         c.add(det.mask if isinstance(det, FlapDetection) else np.zeros(gt.shape, bool), gt)
+        fb = frame.camera.fx * frame.camera.baseline
         for m, ct in others.values():
-            ct.add(m.segment(det.probability), gt)
-    out = c.summary()
+            ct.add(m.segment(det.probability, det.disparity, fb), gt)
+    return _with_thresholds(c.summary(), others)
+
+
+def _with_thresholds(out: dict, others: dict) -> dict:
     if others:
-        out["by_threshold"] = {f"{t:g}": {k: ct.summary()[k] for k in ("iou", "precision", "recall", "false_alarms")}
+        out["by_threshold"] = {f"{t:g}": {k: ct.summary()[k] for k in ("iou", "precision", "recall", "false_alarms",
+                                                                        "images_without_flap")}
                                for t, (_, ct) in others.items()}
+    out["false_alarm_rate"] = out["false_alarms"] / out["images_without_flap"] if out["images_without_flap"] else None
     return out
+
+
+def _merge_flap_free(out: dict, free: dict) -> None:
+    """Add the flap-free scenes' false alarms to a mixed set's metrics (pixel metrics stay the mixed set's)."""
+    out["flap_free_scenes"] = free["images"]
+    out["flap_free_false_alarms"] = free["false_alarms"]
+    out["flap_free_false_alarm_rate"] = free["false_alarms"] / free["images"] if free["images"] else None
+    n, fa = out["images_without_flap"] + free["images"], out["false_alarms"] + free["false_alarms"]
+    out["false_alarm_rate"] = fa / n if n else None
+    for t, m in free.get("by_threshold", {}).items():
+        if t in out.get("by_threshold", {}):
+            o = out["by_threshold"][t]
+            o["flap_free_false_alarms"] = m["false_alarms"]
 
 
 def evaluate_folder(model: FlapModel, data_dir: str | Path, stems: list[str] | None = None,
                     other_thresholds: tuple[float, ...] = ()) -> dict:
-    """Metrics on a flap folder of DM images and masks (or the ``stems`` of it).
+    """Metrics on a flap folder of DM images and masks (or the ``stems`` of it), or on every
+    recording of a recordings folder (``DIR/<recording>/images`` + ``masks``), pooled.
 
     ``other_thresholds`` adds ``by_threshold``: IoU, precision and recall had the likelihood been
     binarised at those values instead of the model's.
     """
     from core.training.flap_data import find_pairs, read_image, read_mask
 
+    from core.training.flap_data import read_disparity, source_focal_baseline
+    from core.training.flap_recipe import recording_folders
+
+    data_dir = Path(data_dir)
+    folders = {"": data_dir} if stems is not None else recording_folders(data_dir)
     c = Confusion()
     others = {t: (replace(model, threshold=t), Confusion()) for t in other_thresholds}
-    for ip, mp in progress(find_pairs(data_dir, stems), "evaluating flap U-Net"):
-        img, gt = read_image(ip), read_mask(mp)
-        p = model.predict(img)
-        c.add(model.segment(p), gt)
-        for m, ct in others.values():
-            ct.add(m.segment(p), gt)
-    out = c.summary()
-    if others:
-        out["by_threshold"] = {f"{t:g}": {k: ct.summary()[k] for k in ("iou", "precision", "recall", "false_alarms")}
-                               for t, (_, ct) in others.items()}
-    return out
+    for folder in folders.values():
+        fb = source_focal_baseline(folder) or source_focal_baseline(data_dir)
+        for ip, mp in progress(find_pairs(folder, stems), f"evaluating flap U-Net on {folder.name}"):
+            img, gt = read_image(ip), read_mask(mp)
+            d = read_disparity(folder, ip.stem) if model.min_relief > 0 else None
+            p = model.predict(img)
+            c.add(model.segment(p, d, fb), gt)
+            for m, ct in others.values():
+                ct.add(m.segment(p, d, fb), gt)
+    return _with_thresholds(c.summary(), others)
 
 
 def add_arguments(parser) -> None:
@@ -126,6 +172,9 @@ def add_arguments(parser) -> None:
     src.add_argument("--data", metavar="DIR", help="a folder DIR/images/* + DIR/masks/*")
     src.add_argument("--scenes", type=int, default=None, help="rendered held-out scenes (default 200)")
     parser.add_argument("--seed", type=int, default=9001, help="first scene seed (default 9001, held out)")
+    parser.add_argument("--flap-free", type=int, default=0, metavar="N",
+                        help="also N rendered scenes without a flap (any detection there is a false alarm)")
+    parser.add_argument("--flap-free-seed", type=int, default=9201, help="their first seed (default 9201, held out)")
     parser.add_argument("--model", default=str(DEFAULT_MODEL_PATH))
     parser.add_argument("--threshold", type=float, default=None, help="override the model's threshold (0.8)")
     parser.add_argument("--compare-thresholds", default="0.5,0.9",
@@ -152,8 +201,9 @@ def run(args) -> int:
         source = {"data": str(args.data)}
     else:
         n = 200 if args.scenes is None else args.scenes
-        summary = evaluate_scenes(model, n, args.seed, cache=args.cache, other_thresholds=others)
-        source = {"scenes": n, "seed": args.seed}
+        summary = evaluate_scenes(model, n, args.seed, cache=args.cache, other_thresholds=others,
+                                  flap_free=args.flap_free, flap_free_seed=args.flap_free_seed)
+        source = {"scenes": n, "seed": args.seed, "flap_free": args.flap_free, "flap_free_seed": args.flap_free_seed}
     if args.card:
         if args.data:
             raise ValueError("--card reports held-out rendered scenes: use it with --scenes, not --data")
