@@ -268,10 +268,14 @@ def instrument_parts(T_cam_base: np.ndarray, q: np.ndarray, jaw: float = OPEN_JA
     """The instrument at joints ``q`` as convex pieces (each an N×3 point set, left camera frame, m):
     the shaft cut into ``piece``-long cylinders, the housing, the clevis and the two jaws."""
     F = [T_cam_base @ T for T in PSMKinematics().chain.frames(np.asarray(q, dtype=float))]
-    parts = []
     z_end = _D4 - 0.008
-    for z0 in np.arange(z_end - SHAFT_LENGTH, z_end, piece):
-        parts.append(_cylinder_points(F[2], SHAFT_RADIUS, z0, min(z0 + piece, z_end)))
+    cuts = np.append(np.arange(z_end - SHAFT_LENGTH, z_end, piece), z_end)
+    a = np.linspace(0.0, 2 * np.pi, 20, endpoint=False)
+    ring = np.stack([SHAFT_RADIUS * np.cos(a), SHAFT_RADIUS * np.sin(a)], axis=1)
+    rings = np.concatenate([np.broadcast_to(ring, (len(cuts), 20, 2)),
+                            np.broadcast_to(cuts[:, None, None], (len(cuts), 20, 1))], axis=2)
+    rings = rings @ F[2][:3, :3].T + F[2][:3, 3]                      # (cuts, 20, 3), camera frame
+    parts = [np.concatenate([rings[k], rings[k + 1]]) for k in range(len(cuts) - 1)]
     parts.append(_cylinder_points(F[3], SHAFT_RADIUS, -0.008, 0.0))
     rot_y90 = np.array([[0.0, 0.0, 1.0, 0.0], [0.0, 1.0, 0.0, 0.0], [-1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
     T_clevis = F[4].copy()
@@ -353,7 +357,7 @@ def _reach_check(arm: ArmModel, goals: ToolGoals, T_base_cam: np.ndarray, T_cam_
 
 
 def predict_arm(arm: ArmModel, plan, camera: StereoCameraModel, flap_after: np.ndarray | None = None,
-                samples: int = 9) -> ArmPrediction:
+                samples: int = 6) -> ArmPrediction:
     """The end of ``plan`` (a :class:`~core.planning.retraction.RetractionPlan`) done by ``arm``,
     predicted from kinematics and camera model alone (see module docstring)."""
     T_base_cam = arm.T_base_cam

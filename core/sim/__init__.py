@@ -1,9 +1,12 @@
 """The simulator (pybullet, DIRECT mode) — the embedded default behind the robot protocol.
 
 * :mod:`core.sim.scenes` — frozen, JSON-backed :class:`SceneSpec` (``scenes/<name>.json``): the
-  gesture kind (``task``), the rig's robots, its objects (a flap, or a thread on tissue), the
-  calibration error model; ``sample_flap_scene(rng)`` for training the flap U-Net.
-* :mod:`core.sim.textures` — procedural tissue and laparoscopic textures from a seed.
+  gesture kind (``task``), the rig's robots (two PSMs on the retraction rig), its objects (a flap,
+  none, or a thread on tissue), the calibration error model, the checkerboard background;
+  ``sample_flap_scene(rng)`` for training the flap U-Net, ``sample_retraction_scene(rng)`` for the
+  retraction benchmark.
+* :mod:`core.sim.textures` — procedural tissue and laparoscopic textures from a seed, paper 003's
+  green checkerboard and its ground truth.
 * :mod:`core.sim.bodies` — pure data: ``BodyVisual``, ``WorldState``, the hinged-flap geometry,
   the thread and tissue visuals, the PSM/ECM visuals, ``rest_state(spec)``.
 * :mod:`core.sim.render` — ``StereoRenderer``: its own client; renders a spec or a snapshot
@@ -12,7 +15,7 @@
 * :mod:`core.sim.arms` — ``SimPSM``/``SimECM``: DH-built arms behind ``core.robots.base.Robot``,
   velocity-limited, clamped, with the hand-eye error model.
 * :mod:`core.sim.world` — ``World``: physics stepping at 5 ms, the flap or the thread as a
-  physical body, ``world.robots`` by name.
+  physical body, ``world.robots`` by name (``psm1``, ``psm2``, ``ecm``).
 * Thread grasping (paper 002): :mod:`core.sim.thread_body` (tissue height field, the thread as a
   chain of links), :mod:`core.sim.grasp` (the jaws hold a link they enclose),
   :mod:`core.sim.thread_scenes` (seeded scene sampler, the six scene files),

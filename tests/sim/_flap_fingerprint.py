@@ -1,9 +1,23 @@
 """Fingerprints of the retraction (flap) scenes: rest renders of the three scene files, and a
 World of flap-left seed 0 driven through a short scripted motion (poses and renders hashed).
 
-``python -m tests.sim._flap_fingerprint OUT.json`` records them; ``test_flap_scenes_unchanged``
-compares against ``tests/sim/data/flap_fingerprint.json``, recorded with the code before thread
-scenes existed (commit 35f2b86), so the retraction figures stay valid bit for bit.
+``python -m tests.sim._flap_fingerprint OUT.json`` records them (``ASSENT_RENDERER=egl`` / ``tiny``);
+``test_flap_scenes_render_and_step_bit_for_bit_as_before_thread_scenes`` compares against
+``tests/sim/data/flap_fingerprint.json``.
+
+History of the recording:
+
+* commit 35f2b86 (before thread scenes existed): everything.
+* issue 16 (two PSMs): the rest renders ("rest") still hash as recorded at 35f2b86, on both
+  backends — the second PSM is parked outside the view. The World part ("world_*") was recorded
+  again, deliberately: (1) the rig has psm2, whose joint motors Bullet solves in the same
+  multibody solver pass as psm1's and the flap's contacts; the pass stops on the pooled residual,
+  so once the tool touches the flap its contacts settle differently by ~1 µm (measured: flap poses
+  1.5 µm, psm1 joints 7e-13 rad apart after 30 steps of the scripted motion, identical before
+  contact); (2) the PSMs' wrist-yaw link now has its inertia in the flap worlds too (q6 moves: the
+  open jaws spread across the push); (3) with more bodies in the scene the EGL renderer resolves the
+  coincident end walls of neighbouring flap segments differently (159 pixels of "world_t0" change
+  colour, its depth and segmentation are unchanged; the tiny renderer's is unchanged).
 """
 
 from __future__ import annotations

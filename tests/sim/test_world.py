@@ -345,9 +345,10 @@ def test_hand_eye_estimate_differs_from_truth_by_the_documented_error():
 
 
 def test_flap_scenes_render_and_step_bit_for_bit_as_before_thread_scenes():
-    """The retraction figures stand on these worlds: rest renders of the three scene files and
-    flap-left seed 0 after a scripted motion hash exactly as recorded with the code before the
-    scene format grew rigs and threads (tests/sim/_flap_fingerprint.py, commit 35f2b86)."""
+    """The retraction figures stand on these worlds: rest renders of the three scene files (as
+    recorded with the code of commit 35f2b86, before rigs, threads and the second PSM) and flap-left
+    seed 0 after a scripted motion (recorded again for the two-PSM rig, issue 16: see
+    tests/sim/_flap_fingerprint.py) hash exactly as recorded."""
     import json
     from pathlib import Path
 

@@ -218,3 +218,35 @@ def test_confusion_figures_by_hand():
     assert c.summary()["false_alarms"] == 1 and c.summary()["missed_flaps"] == 1
     with pytest.raises(ValueError, match="differ in shape"):
         c.add(pred[:5], gt)
+
+
+def test_the_relief_rule_drops_a_region_level_with_a_tilted_background_and_keeps_a_flap_on_it():
+    """Issue 16: a flap is tissue lying on the background. A candidate region level with the
+    (tilted) background is set aside with the reason; one standing 8 mm out of it is kept; without
+    a disparity the rule cannot apply and only the area rule runs."""
+    h, w = 120, 160
+    v, u = np.mgrid[0:h, 0:w].astype(float)
+    fb = 863.0 * 0.005
+    d = 0.02 * u - 0.03 * v + 36.0                           # a tilted background plane (px)
+    Z = fb / d
+    flap = u < 50
+    d = np.where(flap, fb / (Z - 0.008), d)                   # the flap 8 mm nearer the camera
+    p = np.zeros((h, w), np.float32)
+    p[:, :50] = 0.95
+    p[:, 110:] = 0.95                                         # a 'flap' the network sees on bare background
+    m = model(min_area=0.01, min_relief=0.0025)
+    mask, dropped = m.regions(p, d, fb)
+    assert mask[:, :50].all() and not mask[:, 50:].any()
+    assert len(dropped) == 1 and abs(dropped[0]["relief_m"]) < 0.5e-3 and "less than 2.5 mm" in dropped[0]["why"]
+    assert m.segment(p).sum() == (p >= 0.8).sum()             # no disparity: the area rule only
+    with pytest.raises(ValueError, match="min_relief"):
+        model(min_relief=-0.001)
+
+
+def test_a_model_keeps_its_rule_in_its_metadata(tmp_path):
+    path = tmp_path / "m.pt"
+    save_unet(constant_net(0.0), path, metadata={"input_size": [64, 64], "stereo": asdict(StereoConfig()),
+                                                  "threshold": 0.8, "min_area": 0.02, "min_relief": 0.0025})
+    m = FlapModel.load(path)
+    assert (m.min_area, m.min_relief) == (0.02, 0.0025)
+    assert FlapModel.load(path, min_relief=0.0).min_relief == 0.0
