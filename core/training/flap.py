@@ -39,8 +39,14 @@ from core.perception.unet import UNet, save_unet
 from core.training import flap_data
 
 
-def dice_loss(p: torch.Tensor, y: torch.Tensor, eps: float = 1.0) -> torch.Tensor:
-    """Soft Dice loss 1 − (2·Σpy + ε)/(Σp + Σy + ε), per image, averaged over the batch."""
+def dice_loss(p: torch.Tensor, y: torch.Tensor, eps: float = 1.0, pooled: bool = False) -> torch.Tensor:
+    """Soft Dice loss 1 − (2·Σpy + ε)/(Σp + Σy + ε) (paper 003 §II-D, [36]): per image, averaged over
+    the batch; ``pooled``: the sums taken over the whole batch. On an image without a flap the
+    per-image loss is 1 − ε/(Σp + ε), near 1 for any prediction at all, so a set with many flap-free
+    images pulls the network toward predicting nothing anywhere; pooled over the batch, a flap-free
+    image's false positives weigh as pixels, like the flap images' own."""
+    if pooled:
+        return 1 - (2 * (p * y).sum() + eps) / (p.sum() + y.sum() + eps)
     dims = tuple(range(1, p.ndim))
     return (1 - (2 * (p * y).sum(dims) + eps) / (p.sum(dims) + y.sum(dims) + eps)).mean()
 
@@ -76,8 +82,9 @@ def _iou(net: UNet, x: torch.Tensor, y: torch.Tensor, threshold: float) -> float
 
 def train_unet(X: np.ndarray, Y: np.ndarray, *, epochs: int, seed: int, base: int = 8,
                batch_size: int = 30, lr: float = 1e-3, augment: bool = True,
-               threshold: float = PAPER_THRESHOLD) -> tuple[UNet, list[dict]]:
-    """Dice loss + Adam on images N×h×w×3 uint8 and masks N×h×w in [0, 1]. Returns (net, history)."""
+               threshold: float = PAPER_THRESHOLD, pooled_dice: bool = False) -> tuple[UNet, list[dict]]:
+    """Dice loss (per image, or ``pooled_dice`` over the batch) + Adam on images N×h×w×3 uint8 and
+    masks N×h×w in [0, 1]. Returns (net, history)."""
     if len(X) != len(Y) or len(X) < 2:
         raise ValueError(f"need at least 2 images with one mask each, got {len(X)} images, {len(Y)} masks")
     if epochs < 1 or batch_size < 1:
@@ -106,7 +113,7 @@ def train_unet(X: np.ndarray, Y: np.ndarray, *, epochs: int, seed: int, base: in
             if augment:
                 xb, yb = _augment(xb, yb, gen)
             opt.zero_grad()
-            loss = dice_loss(torch.sigmoid(net(xb)), yb)
+            loss = dice_loss(torch.sigmoid(net(xb)), yb, pooled=pooled_dice)
             loss.backward()
             opt.step()
             sched.step()
@@ -143,6 +150,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--input", default="64x64", help="network input W×H, multiples of 32 (default 64x64, as paper 003)")
     parser.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     parser.add_argument("--no-augment", action="store_true")
+    parser.add_argument("--dice", choices=("image", "batch"), default=None,
+                        help="Dice loss per image or pooled over the batch (default: image for rendered scenes, as "
+                             "the first shipped model; batch with --data)")
     parser.add_argument("--min-area", type=float, default=0.005,
                         help="smallest flap region kept, fraction of the image (default 0.005)")
     parser.add_argument("--min-relief", type=float, default=0.0,
@@ -151,7 +161,8 @@ def add_arguments(parser) -> None:
                         help="with --data: validation recordings, a count or comma-separated names (default: a fifth)")
     parser.add_argument("--test-recordings", default="0",
                         help="with --data: recordings held out for the final figures, a count or names (default 0)")
-    parser.add_argument("--patience", type=int, default=25, help="with --data: epochs without a better validation score")
+    parser.add_argument("--patience", type=int, default=25,
+                        help="with --data: stop after this many epochs without a better validation score")
     parser.add_argument("--out", default=None, help="weights (default models/flap_unet.pt; required with --data)")
     parser.add_argument("--card", default=None, help="model card path (default: --out with .md)")
     parser.add_argument("--no-card", action="store_true", help="write no card and skip the held-out evaluation")
@@ -195,10 +206,12 @@ def run(args) -> int:
     if args.flap_free:
         flap_data.render_folder(folder, free, stereo, flap_free=True)
         stems += flap_data.seed_stems(free, flap_free=True)
-        data_desc += f", and {args.flap_free} flap-free scenes, seeds {free.start}…{free.stop - 1} (the same generator, no flap)"
+        data_desc += (f", and {args.flap_free} flap-free scenes, seeds {free.start}…{free.stop - 1} "
+                      "(the same generator, no flap)")
     X, Y, stems = flap_data.load_folder(folder, input_size, stems)
+    pooled = args.dice == "batch"
     net, history = train_unet(X, Y, epochs=epochs, seed=args.seed, base=args.base,
-                              batch_size=args.batch_size, lr=args.lr, augment=not args.no_augment)
+                              batch_size=args.batch_size, lr=args.lr, augment=not args.no_augment, pooled_dice=pooled)
     train_s = time.perf_counter() - t0
     meta = {"input_size": list(input_size), "stereo": asdict(stereo), "threshold": PAPER_THRESHOLD,
             "min_area": args.min_area, "min_relief": args.min_relief, "data": data_desc, "n_images": len(stems),
@@ -206,7 +219,7 @@ def run(args) -> int:
             "train_seeds": [seeds.start, free.stop],
             "train": {"epochs": epochs, "batch_size": args.batch_size, "lr": args.lr, "seed": args.seed,
                       "augment": not args.no_augment, "base": args.base, "threads": args.threads,
-                      "wall_s": round(train_s, 1), "history": history},
+                      "dice": "batch" if pooled else "image", "wall_s": round(train_s, 1), "history": history},
             "command": _command()}
     out = Path(args.out or "models/flap_unet.pt")
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -251,7 +264,8 @@ def run_recordings(args, input_size: tuple[int, int]) -> int:
                                               _recordings_arg(args.test_recordings, 0), seed=args.seed)
     res = train_on_recordings(data, train_r, val_r, test_r, epochs=200 if args.epochs is None else args.epochs,
                               patience=args.patience, seed=args.seed, base=args.base, batch_size=args.batch_size,
-                              lr=args.lr, min_area=args.min_area, augment_on=not args.no_augment)
+                              lr=args.lr, min_area=args.min_area, augment_on=not args.no_augment,
+                              pooled_dice=args.dice != "image")
     train_s = time.perf_counter() - t0
     frames = {name: int(data.select(r).sum()) for name, r in (("train", train_r), ("validation", val_r),
                                                                  ("test", test_r))}
@@ -294,6 +308,8 @@ def recordings_card(weights: Path, meta: dict) -> str:
                      f"{'—' if m is None else str(m['false_alarms']) + ' / ' + str(m['frames_without_flap'])} |"
                      for name, key, m in (("validation", "validation", meta["validation"]),
                                           ("test (held out)", "test", meta["test"])))
+    augmentation = "rotation ±20°, flips, zoom 80–100 %, pasted instrument" if t["augment"] else "none"
+    paper_acc, paper_prec = f"{100 * PAPER_ACCURACY:.1f} %", f"{100 * PAPER_PRECISION:.1f} %"
     return f"""# Tissue-flap U-Net trained on recordings (`{weights.name}`)
 
 - **sha256**: `{sha256(weights)}`
@@ -301,15 +317,16 @@ def recordings_card(weights: Path, meta: dict) -> str:
 - **data**: {meta['data']}; {meta['n_images']} frames; recordings for training: {', '.join(r['train'])}
   ({r['frames']['train']} frames).
 - **recipe** (`core.training.flap_recipe`): split by recording; Dice loss, Adam (lr {t['lr']}, cosine), batch
-  {t['batch_size']}, augmentation {'rotation ±20°, flips, zoom 80–100 %, pasted instrument' if t['augment'] else 'none'};
+  {t['batch_size']}, augmentation {augmentation};
   threshold and early stopping (patience {t['patience']}) chosen on the validation recordings, flap-free
   frames scored as false alarms; best epoch {meta['best_epoch']} of {t['epochs_run']}, threshold {meta['threshold']:g},
-  regions under {meta['min_area'] * 100:.1f} % of the image dropped; {t['wall_s'] / 60:.1f} min on {t['threads']} thread(s).
+  regions under {meta['min_area'] * 100:.1f} % of the image dropped; {t['wall_s'] / 60:.1f} min on
+  {t['threads']} thread(s).
 
 | split | recordings | frames | pixel accuracy | precision | recall | IoU | false alarms / flap-free frames |
 |---|---|---|---|---|---|---|---|
 {rows}
-| paper 003 §II-D (K-fold validation) | — | — | {100 * PAPER_ACCURACY:.1f} % | {100 * PAPER_PRECISION:.1f} % | — | — | — |
+| paper 003 §II-D (K-fold validation) | — | — | {paper_acc} | {paper_prec} | — | — | — |
 
 ## Command
 
@@ -330,7 +347,8 @@ def write_card(weights: Path, card: Path | None, metrics: dict, eval_scenes: int
     if card.is_file():                       # a pre-registration written before scoring is kept as it was
         old = card.read_text()
         if "## Pre-registration" in old:
-            prereg = "## Pre-registration" + old.split("## Pre-registration", 1)[1].split("\n## ", 1)[0].rstrip() + "\n\n"
+            section = old.split("## Pre-registration", 1)[1].split("\n## ", 1)[0]
+            prereg = "## Pre-registration" + section.rstrip() + "\n\n"
     text = model_card(Path(weights), meta, metrics, eval_scenes, eval_seed, meta.get("command", "?"), eval_command)
     if prereg:
         text = text.replace("## Metrics", prereg + "## Metrics", 1)
@@ -366,9 +384,10 @@ def model_card(weights: Path, meta: dict, metrics: dict, eval_scenes: int, eval_
 
 ## Data
 
-- **training**: {meta['data']}; {meta['n_images']} images ({meta.get('n_flap_free', '?')} without a flap), every 10th kept aside as validation
+- **training**: {meta['data']}; {meta['n_images']} images ({meta.get('n_flap_free', '?')} without a flap),
+  every 10th kept aside as validation
   (the weights of the epoch with the best validation IoU at the threshold are kept).
-- **training recipe**: Dice loss, Adam (lr {t['lr']}, cosine decay to 5 %), batch {t['batch_size']}, {t['epochs']} epochs,
+- **training recipe**: Dice loss ({t.get('dice', 'image')}), Adam (lr {t['lr']}, cosine decay to 5 %), batch {t['batch_size']}, {t['epochs']} epochs,
   augmentation {'vertical flips + zoom 80–100 %' if t['augment'] else 'none'}, seed {t['seed']},
   torch threads {t['threads']}, {t['wall_s'] / 60:.1f} min wall time (with any rendering it had to do).
   Best validation IoU {best['val_iou']:.3f} at epoch {best['epoch']}.
@@ -401,5 +420,6 @@ Threshold check (same scenes; the shipped threshold is the paper's {meta['thresh
 {eval_command}
 ```
 
-Re-check: `assent eval flap --scenes {eval_scenes} --seed {eval_seed} --flap-free {free_n} --model {weights.as_posix()} --json OUT`.
+Re-check: `assent eval flap --scenes {eval_scenes} --seed {eval_seed} --flap-free {free_n} \\
+  --model {weights.as_posix()} --json OUT`.
 """

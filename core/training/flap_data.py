@@ -169,7 +169,8 @@ def render_folder(out_dir: str | Path, seeds: range, stereo: StereoConfig, flap_
                   "free-<seed:05d>.*: the same scene without its flap",
          "stereo": asdict(stereo), "focal_baseline_px_m": _scene_focal_baseline(),
          "generator": "core.sim.scenes.sample_flap_scene + core.sim.render.StereoRenderer"}, indent=2))
-    todo = [(s, n) for s, n in zip(seeds, seed_stems(seeds, flap_free)) if not (out_dir / "masks" / f"{n}.png").exists()]
+    todo = [(s, n) for s, n in zip(seeds, seed_stems(seeds, flap_free))
+            if not (out_dir / "masks" / f"{n}.png").exists()]
     for seed, name in progress(todo, f"rendering scenes into {out_dir}", total=len(todo)):
         frame = render_scene(seed, flap_free)
         d = compute_disparity(frame.left, frame.right, frame.camera, stereo)

@@ -83,7 +83,8 @@ def load_recordings(data_dir: str | Path, input_size: tuple[int, int]) -> Record
         for ip, mp in progress(find_pairs(folder), f"loading {name or folder.name}"):
             img, mask = read_image(ip), read_mask(mp)
             if img.shape[:2] != mask.shape:
-                raise ValueError(f"{ip} is {img.shape[1]}×{img.shape[0]} but its mask is {mask.shape[1]}×{mask.shape[0]}")
+                raise ValueError(f"{ip} is {img.shape[1]}×{img.shape[0]} but its mask is "
+                                 f"{mask.shape[1]}×{mask.shape[0]}")
             X.append(cv2.resize(img, input_size, interpolation=cv2.INTER_AREA))
             Y.append(cv2.resize(mask.astype(np.float32), input_size, interpolation=cv2.INTER_AREA))
             tool = read_mask(tools[ip.stem]) if ip.stem in tools else np.zeros(mask.shape, bool)
@@ -97,8 +98,9 @@ def load_recordings(data_dir: str | Path, input_size: tuple[int, int]) -> Record
 
 def split_recordings(data: Recordings, val: int | list[str], test: int | list[str] = 0,
                      seed: int = 1) -> tuple[list[str], list[str], list[str]]:
-    """(train, validation, test) recording names. Counts are drawn with ``seed`` so that the
-    validation and test sets each hold a recording without a flap when there is one to spare."""
+    """(train, validation, test) recording names. Counts are drawn with ``seed``: the validation
+    set first, then the test set, each given one recording without a flap when at least two are
+    left (so that training keeps one), the rest drawn from the recordings with a flap."""
     recs = data.recordings
     flap_free = {r for r in recs if not (data.Y[data.select([r])] > 0.5).any()}
 
@@ -113,18 +115,20 @@ def split_recordings(data: Recordings, val: int | list[str], test: int | list[st
             return []
         order = [pool[i] for i in rng.permutation(len(pool))]
         free = [r for r in order if r in flap_free]
-        picked = free[:1] if free and len(free) > 1 else []
-        picked += [r for r in order if r not in picked][:n - len(picked)]
+        picked = free[:1] if len(free) >= 2 else []
+        picked += [r for r in order if r not in flap_free][:n - len(picked)]
+        picked += [r for r in free if r not in picked][:n - len(picked)]
         return picked
 
     rng = np.random.default_rng(seed)
-    test_r = take(test, recs, rng)
-    rest = [r for r in recs if r not in test_r]
-    val_r = take(val, rest, rng)
-    train_r = [r for r in rest if r not in val_r]
+    val_r = take(val, recs, rng)
+    rest = [r for r in recs if r not in val_r]
+    test_r = take(test, rest, rng)
+    train_r = [r for r in rest if r not in test_r]
     if not val_r or not train_r:
-        raise ValueError(f"need at least one recording for training and one for validation; the data has {len(recs)} "
-                         f"({', '.join(recs[:6])}{'…' if len(recs) > 6 else ''}) and {len(test_r)} held out for testing")
+        shown = ", ".join(recs[:6]) + ("…" if len(recs) > 6 else "")
+        raise ValueError(f"need at least one recording for training and one for validation; the data has "
+                         f"{len(recs)} ({shown}) and {len(test_r)} held out for testing")
     return train_r, val_r, test_r
 
 
@@ -221,8 +225,9 @@ class RecipeResult:
 def train_on_recordings(data: Recordings, train: list[str], val: list[str], test: list[str] = (), *,
                         epochs: int = 200, patience: int = 25, seed: int = 1, base: int = 8, batch_size: int = 8,
                         lr: float = 1e-3, min_area: float = 0.005, rotate: float = 20.0, paste: float = 0.3,
-                        augment_on: bool = True) -> RecipeResult:
-    """The recipe of the module docstring. Dice loss, Adam (``lr``, cosine decay to 5 %)."""
+                        augment_on: bool = True, pooled_dice: bool = True) -> RecipeResult:
+    """The recipe of the module docstring. Dice loss (pooled over the batch: flap-free frames weigh
+    as pixels, see :func:`core.training.flap.dice_loss`), Adam (``lr``, cosine decay to 5 %)."""
     from core.training.flap import dice_loss
 
     if set(train) & set(val) or set(train) & set(test) or set(val) & set(test):
@@ -255,7 +260,7 @@ def train_on_recordings(data: Recordings, train: list[str], val: list[str], test
             if augment_on:
                 xb, yb = augment(xb, yb, gen, rotate=rotate, tool_x=tool_x, tool_m=tool_m, paste=paste)
             opt.zero_grad()
-            loss = dice_loss(torch.sigmoid(net(xb)), yb)
+            loss = dice_loss(torch.sigmoid(net(xb)), yb, pooled=pooled_dice)
             loss.backward()
             opt.step()
             sched.step()

@@ -82,3 +82,12 @@ def test_no_flap_in_view_is_reported(model):
     det = detect_flap(frame, model)
     assert isinstance(det, NothingDetected)
     assert det.message == "no tissue flap detected"
+
+
+def test_flap_free_held_out_scenes_give_no_flap(model):
+    """Issue 16: the first 10 of the card's held-out flap-free scenes (seeds 9201…), rendered afresh:
+    no detection on any (the card: the false-alarm rate over 100 of them)."""
+    card = card_metrics()
+    got = evaluate_scenes(model, 1, FIRST_SEED, flap_free=10, flap_free_seed=9201)
+    assert got["flap_free_scenes"] == 10 and got["flap_free_false_alarms"] == 0
+    assert card["flap_free_scenes"] >= 50 and card["flap_free_false_alarms"] <= card["flap_free_scenes"] / 50

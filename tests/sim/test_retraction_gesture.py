@@ -241,3 +241,24 @@ def test_threaded_perception_and_an_estop_while_awaiting_keep_the_outcome_throug
     finally:
         sup.close()
         pool.shutdown(wait=True)
+
+
+@pytest.mark.parametrize("scene", ["flap-none", "flap-out-of-view"])
+def test_no_flap_no_plan_no_motion(scene):
+    """Issue 16: a scene without a flap (or with the flap out of view) gives "no tissue flap
+    detected", no plan, no step, and neither PSM moves."""
+    from core.sim.scenes import load_scene, replace
+
+    spec = load_scene("flap-none") if scene == "flap-none" else replace(
+        load_scene("flap-right"), name=scene, flap=replace(load_scene("flap-right").flap, root_xy=(0.3, 0.0)))
+    sup = Supervisor.for_scene("retraction", spec, 5, config=CONFIG)
+    try:
+        q0 = {k: np.array(v) for k, v in sup.world.snapshot().joints.items()}
+        snap = run_session(sup, ScriptedSurgeon(), max_time=5.0)
+        assert snap.finished and snap.outcome == "nothing_detected"
+        assert snap.message == "no tissue flap detected"
+        assert snap.plan is None and snap.steps == () and sup.plan is None
+        for k, q in sup.world.snapshot().joints.items():
+            np.testing.assert_allclose(q, q0[k], atol=1e-6)
+    finally:
+        sup.close()

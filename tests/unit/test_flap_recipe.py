@@ -48,7 +48,7 @@ def test_the_split_keeps_recordings_whole_and_puts_a_flap_free_one_in_validation
     train, val, test = split_recordings(data, 2, 1, seed=3)
     assert not (set(train) & set(val)) and not (set(val) & set(test)) and not (set(train) & set(test))
     assert sorted(train + val + test) == data.recordings and len(val) == 2 and len(test) == 1
-    assert set(val) & {"rec1", "rec4"} or set(test) & {"rec1", "rec4"}
+    assert len(set(val) & {"rec1", "rec4"}) == 1 and len(set(train) & {"rec1", "rec4"}) == 1   # one each
     for r in data.recordings:                                     # no recording's frames on two sides
         assert sum(r in s for s in (train, val, test)) == 1
     assert split_recordings(data, ["rec2"], ["rec5"])[1:] == (["rec2"], ["rec5"])
@@ -56,6 +56,11 @@ def test_the_split_keeps_recordings_whole_and_puts_a_flap_free_one_in_validation
         split_recordings(data, ["rec9"])
     with pytest.raises(ValueError, match="at least one recording"):
         split_recordings(data, 6)
+    _write_recordings(tmp_path / "more", n=8, frames=1, free=(0, 3, 6))
+    more = load_recordings(tmp_path / "more", (64, 64))
+    train, val, test = split_recordings(more, 2, 2, seed=1)
+    for part in (train, val, test):                               # three flap-free: one for each part
+        assert len(set(part) & {"rec0", "rec3", "rec6"}) == 1
 
 
 def test_augmentations_move_the_depth_map_and_the_label_together_and_paste_the_instrument():

@@ -55,7 +55,7 @@ def test_bad_scenes_are_refused_with_the_reason():
         (dict(robots=["psm1", "ecm", "psm9"]), "robots"),
         (dict(tissue=None), "tissue"),
         (dict(flap=load_scene("flap-left").to_dict()["flap"]), "not both"),
-        (dict(task="suturing", thread=None), "needs a 'thread'"),
+        (dict(task="suturing", thread=None), "neither a 'flap' nor a 'thread'"),
         (dict(robots=["psm1", "psm2", "ecm"]), "'psm2' section"),
         (dict(task="retraction"), "flap"),
     ]

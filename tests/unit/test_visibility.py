@@ -57,8 +57,9 @@ def test_hsv_filter_counts_the_checkerboard_green_and_nothing_else():
     from core.sim.textures import CHECKER_GREEN
 
     greens = [tuple(int(c * s) for c in CHECKER_GREEN) for s in (0.5, 0.8, 1.0, 1.3)]
+    # flap, background, fat, metal, dark, vessel, grey-green
     others = [(224, 164, 142), (172, 62, 56), (225, 190, 110), (158, 160, 168), (40, 38, 43), (110, 20, 35),
-              (120, 140, 110)]                                   # flap, background, fat, metal, dark, vessel, grey-green
+              (120, 140, 110)]
     img = np.array([greens + others], dtype=np.uint8)
     got = hsv_green(img)[0]
     assert got[:len(greens)].all() and not got[len(greens):].any()
