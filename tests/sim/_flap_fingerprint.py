@@ -1,23 +1,32 @@
-"""Fingerprints of the retraction (flap) scenes: rest renders of the three scene files, and a
-World of flap-left seed 0 driven through a short scripted motion (poses and renders hashed).
+"""Fingerprints of the retraction (flap) scenes: rest renders of the three scene files and the
+World of flap-left seed 0 at rest (hashed, bit for bit), and that World after a short scripted
+motion (numbers, compared within tolerances).
 
 ``python -m tests.sim._flap_fingerprint OUT.json`` records them (``ASSENT_RENDERER=egl`` / ``tiny``);
-``test_flap_scenes_render_and_step_bit_for_bit_as_before_thread_scenes`` compares against
-``tests/sim/data/flap_fingerprint.json``.
+the test in test_world.py compares against ``tests/sim/data/flap_fingerprint.json``.
+
+Why the motion is not hashed: the same pybullet wheel steps to results that differ in the last
+bits on another CPU model (glibc picks its maths kernels per CPU; CI failed on exactly that), while
+a 1e-9 m nudge of the motion moves every pose by < 1e-8 m and flips no pixel of the segmentation —
+so poses within 1e-5 m, joints within 1e-5 and pixel counts per body within 0.1 % of the image
+still catch any change of the world's behaviour.
 
 History of the recording:
 
 * commit 35f2b86 (before thread scenes existed): everything.
 * issue 16 (two PSMs): the rest renders ("rest") still hash as recorded at 35f2b86, on both
   backends — the second PSM is parked outside the view. The World part ("world_*") was recorded
-  again, deliberately: (1) the rig has psm2, whose joint motors Bullet solves in the same
-  multibody solver pass as psm1's and the flap's contacts; the pass stops on the pooled residual,
-  so once the tool touches the flap its contacts settle differently by ~1 µm (measured: flap poses
-  1.5 µm, psm1 joints 7e-13 rad apart after 30 steps of the scripted motion, identical before
-  contact); (2) the PSMs' wrist-yaw link now has its inertia in the flap worlds too (q6 moves: the
-  open jaws spread across the push); (3) with more bodies in the scene the EGL renderer resolves the
-  coincident end walls of neighbouring flap segments differently (159 pixels of "world_t0" change
-  colour, its depth and segmentation are unchanged; the tiny renderer's is unchanged).
+  again, deliberately: (1) the rig has psm2 (new bodies and joints in the snapshot), whose joint
+  motors Bullet solves in the same multibody solver pass as psm1's and the flap's contacts; the
+  pass stops on the pooled residual, so once the tool touches the flap its contacts settle
+  differently by ~1 µm (measured: flap poses 1.5 µm, psm1 joints 7e-13 rad apart after 30 steps of
+  the scripted motion, identical before contact); (2) the PSMs' wrist-yaw link now has its inertia
+  in the flap worlds too (q6 moves: the open jaws spread across the push); (3) with more bodies in
+  the scene the EGL renderer resolves the coincident end walls of neighbouring flap segments
+  differently (159 pixels of "world_t0" change colour, its depth and segmentation are unchanged;
+  the tiny renderer's "world_t0" is unchanged). Against the 35f2b86 recording, after the motion:
+  psm1's q6 0.070 rad (2), the flap segments' pose entries ≤ 2e-4, ≤ 74 pixels per body; poses,
+  joints and pixel counts per body recorded for both backends in main's format (psm2's included).
 """
 
 from __future__ import annotations
@@ -61,10 +70,38 @@ def fingerprint() -> dict:
         w.psm.move_cp(T @ make_T(p=(0, 0, 0)), speed=0.04)
         w.step(120)
         s = w.snapshot()
-        out["world_poses"] = {k: _h(v) for k, v in sorted(s.link_poses.items())}
-        out["world_joints"] = {k: _h(v) for k, v in sorted(s.joints.items())}
-        out["world_t1"] = _frame(w.render())
+        out["world_poses"] = {k: np.asarray(v, float)[:3, :4].round(9).ravel().tolist()
+                              for k, v in sorted(s.link_poses.items())}
+        out["world_joints"] = {k: np.asarray(v, float).round(9).tolist() for k, v in sorted(s.joints.items())}
+        f = w.render()
+        ids, counts = np.unique(f.segmentation, return_counts=True)
+        out["world_t1_seg_counts"] = {str(i): int(c) for i, c in zip(ids, counts)}
+        out["world_t1_depth_mean"] = round(float(np.nanmean(f.depth)), 9)
     return out
+
+
+HASHED = ("rest", "backend", "world_t0")
+
+
+def compare(now: dict, recorded: dict) -> list[str]:
+    """Differences between two fingerprints beyond the tolerances above (empty when equal)."""
+    bad = [f"{k} differs" for k in HASHED if now.get(k) != recorded.get(k)]
+    for k in ("world_poses", "world_joints"):
+        if now[k].keys() != recorded[k].keys():
+            bad.append(f"{k}: bodies {sorted(now[k])} != {sorted(recorded[k])}")
+            continue
+        for name, v in now[k].items():
+            d = float(np.abs(np.subtract(v, recorded[k][name])).max())
+            if d > 1e-5:
+                bad.append(f"{k}[{name}] moved by {d:.2e}")
+    n = sum(recorded["world_t1_seg_counts"].values())
+    for i in set(now["world_t1_seg_counts"]) | set(recorded["world_t1_seg_counts"]):
+        d = abs(now["world_t1_seg_counts"].get(i, 0) - recorded["world_t1_seg_counts"].get(i, 0))
+        if d > 1e-3 * n:
+            bad.append(f"body {i} covers {d} pixels more or less after the motion")
+    if abs(now["world_t1_depth_mean"] - recorded["world_t1_depth_mean"]) > 1e-5:
+        bad.append("mean depth after the motion differs")
+    return bad
 
 
 if __name__ == "__main__":
