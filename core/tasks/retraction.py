@@ -496,15 +496,21 @@ class RetractExecutor:
 
 def visible_figures(m: dict) -> tuple[Figure, ...]:
     """The visible-background metrics (paper 003 Fig. 12) as the console shows them (%, pp): the
-    instrument counted (the paper's reading), then the HSV filter's where there is a checkerboard."""
+    instrument counted (the paper's reading: whatever covers the background hides it), the gain
+    with the tool excluded beside it, then the HSV filter's where there is a checkerboard."""
     out = []
     for part, name in (("whole", "whole image"), ("roi", "central ROI")):
         for when in ("before", "after"):
             k = f"visible_{when}_{part}"
             if k in m:
-                out.append(Figure(label=f"visible background, {name}, {when}", value=100.0 * m[k], unit="%"))
+                out.append(Figure(label=f"visible background, {name}, {when} (instrument counted)",
+                                  value=100.0 * m[k], unit="%"))
         if f"gain_{part}_pp" in m:
-            out.append(Figure(label=f"visible background gain, {name}", value=m[f"gain_{part}_pp"], unit="pp"))
+            out.append(Figure(label=f"visible background gain, {name} (instrument counted)",
+                              value=m[f"gain_{part}_pp"], unit="pp"))
+        if f"gain_{part}_pp_tool_excluded" in m:
+            out.append(Figure(label=f"visible background gain, {name}, tool excluded",
+                              value=m[f"gain_{part}_pp_tool_excluded"], unit="pp"))
     for part, name in (("whole", "whole image"), ("roi", "central ROI")):
         if f"hsv_gain_{part}_pp" in m:
             out.append(Figure(label=f"visible background gain, {name}, HSV filter on the image",

@@ -177,6 +177,10 @@ def add_arguments(parser) -> None:
     parser.add_argument("--flap-free-seed", type=int, default=9201, help="their first seed (default 9201, held out)")
     parser.add_argument("--model", default=str(DEFAULT_MODEL_PATH))
     parser.add_argument("--threshold", type=float, default=None, help="override the model's threshold (0.8)")
+    parser.add_argument("--min-area", type=float, default=None,
+                        help="override the model's smallest region kept (fraction of the image)")
+    parser.add_argument("--min-relief", type=float, default=None,
+                        help="override the model's relief rule (m above the background plane; 0: none)")
     parser.add_argument("--compare-thresholds", default="0.5,0.9",
                         help="also report IoU/precision/recall at these thresholds (comma-separated; '' for none)")
     parser.add_argument("--threads", type=int, default=2, help="torch CPU threads")
@@ -191,7 +195,7 @@ def run(args) -> int:
     import torch
 
     torch.set_num_threads(args.threads)
-    model = FlapModel.load(args.model, threshold=args.threshold)
+    model = FlapModel.load(args.model, threshold=args.threshold, min_area=args.min_area, min_relief=args.min_relief)
     try:
         others = tuple(float(t) for t in args.compare_thresholds.split(",") if t.strip())
     except ValueError:
@@ -216,7 +220,8 @@ def run(args) -> int:
                    "assent eval flap " + shlex.join(sys.argv[3:] if sys.argv[1:3] == ["eval", "flap"] else sys.argv[1:]))
         print(f"wrote {args.card}")
     by_threshold = summary.pop("by_threshold", {})
-    report("flap", summary, {"model": str(args.model), "threshold": model.threshold, **source,
+    report("flap", summary, {"model": str(args.model), "threshold": model.threshold, "min_area": model.min_area,
+                             "min_relief": model.min_relief, **source,
                              "by_threshold": by_threshold}, args.json)
     for t, m in by_threshold.items():
         print(f"  at threshold {t}: " + ", ".join(f"{k} {v:.4g}" for k, v in m.items()))

@@ -111,8 +111,9 @@ def test_on_the_right_flap_psm2_retracts_psm1_stays_parked_and_the_instrument_co
     assert m["gain_whole_pp"] <= m["gain_whole_pp_tool_excluded"] + 1e-9         # the tool only ever hides
     assert abs(m["predicted_visible_after_whole"] - m["visible_after_whole"]) < 0.05
     assert abs(m["predicted_visible_after_roi"] - m["visible_after_roi"]) < 0.05
-    labels = [f["label"] for f in snap.measurements]
-    assert "visible background gain, central ROI" in labels
+    shown = {f["label"]: f["value"] for f in snap.measurements}     # the console's measurements panel
+    assert shown["visible background gain, central ROI (instrument counted)"] == pytest.approx(m["gain_roi_pp"])
+    assert shown["visible background gain, central ROI, tool excluded"] == pytest.approx(m["gain_roi_pp_tool_excluded"])
 
 
 def tip(sup) -> np.ndarray:

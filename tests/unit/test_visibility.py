@@ -118,3 +118,29 @@ def test_bench_summary_reads_the_instrument_counted_gains_and_the_worst_scene():
     assert s["gain_whole_min_scenario"] == pytest.approx(15.0) and s["gain_roi_min_scenario"] == pytest.approx(20.0)
     assert s["gain_roi_min_scenario_tool_excluded"] == pytest.approx(29.0)
     assert s["arm_counts"] == "psm1 2, psm2 2" and per["b"]["done"] == 1
+
+
+def test_console_panel_shows_the_instrument_counted_reading_with_the_tool_excluded_beside():
+    """Issue 16: the console's visible-background figures are the paper's reading (the instrument
+    hides the background), the tool-excluded gain beside it, never in its place."""
+    from core.tasks.retraction import Visibility, metrics_dict, visible_figures
+
+    clear = np.ones((480, 640), bool)
+    before_bg = clear.copy()
+    before_bg[:, 160:480] = False                     # the flap over the centre
+    after_bg, after_no_tool = clear.copy(), clear.copy()
+    after_bg[:, 0:64] = False                         # flap pushed to the left border …
+    after_bg[120:360, 300:340] = False                # … and the instrument across the ROI
+    after_no_tool[:, 0:64] = False
+    before = Visibility(counted=visible_background(before_bg), tool_excluded=visible_background(before_bg))
+    after = Visibility(counted=visible_background(after_bg), tool_excluded=visible_background(after_no_tool))
+    shown = {f.label: f.value for f in visible_figures(metrics_dict(before, after))}
+    roi_hidden_by_tool = 40 / 320                     # the tool's 40 columns over the ROI's 320
+    assert shown["visible background gain, central ROI (instrument counted)"] == pytest.approx(
+        100 * (1 - roi_hidden_by_tool))
+    assert shown["visible background gain, central ROI, tool excluded"] == pytest.approx(100.0)
+    assert shown["visible background, central ROI, after (instrument counted)"] == pytest.approx(
+        100 * (1 - roi_hidden_by_tool))
+    whole_tool = 240 * 40 / (480 * 640)
+    assert shown["visible background gain, whole image (instrument counted)"] == pytest.approx(
+        100 * (0.5 - 0.1 - whole_tool))
