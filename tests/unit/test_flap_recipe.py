@@ -134,3 +134,18 @@ def test_train_flap_on_data_refuses_a_missing_out_and_a_bad_folder(tmp_path):
     with pytest.raises((ValueError, SystemExit), match="recording folders"):
         main(["train", "flap", "--data", str(tmp_path / "empty"), "--out", str(tmp_path / "m.pt"), "--epochs", "1"])
     assert not (tmp_path / "m.pt").exists()
+
+
+def test_train_flap_on_data_refuses_a_frame_without_mask_and_an_unknown_recording(tmp_path):
+    """Bad input is named, and nothing is written: a frame whose mask is missing, a held-out
+    recording that is not in the data."""
+    from server.cli import main
+
+    data, out = tmp_path / "d", tmp_path / "out" / "m.pt"
+    _write_recordings(data, n=4)
+    with pytest.raises(ValueError, match="rec9"):
+        main(["train", "flap", "--data", str(data), "--out", str(out), "--epochs", "1", "--test-recordings", "rec9"])
+    (data / "rec2" / "masks" / "001.png").unlink()
+    with pytest.raises(ValueError, match="no mask"):
+        main(["train", "flap", "--data", str(data), "--out", str(out), "--epochs", "1"])
+    assert not out.parent.exists()
