@@ -106,6 +106,10 @@ def split_recordings(data: Recordings, val: int | list[str], test: int | list[st
 
     def take(spec, pool: list[str], rng) -> list[str]:
         if isinstance(spec, (list, tuple)):
+            taken = [r for r in spec if r in recs and r not in pool]
+            if taken:
+                raise ValueError(f"recording(s) {taken} already drawn for validation (seed {seed}): name the "
+                                 "validation recordings too, or hold out others")
             bad = [r for r in spec if r not in pool]
             if bad:
                 raise ValueError(f"recording(s) {bad} not in {data_dir_hint(pool)}")

@@ -54,6 +54,8 @@ def test_the_split_keeps_recordings_whole_and_puts_a_flap_free_one_in_validation
     assert split_recordings(data, ["rec2"], ["rec5"])[1:] == (["rec2"], ["rec5"])
     with pytest.raises(ValueError, match="rec9"):
         split_recordings(data, ["rec9"])
+    with pytest.raises(ValueError, match=r"\['rec2'\] already drawn for validation"):
+        split_recordings(data, ["rec2"], ["rec2", "rec5"])
     with pytest.raises(ValueError, match="at least one recording"):
         split_recordings(data, 6)
     _write_recordings(tmp_path / "more", n=8, frames=1, free=(0, 3, 6))
