@@ -195,7 +195,8 @@ def run(args) -> int:
     import torch
 
     torch.set_num_threads(args.threads)
-    model = FlapModel.load(args.model, threshold=args.threshold, min_area=args.min_area, min_relief=args.min_relief)
+    model = FlapModel.load(args.model, threshold=args.threshold, min_area=args.min_area,
+                           min_relief=args.min_relief)
     try:
         others = tuple(float(t) for t in args.compare_thresholds.split(",") if t.strip())
     except ValueError:
