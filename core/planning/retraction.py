@@ -23,9 +23,15 @@ Approach, Alg. 1 lines 7–13 and the list after Fig. 8:
   that it avoids contact with the tissue";
 - the tool is aligned with the camera's z axis (instruments "approach the surgical area following
   the direction of the endoscopic view"), opens its jaws, and descends along z to the background
-  depth Z_CB ("Z = getQuote(CB)"), keeping X, Y. ``background_clearance`` (default 1 mm) keeps the
+  depth ("Z = getQuote(CB)"), keeping X, Y. ``background_clearance`` (default 1 mm) keeps the
   tool's end that much above the estimated background (at Z ≈ 0.1 m one pixel of disparity is
   ≈ 2.3 mm): a tool commanded into the background would press on it instead of pushing the flap.
+  The background's depth is read where the tool is, not at CB: the background's disparity is
+  fitted as a plane in the image (:func:`core.perception.background.background_plane`; a plane's
+  disparity is affine in u, v) and evaluated below the approach point and below the final
+  position. With the camera looking square at the background (paper 003's bench) this is Z_CB
+  everywhere; with a tilted view the depth at CB can lie millimetres below the background under
+  the tool, and the tool would be sent into it. Without a usable fit, Z_CB.
 
 Retraction direction (our decision where the paper is ambiguous): the tool starts on the
 background side just past the flap border (between GP and CB) at background depth and moves along
@@ -35,14 +41,21 @@ tissue towards the border of the image". The motion stays in the plane Z = Z_con
 X–Y plane, Alg. 1 line 15 ``moveAlong(slope)``), where a straight 3D line images as the straight
 pixel line of the same direction. The final position is where that line meets the image bounds
 cropped by ``crop`` (5 % of the width/height on every side, §II "the boundaries correspond to the
-full-size image cropped by 5 %"), projected at the tool's depth — less ``calibration_margin``
+full-size image cropped by 5 %"), projected at the background's depth there — less ``calibration_margin``
 (3 mm at the tool's depth, ≈ 26 px at 0.1 m): the robot moves through an *estimated* hand-eye
 transform, and the tool must stay inside the cropped bounds even where the estimate is off. (Alg. 1 line 14's
 ``toolVisible() ∨ commandPressed()`` reads as a garbled ∧: the motion runs while the pedal is held
-and the tool is inside the bounds.)
+and the tool is inside the bounds.) The line runs from the contact point to the final position,
+both at the background's depth less the clearance: in the camera's X–Y plane when the background
+faces the camera, along the background when it is tilted.
 
 No flap pixels → :class:`NoPlan` with "no tissue flap detected" (Alg. 1 line 1). A plan is a frozen
 :class:`RetractionPlan` whose ``digest`` hashes its numbers: an acknowledgement must name it.
+
+Which arm (issue 16): on a rig with two PSMs :func:`with_arm` adds the choice of
+:func:`core.planning.retraction_arms.choose_arm` — the arm whose instrument, projected at the
+planned final pose, leaves the most background and ROI visible — to the plan (``arm``,
+``arm_choice``, in the digest and the view).
 """
 
 from __future__ import annotations
@@ -54,6 +67,7 @@ import numpy as np
 
 from core.geometry.camera import StereoCameraModel
 from core.geometry.se3 import make_T
+from core.perception.background import background_plane, plane_disparity
 
 NO_FLAP_MESSAGE = "no tissue flap detected"
 
@@ -121,7 +135,7 @@ class RetractionPlan:
     p_CT, p_CB, p_GP: 3D points (m); Z_CT, Z_CB, Z_GP: depths Z = f·b/d (m);
     T_cam_approach: 4×4 tool pose above the flap (Z = 0.9·Z_CT), tool z along camera z;
     T_cam_contact: the same X, Y at background depth (less the clearance);
-    direction_cam: unit retraction direction (CB → CT, in the camera X–Y plane);
+    direction_cam: unit retraction direction (CB → CT in the image; contact point → final position);
     T_cam_final: where the tool stops: the line's exit from the cropped image bounds;
     bounds_px: (u_min, v_min, u_max, v_max) of the cropped image; margin_px: the calibration margin
     in pixels at the tool's depth (the line ends that far inside bounds_px); digest: hash of all the numbers.
@@ -146,6 +160,7 @@ class RetractionPlan:
     T_cam_final: np.ndarray
     bounds_px: np.ndarray
     margin_px: float = 0.0
+    arm_choice: object | None = None     # core.planning.retraction_arms.ArmChoice (None: the main robot)
     digest: str = field(default="")
 
     def __post_init__(self) -> None:
@@ -166,7 +181,14 @@ class RetractionPlan:
         h.update(np.round(np.array([self.Z_CT, self.Z_CB, self.Z_GP, self.margin_px]), 9).tobytes())
         h.update(np.packbits(self.flap_mask).tobytes())
         h.update(repr(sorted(self.camera.to_dict().items())).encode())
+        if self.arm_choice is not None:
+            h.update(repr(self.arm_choice.to_dict()).encode())
         return h.hexdigest()[:16]
+
+    @property
+    def arm(self) -> str | None:
+        """The PSM that retracts (None: the gesture's main robot; the plan was made without a choice)."""
+        return None if self.arm_choice is None else self.arm_choice.arm
 
     @property
     def retraction_length(self) -> float:
@@ -188,6 +210,8 @@ class RetractionPlan:
             "T_cam_approach": lst(self.T_cam_approach), "T_cam_contact": lst(self.T_cam_contact),
             "T_cam_final": lst(self.T_cam_final), "direction_cam": lst(self.direction_cam),
             "flap_fraction": round(float(self.flap_mask.mean()), 6),
+            "arm": self.arm,
+            "arm_choice": None if self.arm_choice is None else self.arm_choice.to_dict(),
             "display": {
                 "depth_CT_mm": round(self.Z_CT * 1e3, 1),
                 "depth_CB_mm": round(self.Z_CB * 1e3, 1),
@@ -213,6 +237,30 @@ class RetractionPlan:
         labels = {"depth_CT_mm": "depth CT", "depth_CB_mm": "depth CB", "depth_GP_mm": "depth GP",
                   "approach_depth_mm": "approach depth", "approach_above_flap_mm": "approach above flap",
                   "descent_mm": "descent", "retraction_length_mm": "retraction length", "GP_to_CB_mm": "GP → CB"}
+        figures = [Figure(label=labels[k], value=v, unit="mm") for k, v in d.items()]
+        arm_prims = []
+        if self.arm_choice is not None:
+            c = self.arm_choice
+            for p in c.predictions:
+                mark = " (chosen)" if p.arm == c.arm else ""
+                if p.reachable:
+                    figures += [
+                        Figure(label=f"predicted visible background at the end, whole image, {p.arm}{mark}",
+                               value=100 * p.visible_whole, unit="%"),
+                        Figure(label=f"predicted visible background at the end, central ROI, {p.arm}{mark}",
+                               value=100 * p.visible_roi, unit="%"),
+                        Figure(label=f"predicted instrument cover of the ROI, {p.arm}{mark}",
+                               value=100 * p.tool_roi_fraction, unit="%")]
+                else:
+                    figures.append(Figure(label=f"{p.arm} cannot reach the plan: {p.reason}", value=None))
+            figures.append(Figure(label=f"arm: {c.arm} — {c.reason}", value=None))
+            chosen = c.prediction()
+            arm_prims.append(Mask(id="tool_final", label=f"{c.arm} at the end (predicted)", array=chosen.tool_mask,
+                                  color_rgba=(200, 200, 210, 120)))
+            for p in c.predictions:
+                if p.arm != c.arm and p.reachable:
+                    arm_prims.append(Mask(id=f"tool_final_{p.arm}", label=f"{p.arm} at the end, not chosen (predicted)",
+                                          array=p.tool_mask, color_rgba=(255, 140, 60, 60)))
         return PlanView(primitives=(
             Mask(id="flap_mask", label="flap mask", array=self.flap_mask, color_rgba=(80, 200, 255, 110)),
             Polyline(id="bounds", label="bounds −5 %", uv=[[u0, v0], [u1, v0], [u1, v1], [u0, v1]], closed=True,
@@ -229,7 +277,8 @@ class RetractionPlan:
                   marker="ring"),
             Point(id="final", label="final", uv=self.final_px, xyz_cam=p_final, color=(230, 120, 255),
                   marker="diamond"),
-        ), figures=tuple(Figure(label=labels[k], value=v, unit="mm") for k, v in d.items()))
+            *arm_prims,
+        ), figures=tuple(figures))
 
 
 def _check_mask(mask: np.ndarray) -> np.ndarray:
@@ -358,7 +407,18 @@ def plan_retraction(mask: np.ndarray, disparity: np.ndarray, camera: StereoCamer
     if not all(np.isfinite(x) and x > 0 for x in (d_CT, d_GP, d_CB)):
         return NoPlan(message="no valid disparity on the flap or the background: cannot place the tool in 3D")
     Z_CT, Z_GP, Z_CB = (float(camera.depth_from_disparity(d)) for d in (d_CT, d_GP, d_CB))
-    Z_contact = Z_CB - cfg.background_clearance
+    approach_px = GP + cfg.approach_fraction * (CB - GP)
+    plane = background_plane(disparity, background)
+
+    def background_depth(uv: np.ndarray) -> float:
+        """The background's depth (m) below pixel ``uv``: the fitted plane, else Z_CB."""
+        if plane is not None:
+            d = float(plane_disparity(plane, uv)[0])
+            if np.isfinite(d) and d > 0:
+                return float(camera.depth_from_disparity(d))
+        return Z_CB
+
+    Z_contact = background_depth(approach_px) - cfg.background_clearance
     Z_approach = cfg.approach_depth_factor * Z_CT
     if not Z_approach < Z_contact:
         return NoPlan(message=f"the flap (Z_CT = {Z_CT * 1e3:.1f} mm) is not in front of the background "
@@ -367,7 +427,6 @@ def plan_retraction(mask: np.ndarray, disparity: np.ndarray, camera: StereoCamer
     bounds = crop_bounds(camera, cfg.crop)
     margin_px = cfg.calibration_margin * camera.fx / Z_contact
     limit = bounds + np.array([margin_px, margin_px, -margin_px, -margin_px])
-    approach_px = GP + cfg.approach_fraction * (CB - GP)
     if limit[0] >= limit[2] or limit[1] >= limit[3] or not in_bounds(approach_px, limit)[0]:
         return NoPlan(message="the approach point lies outside the image bounds cropped by "
                               f"{cfg.crop * 100:.0f} %")
@@ -376,13 +435,14 @@ def plan_retraction(mask: np.ndarray, disparity: np.ndarray, camera: StereoCamer
     final_px = approach_px + _exit_distance(approach_px, du, limit) * du
 
     p_contact = camera.backproject(approach_px, Z_contact)[0]
-    p_final = camera.backproject(final_px, Z_contact)[0]
+    p_final = camera.backproject(final_px, background_depth(final_px) - cfg.background_clearance)[0]
     p_approach = np.array([p_contact[0], p_contact[1], Z_approach])
-    direction = np.array([du[0] / camera.fx, du[1] / camera.fy, 0.0])
+    direction = p_final - p_contact
     direction /= np.linalg.norm(direction)
-    # tool frame: z along the camera's z (the view direction), x along the retraction direction
+    # tool frame: z along the camera's z (the view direction), x along the retraction direction's
+    # image-plane part (the open jaws then spread across the push, along y)
     z_t = np.array([0.0, 0.0, 1.0])
-    x_t = direction
+    x_t = np.array([direction[0], direction[1], 0.0]) / np.linalg.norm(direction[:2])
     R = np.column_stack([x_t, np.cross(z_t, x_t), z_t])
     return RetractionPlan(
         flap_mask=mask, camera=camera, CT=CT, CB=CB, GP=GP, approach_px=approach_px, final_px=final_px,
@@ -391,3 +451,17 @@ def plan_retraction(mask: np.ndarray, disparity: np.ndarray, camera: StereoCamer
         p_GP=camera.backproject(GP, Z_GP)[0],
         T_cam_approach=make_T(R, p_approach), T_cam_contact=make_T(R, p_contact), direction_cam=direction,
         T_cam_final=make_T(R, p_final), bounds_px=bounds, margin_px=margin_px)
+
+
+def with_arm(plan: RetractionPlan, arms, cfg_tie: float = 0.005) -> RetractionPlan | NoPlan:
+    """``plan`` with the arm that leaves the most background visible at its end
+    (:func:`core.planning.retraction_arms.choose_arm` over ``arms``, a list of ``ArmModel``), or
+    :class:`NoPlan` when no arm can reach it."""
+    from dataclasses import replace
+
+    from core.planning.retraction_arms import choose_arm
+
+    choice = choose_arm(list(arms), plan, plan.camera, tie=cfg_tie)
+    if isinstance(choice, str):
+        return NoPlan(message=choice)
+    return replace(plan, arm_choice=choice)

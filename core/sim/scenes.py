@@ -3,18 +3,25 @@
 A :class:`SceneSpec` says everything needed to rebuild a scene bit for bit:
 
 * ``task`` — the gesture kind it is built for (``retraction``, ``thread-grasp``, …);
-* ``robots`` — the rig's robots by name (:data:`ROBOT_NAMES`; the simulator builds ``psm1`` and
-  ``ecm`` today), each placed by its own section (``psm`` for psm1, ``ecm_rcm_distance``);
+* ``robots`` — the rig's robots by name (:data:`ROBOT_NAMES`; the simulator builds ``psm1``,
+  ``psm2`` and ``ecm`` today), each placed by its own section (``psm`` for psm1, ``psm2`` for
+  psm2, ``ecm_rcm_distance``); the retraction scenes have two PSMs entering from either side,
+  as on a dVRK (paper 003 §IV: "a clinical DVSS, including … two PSMs");
 * its objects — ``flap`` (retraction: the flap's shape and placement on a textured background
-  plane) or ``thread`` on ``tissue`` (thread grasping: a suture lying on a smooth textured
-  surface, see :class:`ThreadSpec`, :class:`TissueSpec` and :mod:`core.sim.thread_body`);
+  plane; a retraction scene may have none — "no flap, no plan") or ``thread`` on ``tissue``
+  (thread grasping: a suture lying on a smooth textured surface, see :class:`ThreadSpec`,
+  :class:`TissueSpec` and :mod:`core.sim.thread_body`);
+* ``checkerboard`` — the background carries paper 003's green checkerboard (Fig. 10b), the
+  target of its HSV visible-background filter (:func:`core.metrics.visibility.hsv_green`);
 * the seeds of the procedural textures, colours, the lighting, the endoscope (left-camera) pose;
 * ``calibration`` — the calibration error model of the rig (:class:`CalibrationSpec`; None: the
   PSM's default hand-eye error and an exact stereo model, as the retraction scenes have).
 
 Files live in ``scenes/<name>.json``; :func:`load_scene` reads one, :func:`list_scenes` lists
 them, :func:`sample_flap_scene` draws a domain-randomised scene for training the flap U-Net
-(paper 003 §II-B); :func:`core.sim.thread_scenes.sample_thread_scene` draws thread scenes.
+(paper 003 §II-B), :func:`sample_retraction_scene` a randomised scene for the retraction
+benchmark (a flap obstructing the centre, two PSMs); :func:`core.sim.thread_scenes.sample_thread_scene`
+draws thread scenes.
 
 Frames (metres): world z up, the background's top surface is z = 0. The camera looks down at
 the scene like the endoscope in paper 003 Fig. 1/9. The flap frame has its origin at the middle
@@ -37,11 +44,15 @@ import numpy as np
 
 SCENES_DIR = Path(__file__).resolve().parents[2] / "scenes"
 PLACEMENTS = ("left", "right", "bottom", "top", "oblique")
-#: gesture kinds a scene may name, and the object each needs
-TASKS = {"retraction": "flap", "thread-grasp": "thread", "suturing": None}
-#: robot names a rig may have (the simulated rig builds :data:`BUILT_ROBOTS` today)
+#: gesture kinds a scene may name, and the object each needs (retraction: a flap, or none at all)
+TASKS = {"retraction": None, "thread-grasp": "thread", "suturing": None}
+#: robot names a rig may have (the simulated rig builds :data:`BUILT_ROBOTS` today; psm1 and the
+#: ECM always, psm2 when the scene names it and places it)
 ROBOT_NAMES = ("psm1", "psm2", "ecm", "raven_left", "raven_right")
-BUILT_ROBOTS = ("psm1", "ecm")
+BUILT_ROBOTS = ("psm1", "psm2", "ecm")
+#: squares per side of the checkerboard background (odd: the pattern is the same under any flip
+#: of the texture's axes, so its ground truth does not depend on the renderer's texture convention)
+CHECKER_SQUARES = 21
 #: the thread U-Net's tissue kinds (core.sim.thread_images.TISSUES) and thread shapes
 TISSUE_KINDS = ("mucosa", "muscle", "fat", "phantom")
 THREAD_SHAPES = ("curved", "one_crossing", "two_crossings")
@@ -301,7 +312,7 @@ class SceneSpec:
     task: str = "retraction"         # the gesture kind the scene is built for (GET /api/v1/scenes)
     description: str = ""
     seed: int = 0
-    robots: tuple[str, ...] = BUILT_ROBOTS
+    robots: tuple[str, ...] = ("psm1", "ecm")
     flap: FlapSpec | None = None
     thread: ThreadSpec | None = None
     tissue: TissueSpec | None = None
@@ -314,7 +325,9 @@ class SceneSpec:
     lighting: LightingSpec = LightingSpec()
     camera: CameraSpec = CameraSpec()
     psm: PSMPlacement = PSMPlacement()
+    psm2: PSMPlacement | None = None  # the second PSM (robot "psm2"), when the rig has one
     ecm_rcm_distance: float = 0.06   # ECM RCM above the camera along −optical axis (m)
+    checkerboard: bool = False       # paper 003 Fig. 10b: a green checkerboard on the background
 
     def __post_init__(self) -> None:
         if self.task not in TASKS:
@@ -325,15 +338,35 @@ class SceneSpec:
         need = TASKS[self.task]
         if need is not None and getattr(self, need) is None:
             raise ValueError(f"a {self.task!r} scene needs a {need!r} section")
-        if (self.flap is None) == (self.thread is None):
-            raise ValueError("a scene has exactly one of the objects 'flap' and 'thread'")
+        if self.flap is not None and self.thread is not None:
+            raise ValueError("a scene has one of the objects 'flap' and 'thread', not both")
+        if self.task == "retraction" and self.thread is not None:
+            raise ValueError("a 'retraction' scene has a 'flap' section (or no object at all), not a thread")
+        if self.flap is None and self.thread is None and self.task != "retraction":
+            raise ValueError(f"a {self.task!r} scene needs a 'thread' section (only a retraction scene may "
+                             "have no object: a background without a flap)")
+        if ("psm2" in self.robots) != (self.psm2 is not None):
+            raise ValueError("a scene names robot 'psm2' exactly when it has a 'psm2' section placing it")
+        if "psm2" in self.robots and self.thread is not None:
+            raise ValueError("the thread worlds have one PSM: robot 'psm2' is for retraction scenes")
+        if self.checkerboard and self.thread is not None:
+            raise ValueError("the checkerboard background is for retraction scenes")
         if self.thread is not None and self.tissue is None:
             raise ValueError("a scene with a thread needs a 'tissue' section (the surface it lies on)")
 
     @property
     def kind(self) -> str:
-        """"flap" or "thread": which object world the scene builds."""
-        return "flap" if self.flap is not None else "thread"
+        """"flap" or "thread": which object world the scene builds (a flap-free retraction scene:
+        "flap", the flap world without its flap)."""
+        return "thread" if self.thread is not None else "flap"
+
+    @property
+    def psms(self) -> dict[str, PSMPlacement]:
+        """The PSMs' placements by robot name (``psm1``, and ``psm2`` when the rig has one)."""
+        out = {"psm1": self.psm}
+        if self.psm2 is not None:
+            out["psm2"] = self.psm2
+        return out
 
     def T_world_cam(self) -> np.ndarray:
         return self.camera.T_world_cam()
@@ -346,11 +379,11 @@ class SceneSpec:
         if not isinstance(d, dict):
             raise ValueError("a scene must be a JSON object")
         d = dict(d)
-        if "flap" not in d and "thread" not in d:
+        if "flap" not in d and "thread" not in d and d.get("task", "retraction") != "retraction":
             raise ValueError("scene has neither a 'flap' nor a 'thread' section")
         for key, typ in (("flap", FlapSpec), ("thread", ThreadSpec), ("tissue", TissueSpec),
                          ("calibration", CalibrationSpec), ("lighting", LightingSpec), ("camera", CameraSpec),
-                         ("psm", PSMPlacement)):
+                         ("psm", PSMPlacement), ("psm2", PSMPlacement)):
             if d.get(key) is not None:
                 d[key] = _build(typ, d[key], key)
         return _build(cls, d, "scene")
@@ -480,6 +513,99 @@ def sample_flap_scene(rng: np.random.Generator, name: str = "random") -> SceneSp
                      fat=u(0.0, 0.45), lighting=lighting, camera=camera, psm=psm)
 
 
+def _psm_home_out_of_view(placement: PSMPlacement, camera: CameraSpec, margin_px: float = 60.0) -> PSMPlacement:
+    """``placement`` with its home insertion shortened (5 mm steps) until the tool's tip and wrist
+    project at least ``margin_px`` outside the image (or lie behind the camera): parked outside the view."""
+    from core.robots.psm import PSMKinematics
+
+    kin = PSMKinematics()
+    T_cam_world = np.linalg.inv(camera.T_world_cam())
+    T_wb = placement.T_world_base()
+    q = np.asarray(placement.q_home, dtype=float).copy()
+    f = camera.fx
+    while q[2] > 0.03:
+        F = kin.frames(q)
+        pts = np.array([(T_cam_world @ T_wb @ F[k])[:3, 3] for k in (3, 6)])
+        inside = False
+        for X, Y, Z in pts:
+            if Z <= 0:
+                continue
+            u, v = f * X / Z + (camera.width - 1) / 2, f * Y / Z + (camera.height - 1) / 2
+            inside |= (-margin_px < u < camera.width + margin_px) and (-margin_px < v < camera.height + margin_px)
+        if not inside:
+            break
+        q[2] -= 0.005
+    return replace(placement, q_home=tuple(float(x) for x in q))
+
+
+def sample_retraction_scene(rng: np.random.Generator, name: str = "random-retraction",
+                            checkerboard: bool = False) -> SceneSpec:
+    """A randomised retraction scene for ``assent bench retraction --random`` (issue 16): a flap that
+    obstructs the centre of the view — from the left, right, bottom or top border or obliquely from
+    a corner, its heading turned by up to ±20°, its free edge reaching 50–65 % of the way across
+    (past the image centre), 0.9–1.4 times as wide as the view across — with random shape (taper,
+    bulge, skew, thickness), stiffness and friction, colours, textures, lighting, camera height
+    (0.105–0.135 m), tilt (≤ 8°) and roll (≤ ±20°), and the two PSMs of a dVRK entering from the
+    left (psm1) and the right (psm2), their remote centres jittered, parked outside the view.
+
+    A different generator from :func:`sample_flap_scene` (the U-Net's training scenes): the same
+    seed gives another scene.
+    """
+    if not isinstance(rng, np.random.Generator):
+        raise ValueError("sample_retraction_scene needs a numpy.random.Generator")
+    u = rng.uniform
+    height = u(0.105, 0.135)
+    tilt, tilt_dir, roll = np.radians(u(0, 8)), u(-np.pi, np.pi), np.radians(u(-20, 20))
+    target = np.array([0.0, 0.0, 0.0])
+    eye = target + height * np.array([np.sin(tilt) * np.cos(tilt_dir), np.sin(tilt) * np.sin(tilt_dir),
+                                      np.cos(tilt)])
+    up = np.array([-np.sin(roll), np.cos(roll), 0.0])
+    camera = CameraSpec(eye=tuple(float(x) for x in eye), target=tuple(target), up=tuple(float(x) for x in up))
+    hx, hy = _footprint_half(camera)
+
+    placement = PLACEMENTS[int(rng.integers(len(PLACEMENTS)))]
+    if placement == "oblique":
+        corner = np.array([rng.choice([-1.0, 1.0]) * hx, rng.choice([-1.0, 1.0]) * hy])
+        heading = float(np.arctan2(-corner[1], -corner[0]))
+        half_extent, across = float(np.hypot(hx, hy)), float(2 * np.hypot(hx, hy) * 0.8)
+    else:
+        heading = {"left": 0.0, "right": np.pi, "bottom": np.pi / 2, "top": -np.pi / 2}[placement]
+        half_extent = hx if placement in ("left", "right") else hy
+        across = 2 * (hy if placement in ("left", "right") else hx)
+    heading += np.radians(u(-20, 20))
+    d = np.array([np.cos(heading), np.sin(heading)])
+    outside = u(0.01, 0.02)
+    root = -d * (half_extent + outside)
+    length = float(outside + 2 * half_extent * u(0.5, 0.65))
+    width = float(across * u(0.9, 1.4))
+    thickness = u(0.009, 0.015)
+    flap = FlapSpec(root_xy=(float(root[0]), float(root[1])), yaw=float(heading), length=length, width=width,
+                    taper=u(0.0, 0.3), bulge=u(0.1, 0.3) * length, skew=u(-0.2, 0.2), thickness=thickness,
+                    edge_thickness=thickness * u(0.3, 0.45), rounding=u(0.006, 0.01), segments=8,
+                    friction=u(0.5, 0.7), hinge_moment=u(0.015, 0.025), placement=placement)
+
+    def colour(lo, hi):
+        return tuple(int(c) for c in rng.integers(lo, hi))
+
+    flap_rgb = colour((190, 120, 100), (245, 190, 170))
+    bg_rgb = colour((130, 40, 35), (200, 95, 85))
+    lighting = LightingSpec(direction=(u(-0.4, 0.4), u(-0.4, 0.4), 1.0), ambient=u(0.45, 0.65), diffuse=u(0.35, 0.55),
+                            specular=u(0.05, 0.25), gain=u(0.85, 1.15), vignette=u(0.15, 0.4),
+                            tint=(1.0, u(0.92, 1.02), u(0.88, 1.02)))
+    psms = []
+    for side in (-1.0, 1.0):
+        rcm = (side * u(0.09, 0.11), u(-0.02, 0.02), u(0.13, 0.15))
+        aim = (u(-0.01, 0.01), u(-0.01, 0.01), 0.0)
+        p = PSMPlacement(rcm=tuple(float(x) for x in rcm), aim=aim, q_home=(0.0, 0.0, 0.1, 0.0, 0.0, 0.0),
+                         jaw_home=0.0, in_view=True)
+        psms.append(_psm_home_out_of_view(p, camera))
+    return SceneSpec(name=name, description=f"randomised retraction scene: {placement} flap, two PSMs",
+                     seed=int(rng.integers(2**31)), robots=("psm1", "psm2", "ecm"), flap=flap, flap_rgb=flap_rgb,
+                     background_rgb=bg_rgb, vessels=int(rng.integers(6, 22)), fat=u(0.05, 0.4), lighting=lighting,
+                     camera=camera, psm=psms[0], psm2=psms[1], checkerboard=bool(checkerboard))
+
+
 __all__ = ["SceneSpec", "FlapSpec", "ThreadSpec", "TissueSpec", "CalibrationSpec", "LightingSpec", "CameraSpec",
-           "PSMPlacement", "load_scene", "list_scenes", "save_scene", "sample_flap_scene", "SCENES_DIR", "PLACEMENTS",
+           "PSMPlacement", "load_scene", "list_scenes", "save_scene", "sample_flap_scene", "sample_retraction_scene",
+           "SCENES_DIR", "PLACEMENTS", "CHECKER_SQUARES",
            "TASKS", "ROBOT_NAMES", "BUILT_ROBOTS", "TISSUE_KINDS", "THREAD_SHAPES", "replace"]

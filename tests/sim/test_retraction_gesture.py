@@ -86,6 +86,36 @@ def test_the_tool_never_leaves_the_cropped_bounds(left_session):
     assert in_bounds(uv, plan.bounds_px).all(), (uv[:, 0].min(), uv[:, 0].max(), uv[:, 1].min(), uv[:, 1].max())
 
 
+@pytest.fixture(scope="module")
+def right_session():
+    """A whole retraction on flap-right: the flap is pushed toward psm2's side."""
+    sup = Supervisor.for_scene("retraction", "flap-right", 8, config=CONFIG)
+    q1 = np.array(sup.world.psm.measured_jp())
+    snap = run_session(sup, ScriptedSurgeon(), max_time=60.0)
+    yield sup, snap, q1
+    sup.close()
+
+
+def test_on_the_right_flap_psm2_retracts_psm1_stays_parked_and_the_instrument_counted_gain_holds(right_session):
+    """Issue 16: with psm1 alone the instrument ended across the ROI (+22.2 / +2.9 pp counted); the
+    plan chooses psm2, predicted from kinematics and camera model, and the prediction holds."""
+    from core.planning.retraction_arms import tool_silhouette
+
+    sup, snap, q1 = right_session
+    assert snap.outcome == "done", snap.message
+    assert sup.plan.arm == "psm2" and snap.plan["arm"] == "psm2" and snap.tool["robot"] == "psm2"
+    np.testing.assert_allclose(sup.world.psm.measured_jp(), q1, atol=1e-5)         # psm1 never moved
+    assert not tool_silhouette(sup.plan.camera, sup.world.T_cam_psm_base_true("psm1"), q1).any()  # out of view
+    m = snap.metrics
+    assert m["gain_whole_pp"] >= 35.0 and m["gain_roi_pp"] >= 45.0
+    assert m["gain_whole_pp"] <= m["gain_whole_pp_tool_excluded"] + 1e-9         # the tool only ever hides
+    assert abs(m["predicted_visible_after_whole"] - m["visible_after_whole"]) < 0.05
+    assert abs(m["predicted_visible_after_roi"] - m["visible_after_roi"]) < 0.05
+    shown = {f["label"]: f["value"] for f in snap.measurements}     # the console's measurements panel
+    assert shown["visible background gain, central ROI (instrument counted)"] == pytest.approx(m["gain_roi_pp"])
+    assert shown["visible background gain, central ROI, tool excluded"] == pytest.approx(m["gain_roi_pp_tool_excluded"])
+
+
 def tip(sup) -> np.ndarray:
     return np.asarray(sup.robot.measured_cp())[:3, 3].copy()
 
@@ -212,3 +242,24 @@ def test_threaded_perception_and_an_estop_while_awaiting_keep_the_outcome_throug
     finally:
         sup.close()
         pool.shutdown(wait=True)
+
+
+@pytest.mark.parametrize("scene", ["flap-none", "flap-out-of-view"])
+def test_no_flap_no_plan_no_motion(scene):
+    """Issue 16: a scene without a flap (or with the flap out of view) gives "no tissue flap
+    detected", no plan, no step, and neither PSM moves."""
+    from core.sim.scenes import load_scene, replace
+
+    spec = load_scene("flap-none") if scene == "flap-none" else replace(
+        load_scene("flap-right"), name=scene, flap=replace(load_scene("flap-right").flap, root_xy=(0.3, 0.0)))
+    sup = Supervisor.for_scene("retraction", spec, 5, config=CONFIG)
+    try:
+        q0 = {k: np.array(v) for k, v in sup.world.snapshot().joints.items()}
+        snap = run_session(sup, ScriptedSurgeon(), max_time=5.0)
+        assert snap.finished and snap.outcome == "nothing_detected"
+        assert snap.message == "no tissue flap detected"
+        assert snap.plan is None and snap.steps == () and sup.plan is None
+        for k, q in sup.world.snapshot().joints.items():
+            np.testing.assert_allclose(q, q0[k], atol=1e-6)
+    finally:
+        sup.close()

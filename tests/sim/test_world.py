@@ -348,7 +348,7 @@ def test_flap_scenes_render_and_step_as_before_thread_scenes():
     """The retraction figures stand on these worlds: rest renders of the three scene files hash
     exactly, and flap-left seed 0 after a scripted motion matches within float noise, as recorded
     with the code before the scene format grew rigs and threads (tests/sim/_flap_fingerprint.py,
-    commit 35f2b86)."""
+    commit 35f2b86; the World part recorded again for the two-PSM rig, issue 16)."""
     import json
     from pathlib import Path
 
