@@ -29,6 +29,7 @@ postgres:
 
 test: install chromium postgres
 	$(PY) -m pytest -q
+	$(VENV)/bin/ruff check .
 
 clean:
 	rm -rf $(VENV) build *.egg-info

@@ -47,10 +47,10 @@ import numpy as np
 from sqlalchemy import (
     JSON,
     DateTime,
+    Float,
     ForeignKey,
     Integer,
     String,
-    Float,
     Text,
     create_engine,
     event,

@@ -56,9 +56,9 @@ def render_frames(scenes, seeds) -> list:
 def run(args) -> int:
     import torch
 
+    from core.geometry.se3 import inv_T
     from core.perception.flap import DEFAULT_MODEL_PATH, FlapModel, detect_flap
     from core.perception.stereo import colour_depth_map, compute_disparity
-    from core.geometry.se3 import inv_T
     from core.planning.retraction import RetractionConfig, RetractionPlan, plan_retraction, with_arm
     from core.planning.retraction_arms import ArmModel
     from core.sim.scenes import load_scene
@@ -71,7 +71,7 @@ def run(args) -> int:
     frames = render_frames(SCENES, range(args.seed, args.seed + args.seeds))
     parts = {"total": [], "disparity": [], "unet": [], "features_plan": [], "arm_choice": []}
     planned = 0
-    for scene, seed, frame in progress(frames, desc="latency frames", total=len(frames)):
+    for scene, _seed, frame in progress(frames, desc="latency frames", total=len(frames)):
         spec = load_scene(scene)
         arms = [ArmModel(name=n, T_cam_base=inv_T(frame.T_world_cam) @ p.T_world_base(), q=p.q_home)
                 for n, p in spec.psms.items()]
@@ -115,7 +115,8 @@ def run(args) -> int:
         "torch_threads": torch.get_num_threads(),
     }
     details = {"resolution": [frames[0][2].camera.width, frames[0][2].camera.height] if frames else None,
-               "repeats_per_frame": args.repeats, "stereo": dataclasses.asdict(model.stereo), "model_input_size": list(model.input_size),
+               "repeats_per_frame": args.repeats, "stereo": dataclasses.asdict(model.stereo),
+               "model_input_size": list(model.input_size),
                "samples_ms": {k: [round(x, 3) for x in v] for k, v in parts.items()}}
     report("latency", summary, details, args.json)
     return 0

@@ -57,8 +57,16 @@ def _fd_rel_err(plan, tissue, h: float = 1e-7) -> float:
 
 
 def run(args) -> int:
-    from core.planning.needle_path import (DEFAULT_CATALOGUE, XI_DEEP, XI_POINT, constraints, plan_bruteforce,
-                                           plan_catalogue, plan_fixed, sample_feasible_configuration)
+    from core.planning.needle_path import (
+        DEFAULT_CATALOGUE,
+        XI_DEEP,
+        XI_POINT,
+        constraints,
+        plan_bruteforce,
+        plan_catalogue,
+        plan_fixed,
+        sample_feasible_configuration,
+    )
 
     if args.configs < 1 or args.repeats < 1 or args.grid < 11:
         raise SystemExit("assent bench needle-planner: need --configs ≥ 1, --repeats ≥ 1, --grid ≥ 11")

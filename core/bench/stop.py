@@ -173,10 +173,10 @@ def _realtime_periods(scene: str, seed: int, seconds: float, model_path) -> dict
 
 def run(args) -> int:
     import torch
+    from tqdm import tqdm
 
     from core.tasks.scripted import ScriptedSurgeon
     from core.tasks.supervisor import Supervisor, SupervisorConfig
-    from tqdm import tqdm
 
     torch.set_num_threads(1)   # more threads oversubscribe a small shared machine (see bench latency)
     if args.trials < 1:

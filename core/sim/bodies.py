@@ -23,8 +23,8 @@ from typing import Mapping
 
 import numpy as np
 
-from core.robots.ecm import ECMKinematics, SCOPE_RADIUS, T_tip_cam_left
-from core.robots.psm import JAW_LENGTH, PITCH_TO_YAW, PSMKinematics, SHAFT_RADIUS
+from core.robots.ecm import SCOPE_RADIUS, ECMKinematics, T_tip_cam_left
+from core.robots.psm import JAW_LENGTH, PITCH_TO_YAW, SHAFT_RADIUS, PSMKinematics
 from core.sim.scenes import CHECKER_SQUARES, FlapSpec, SceneSpec
 from core.sim.textures import background_texture, checkerboard_overlay, tissue_texture
 

@@ -336,11 +336,11 @@ def render_phantom(camera: StereoCameraModel, rng: np.random.Generator, gamma: f
     images = []
     for right in (False, True):
         v = _View(camera, right, dark, ss=4)
-        for quad, n, wound, u in flanks:
+        for quad, n, _wound, _u in flanks:
             c = v.facing(n, quad.mean(axis=0))
             if c > 0:
                 v.poly(quad, TISSUE_RGB, 0.8 + 0.2 * c)
-        for quad, n, wound, u in flanks:
+        for quad, n, wound, _u in flanks:
             if v.facing(n, quad.mean(axis=0)) > 0:
                 v.poly(wound, WOUND_RGB)
         for poly, k in dots:

@@ -31,10 +31,28 @@ from dataclasses import replace
 import numpy as np
 
 from core.geometry.se3 import inv_T, transform_points
-from core.sim.scenes import (CalibrationSpec, CameraSpec, LightingSpec, PSMPlacement, SceneSpec, ThreadSpec,
-                             TissueSpec, save_scene)
-from core.sim.thread_images import (_THREAD_COLOURS, DEPTH_RANGE, HELD_OUT_SEED_START, LENGTHS, N_CROSSINGS,
-                                    SHAPES, _acceptable, _crossings, _hsv_to_rgb, _tissue_kind)
+from core.sim.scenes import (
+    CalibrationSpec,
+    CameraSpec,
+    LightingSpec,
+    PSMPlacement,
+    SceneSpec,
+    ThreadSpec,
+    TissueSpec,
+    save_scene,
+)
+from core.sim.thread_images import (
+    _THREAD_COLOURS,
+    DEPTH_RANGE,
+    HELD_OUT_SEED_START,
+    LENGTHS,
+    N_CROSSINGS,
+    SHAPES,
+    _acceptable,
+    _crossings,
+    _hsv_to_rgb,
+    _tissue_kind,
+)
 
 R_MIN = 0.005              # m, smallest radius of curvature of a design curve
 TIP_CLEAR = 0.032          # m, no crossing this near the cut tip

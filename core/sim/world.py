@@ -72,8 +72,7 @@ from core.geometry.camera import StereoCameraModel, StereoFrame
 from core.geometry.se3 import inv_T, make_T, transform_points
 from core.robots.ecm import T_tip_cam_left
 from core.sim.arms import SimECM, SimPSM
-from core.sim.bodies import (PSM_BODIES, BodyVisual, WorldState, all_visuals, ecm_placement, flap_segments,
-                             T_world_flap)
+from core.sim.bodies import PSM_BODIES, BodyVisual, T_world_flap, WorldState, all_visuals, ecm_placement, flap_segments
 from core.sim.render import StereoRenderer, camera_model, perceived_camera_model
 from core.sim.scenes import BUILT_ROBOTS, SceneSpec, load_scene
 

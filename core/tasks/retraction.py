@@ -40,8 +40,17 @@ from core.metrics.visibility import VisibleBackground, gain_points, hsv_green, m
 from core.planning.retraction import RetractionConfig, RetractionPlan, in_bounds, plan_retraction, with_arm
 from core.planning.retraction_arms import ArmModel, tool_goals
 from core.robots.psm import JAW_LENGTH
-from core.tasks.gesture import (ExecContext, Interrupted, Metrics, Outcome, Perceive, PerceiveContext, Propose,
-                                Record, Run)
+from core.tasks.gesture import (
+    ExecContext,
+    Interrupted,
+    Metrics,
+    Outcome,
+    Perceive,
+    PerceiveContext,
+    Propose,
+    Record,
+    Run,
+)
 from core.tasks.steps import Step, StepKind
 from core.tasks.view import Figure
 from core.versions import model_version

@@ -61,8 +61,23 @@ from typing import Any
 import numpy as np
 
 from core.geometry.se3 import inv_T
-from core.tasks.gesture import (AskInput, ExecContext, Input, InputRefused, Interrupted, Metrics, Outcome,
-                                Perceive, PerceiveContext, Propose, Record, Refuse, Run, StepResult, click_value)
+from core.tasks.gesture import (
+    AskInput,
+    ExecContext,
+    Input,
+    InputRefused,
+    Interrupted,
+    Metrics,
+    Outcome,
+    Perceive,
+    PerceiveContext,
+    Propose,
+    Record,
+    Refuse,
+    Run,
+    StepResult,
+    click_value,
+)
 from core.tasks.steps import Acknowledgement, AckRefused, Step, StepKind, StepState, ack_refusal
 from core.tasks.view import PlanView
 from core.versions import software_versions

@@ -387,7 +387,8 @@ def model_card(weights: Path, meta: dict, metrics: dict, eval_scenes: int, eval_
 - **training**: {meta['data']}; {meta['n_images']} images ({meta.get('n_flap_free', '?')} without a flap),
   every 10th kept aside as validation
   (the weights of the epoch with the best validation IoU at the threshold are kept).
-- **training recipe**: Dice loss ({t.get('dice', 'image')}), Adam (lr {t['lr']}, cosine decay to 5 %), batch {t['batch_size']}, {t['epochs']} epochs,
+- **training recipe**: Dice loss ({t.get('dice', 'image')}), Adam (lr {t['lr']}, cosine decay to 5 %),
+  batch {t['batch_size']}, {t['epochs']} epochs,
   augmentation {'vertical flips + zoom 80–100 %' if t['augment'] else 'none'}, seed {t['seed']},
   torch threads {t['threads']}, {t['wall_s'] / 60:.1f} min wall time (with any rendering it had to do).
   Best validation IoU {best['val_iou']:.3f} at epoch {best['epoch']}.

@@ -146,9 +146,7 @@ def evaluate_folder(model: FlapModel, data_dir: str | Path, stems: list[str] | N
     ``other_thresholds`` adds ``by_threshold``: IoU, precision and recall had the likelihood been
     binarised at those values instead of the model's.
     """
-    from core.training.flap_data import find_pairs, read_image, read_mask
-
-    from core.training.flap_data import read_disparity, source_focal_baseline
+    from core.training.flap_data import find_pairs, read_disparity, read_image, read_mask, source_focal_baseline
     from core.training.flap_recipe import recording_folders
 
     data_dir = Path(data_dir)

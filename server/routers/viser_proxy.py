@@ -21,10 +21,10 @@ from pathlib import Path
 
 import viser
 import websockets
-from websockets.asyncio.client import connect as ws_connect
 from fastapi import APIRouter, HTTPException, WebSocket
 from fastapi.responses import FileResponse, RedirectResponse
 from starlette.websockets import WebSocketDisconnect
+from websockets.asyncio.client import connect as ws_connect
 
 from ..auth import principal_of
 

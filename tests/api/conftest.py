@@ -12,7 +12,6 @@ from server.app import create_app
 from server.settings import Settings
 from tests.api.console_fake import SCENES, TASK, fake_factory, make_fake_gesture, scene_task
 
-
 #: the tokens of the API tests' consoles
 OPERATOR_TOKEN = "operator-token-for-tests-0123456789"
 REVIEWER_TOKEN = "reviewer-token-for-tests-9876543210"

@@ -17,7 +17,7 @@ from hypothesis.errors import Unsatisfiable  # noqa: E402
 from server.app import create_app  # noqa: E402
 from server.settings import REPO_ROOT  # noqa: E402
 from tests.api.conftest import OPERATOR, REVIEWER, fake_settings  # noqa: E402
-from tests.api.console_fake import SCENES, TASK
+from tests.api.console_fake import SCENES, TASK  # noqa: E402
 
 EXAMPLES = 20
 

@@ -18,9 +18,9 @@ from fastapi.testclient import TestClient
 
 from server.app import create_app
 from server.auth import Principal
+from server.hub import MAX_STALL_S, SEND_QUEUE, Client, Hub, Refusal
 from server.main import listen_socket
 from server.routers import api
-from server.hub import MAX_STALL_S, SEND_QUEUE, Client, Hub, Refusal
 from tests.api.conftest import OPERATOR, OPERATOR_TOKEN, REVIEWER, fake_settings, wait_for
 from tests.api.console_fake import SCENES, TASK
 

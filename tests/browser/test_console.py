@@ -68,7 +68,7 @@ def server(tmp_path_factory):
                     break
             except OSError:
                 if proc.poll() is not None:
-                    raise AssertionError((data / "server.log").read_text())
+                    raise AssertionError((data / "server.log").read_text()) from None
                 time.sleep(0.1)
         yield url
     finally:

@@ -11,8 +11,7 @@ import torch
 from PIL import Image
 
 from core.geometry.camera import StereoFrame
-from core.perception.flap import (NO_FLAP_MESSAGE, FlapDetection, FlapModel, NothingDetected,
-                                  detect_flap, flap_depths)
+from core.perception.flap import NO_FLAP_MESSAGE, FlapDetection, FlapModel, NothingDetected, detect_flap, flap_depths
 from core.perception.stereo import StereoConfig, compute_disparity
 from core.perception.unet import UNet, save_unet
 from core.training import flap as train_flap

@@ -5,9 +5,21 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from core.planning.needle_path import (CTX, DEFAULT_CATALOGUE, XI_DEEP, XI_POINT, Needle, TissueGeometry,
-                                       constraints, objective, plan_bruteforce, plan_catalogue, plan_fixed,
-                                       sample_feasible_configuration, suture_parameters)
+from core.planning.needle_path import (
+    CTX,
+    DEFAULT_CATALOGUE,
+    XI_DEEP,
+    XI_POINT,
+    Needle,
+    TissueGeometry,
+    constraints,
+    objective,
+    plan_bruteforce,
+    plan_catalogue,
+    plan_fixed,
+    sample_feasible_configuration,
+    suture_parameters,
+)
 from core.planning.needle_sensitivity import eq18, sensitivity
 
 N_CONFIGS = 20
@@ -96,7 +108,7 @@ def test_optimiser_within_half_percent_of_brute_force_and_feasible(configs, plan
 
 def test_eq18_matches_finite_differences(configs, plans):
     h = 1e-7
-    for (tissue, needle, _), ps in zip(configs, plans):
+    for (tissue, _needle, _), ps in zip(configs, plans):
         for p in ps.values():
             S = sensitivity(p.r_n, tissue)
             np.testing.assert_allclose(eq18(p.r_n, tissue), (S.dbeta_in_dl0, S.dbeta_in_ds0), rtol=1e-12)

@@ -8,8 +8,15 @@ from scipy.spatial.transform import Rotation
 
 from core.geometry.se3 import make_T, transform_points
 from core.metrics.suture import fixed_centre_trajectory, measure_suture
-from core.planning.needle_path import (XI_DEEP, XI_POINT, Needle, TissueGeometry, plan_fixed,
-                                       sample_feasible_configuration, suture_parameters)
+from core.planning.needle_path import (
+    XI_DEEP,
+    XI_POINT,
+    Needle,
+    TissueGeometry,
+    plan_fixed,
+    sample_feasible_configuration,
+    suture_parameters,
+)
 from core.planning.needle_sensitivity import sensitivity
 
 SEED = 4242

@@ -7,8 +7,14 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from core.perception.thread3d import (SequenceMismatch, SSPConfig, clustering_weight, reconstruct,
-                                      reconstruct_naive, triangulate)
+from core.perception.thread3d import (
+    SequenceMismatch,
+    SSPConfig,
+    clustering_weight,
+    reconstruct,
+    reconstruct_naive,
+    triangulate,
+)
 from core.perception.thread_trace import trace_stereo
 from tests.unit._thread_curves import CAMERA, arc_length, draw_mask, synth_curve
 

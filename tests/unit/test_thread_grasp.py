@@ -7,8 +7,7 @@ import pytest
 from scipy.optimize import minimize_scalar
 
 from core.geometry.se3 import inv_T, make_T
-from core.planning.thread_grasp import (ACTIONS, GraspConfig, T_j_e, grasp_pose, grasped, plan_trials, simi,
-                                        simi_patch)
+from core.planning.thread_grasp import ACTIONS, GraspConfig, T_j_e, grasp_pose, grasped, plan_trials, simi, simi_patch
 from tests.unit._thread_curves import synth_curve
 
 CASES = [(s, L, seed) for s in ("curved", "one_crossing", "two_crossings") for L in (0.11, 0.19) for seed in (0, 1)]

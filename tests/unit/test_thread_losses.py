@@ -10,8 +10,17 @@ import pytest
 import torch
 
 from core.perception.unet import UNet
-from core.training.thread_losses import (consistency_loss, contour_loss, cross_entropy, ema_decay, ema_update,
-                                         generalised_dice, lovasz_hinge, sigmoid_rampup, supervised_loss)
+from core.training.thread_losses import (
+    consistency_loss,
+    contour_loss,
+    cross_entropy,
+    ema_decay,
+    ema_update,
+    generalised_dice,
+    lovasz_hinge,
+    sigmoid_rampup,
+    supervised_loss,
+)
 
 LN3 = math.log(3.0)
 

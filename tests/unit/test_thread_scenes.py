@@ -9,8 +9,13 @@ import numpy as np
 import pytest
 
 from core.geometry.se3 import inv_T, transform_points
-from core.sim.calibration import (draw_calibration_error, e3_statistics, perceived_point, perfect_perception_e3,
-                                  true_grasp_point_cam)
+from core.sim.calibration import (
+    draw_calibration_error,
+    e3_statistics,
+    perceived_point,
+    perfect_perception_e3,
+    true_grasp_point_cam,
+)
 from core.sim.render import camera_model
 from core.sim.scenes import CalibrationSpec, SceneSpec, TissueSpec, list_scenes, load_scene
 from core.sim.thread_body import path_crossings, thread_rest_points, tissue_height, tissue_normal
