@@ -61,8 +61,23 @@ from typing import Any
 import numpy as np
 
 from core.geometry.se3 import inv_T
-from core.tasks.gesture import (AskInput, ExecContext, Input, InputRefused, Interrupted, Metrics, Outcome,
-                                Perceive, PerceiveContext, Propose, Record, Refuse, Run, StepResult, click_value)
+from core.tasks.gesture import (
+    AskInput,
+    ExecContext,
+    Input,
+    InputRefused,
+    Interrupted,
+    Metrics,
+    Outcome,
+    Perceive,
+    PerceiveContext,
+    Propose,
+    Record,
+    Refuse,
+    Run,
+    StepResult,
+    click_value,
+)
 from core.tasks.steps import Acknowledgement, AckRefused, Step, StepKind, StepState, ack_refusal
 from core.tasks.view import PlanView
 from core.versions import software_versions
@@ -79,6 +94,8 @@ _RESERVED = frozenset(EVENT_KINDS) - {"error", "message"}
 
 #: effects a program may yield in a row without waiting (a program that loops without waiting is a bug)
 MAX_EFFECTS_PER_RESUME = 1000
+#: the key of ``snapshot.faults`` (and a ``fault`` event's ``robot``) when the live render fails
+VIEW_FAULT = "endoscope view"
 _ERROR_SOURCE_PERCEPTION = "perception"
 
 
@@ -229,8 +246,7 @@ class Supervisor:
         self._robots: dict[str, Any] = dict(rig.robots)
         if not self._robots:
             raise ValueError("the rig has no robots")
-        main = getattr(gesture, "main_robot", None)
-        self._main = main if main in self._robots else next(iter(self._robots))
+        self._first_robot = next(iter(self._robots))
 
         self._lock = threading.RLock()
         self._commands: deque[tuple[str, float, Any, str]] = deque()
@@ -315,6 +331,13 @@ class Supervisor:
         except BaseException:
             rig.close()
             raise
+
+    @property
+    def _main(self) -> str:
+        """The gesture's main robot now (``gesture.main_robot``, read each time: a gesture may name
+        the arm its plan chose), the rig's first robot when it names none of the rig's."""
+        main = getattr(self.gesture, "main_robot", None)
+        return main if main in self._robots else self._first_robot
 
     # ------------------------------------------------------------------ views
     def now(self) -> float:
@@ -964,6 +987,15 @@ class Supervisor:
             message = "; ".join(f"robot {n} fault: {r}" for n, r in new)
             self._interrupt_session(t, "failed", message, step_reason=message, fail_current=True)
 
+    def _view_fault(self, t: float, reason: str) -> None:
+        """The live render failed (the render process died, say): supervision without a view is not
+        supervision, so it is handled as a robot fault — halt, fail the step, end the session."""
+        if VIEW_FAULT in self._faults or self._finished:
+            return
+        self._faults[VIEW_FAULT] = reason
+        self._emit("fault", t, None, {"robot": VIEW_FAULT, "reason": reason})
+        self._interrupt_session(t, "failed", reason, step_reason=reason, fail_current=True)
+
     def _check_interlocks(self, t: float) -> None:
         reason = self._interlock_reason()
         if reason is None:
@@ -1013,9 +1045,12 @@ class Supervisor:
         if self._live is not None:
             if not self._live.done():
                 return
-            with contextlib.suppress(Exception):  # a dropped live frame is not an error of the session
-                self._latest_frame = self._live.result()
-            self._live = None
+            live, self._live = self._live, None
+            err = live.exception()
+            if err is not None:               # the surgeon no longer sees the scene: a fault, as a robot's
+                self._view_fault(t, f"the endoscope view failed ({type(err).__name__}: {err})")
+                return
+            self._latest_frame = live.result()
         perceiving = self._wait is not None and self._wait.kind == "perceive"
         if t - self._t_last_live >= period and not perceiving:
             self._t_last_live = t

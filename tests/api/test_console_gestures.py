@@ -11,7 +11,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 from server.app import create_app
-from tests.api.conftest import fake_settings, wait_for
+from tests.api.conftest import OPERATOR, fake_settings, wait_for
 from tests.api.console_fake import SCENES, make_fake_gesture
 
 BODY = {"task": "reach", "scene": "reach-a", "seed": 5}
@@ -22,7 +22,7 @@ def clicking(tmp_path):
     """The fake gesture asks for a click near its target first; one more scene of another task."""
     settings = fake_settings(tmp_path, make_gesture=lambda task, **c: make_fake_gesture(task, click=True, **c),
                              list_scenes=lambda: [*SCENES, "other-kind"])
-    with TestClient(create_app(settings)) as c:
+    with TestClient(create_app(settings), headers=OPERATOR) as c:
         yield c
 
 
@@ -96,9 +96,10 @@ def test_a_click_over_the_websocket_needs_control_and_its_answer_reaches_every_p
         assert "take control" in recv_until(b, lambda m: m["type"] == "refused")["reason"]
         a.send_text(json.dumps({"type": "take_control"}))
         recv_until(a, lambda m: m["type"] == "control" and m.get("you"))
-        for bad, why in (({"uv": [u, float("1e9")]}, "within"), ({"uv": "x"}, "two numbers"),
-                         ({"kind": "choice", "uv": [u, v]}, "unknown input kind"),
-                         ({"session_id": "old"}, "not running")):
+        for bad, why in (({"uv": [u, float("1e9")]}, "uv.1: Input should be less than or equal to 10000"),
+                         ({"uv": "x"}, "malformed 'input' message: uv"),
+                         ({"kind": "choice", "uv": [u, v]}, "malformed 'input' message: kind"),
+                         ({"session_id": "old"}, "is running; nothing was changed")):
             a.send_text(json.dumps({"type": "input", "kind": "click", "uv": [u, v], "session_id": sid, **bad}))
             assert why in recv_until(a, lambda m: m["type"] == "refused")["reason"], bad
         a.send_text(json.dumps({"type": "input", "kind": "click", "uv": [u + 40 if u < 100 else u - 40, v],

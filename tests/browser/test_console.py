@@ -27,7 +27,11 @@ REPO = Path(__file__).resolve().parents[2]
 CHROMIUM = os.environ.get("ASSENT_CHROMIUM", "/usr/bin/chromium")
 ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
         "--use-gl=swiftshader", "--enable-unsafe-swiftshader"]
-SCREENSHOT = REPO / "docs" / "console.png"
+#: ``ASSENT_SCREENSHOT=1`` refreshes the README's screenshot (docs/console.png); otherwise it goes to a
+#: temporary file, so a test run never changes a tracked file
+SCREENSHOT = REPO / "docs" / "console.png" if os.environ.get("ASSENT_SCREENSHOT") else None
+#: the operator token of the console under test (the page signs in through the login URL)
+TOKEN = os.environ.get("ASSENT_OPERATOR_TOKEN") or "browser-test-operator-token-0123456789"
 
 
 def free_port() -> int:
@@ -37,7 +41,8 @@ def free_port() -> int:
 
 
 def get_json(url: str):
-    with urllib.request.urlopen(url, timeout=10) as r:
+    req = urllib.request.Request(url, headers={"Authorization": f"Bearer {TOKEN}"})
+    with urllib.request.urlopen(req, timeout=10) as r:
         return json.loads(r.read())
 
 
@@ -53,7 +58,8 @@ def server(tmp_path_factory):
     data = tmp_path_factory.mktemp("console-data")
     log = open(data / "server.log", "w")
     proc = subprocess.Popen([sys.executable, "-m", "server.cli", "serve", "--host", "127.0.0.1", "--port", str(port),
-                             "--data-dir", str(data)], cwd=REPO, stdout=log, stderr=subprocess.STDOUT)
+                             "--data-dir", str(data)], cwd=REPO, stdout=log, stderr=subprocess.STDOUT,
+                            env={**os.environ, "ASSENT_OPERATOR_TOKEN": TOKEN})
     url = f"http://127.0.0.1:{port}"
     try:
         for _ in range(300):
@@ -62,7 +68,7 @@ def server(tmp_path_factory):
                     break
             except OSError:
                 if proc.poll() is not None:
-                    raise AssertionError((data / "server.log").read_text())
+                    raise AssertionError((data / "server.log").read_text()) from None
                 time.sleep(0.1)
         yield url
     finally:
@@ -80,11 +86,25 @@ def page(server):
 
     with sync_playwright() as p:
         browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=ARGS)
-        pg = browser.new_page(viewport={"width": 1600, "height": 900})
+        # the console's own scripts must run under its Content-Security-Policy (script-src 'self'):
+        # a plain page signs in and loads the console; no CSP violation may be reported
+        strict = browser.new_page()
+        violations = []
+        strict.on("console", lambda m: violations.append(m.text) if "Content Security Policy" in m.text else None)
+        strict.goto(f"{server}/?token={TOKEN}")
+        strict.wait_for_selector("#scene option", state="attached", timeout=30_000)
+        strict.wait_for_timeout(1000)
+        assert not violations, violations
+        strict.close()
+        # the test's own waits evaluate strings (Playwright's wait_for_function): exempt this page
+        pg = browser.new_page(viewport={"width": 1600, "height": 900}, bypass_csp=True)
         pg.errors, pg.requests = [], []
         pg.on("pageerror", lambda e: pg.errors.append(str(e)))
         pg.on("request", lambda r: pg.requests.append(r.url))
-        pg.goto(server + "/")
+        pg.goto(server + "/")  # not signed in: the login page
+        assert pg.title().endswith("sign in")
+        pg.goto(f"{server}/?token={TOKEN}")  # the login URL: a session cookie, then the console at /
+        assert pg.url == server + "/", "the token must leave the address bar"
         yield pg
         browser.close()
 
@@ -110,7 +130,7 @@ def banner(pg) -> str:
     return pg.inner_text("#banner-title").lower()
 
 
-def test_console_retraction_by_keys(page, server):
+def test_console_retraction_by_keys(page, server, tmp_path):
     pg = page
     pg.wait_for_function("document.querySelectorAll('#scene option').length >= 3")
     pg.select_option("#scene", "flap-left")
@@ -136,8 +156,9 @@ def test_console_retraction_by_keys(page, server):
                          timeout=120_000)  # approach done: retract awaits a fresh press
     pg.wait_for_timeout(800)  # let a live frame with the tool above the flap arrive
     close_viser_notice(pg)
-    SCREENSHOT.parent.mkdir(exist_ok=True)
-    pg.screenshot(path=str(SCREENSHOT))
+    shot = SCREENSHOT or tmp_path / "console.png"
+    pg.screenshot(path=str(shot))
+    assert shot.stat().st_size > 10_000
 
     # hold the key inside the viser iframe (same origin): the tool moves
     box = pg.locator("#viser").bounding_box()

@@ -2,13 +2,31 @@
 World of flap-left seed 0 at rest (hashed, bit for bit), and that World after a short scripted
 motion (numbers, compared within tolerances).
 
-``python -m tests.sim._flap_fingerprint OUT.json`` records them; the test in test_world.py compares
-against ``tests/sim/data/flap_fingerprint.json``, recorded with the code before thread scenes
-existed (commit 35f2b86). Why the motion is not hashed: the same pybullet wheel steps to results
-that differ in the last bits on another CPU model (glibc picks its maths kernels per CPU; CI failed
-on exactly that), while a 1e-9 m nudge of the motion moves every pose by < 1e-8 m and flips no
-pixel of the segmentation — so poses within 1e-5 m, joints within 1e-5 and pixel counts per body
-within 0.1 % of the image still catch any change of the world's behaviour.
+``python -m tests.sim._flap_fingerprint OUT.json`` records them (``ASSENT_RENDERER=egl`` / ``tiny``);
+the test in test_world.py compares against ``tests/sim/data/flap_fingerprint.json``.
+
+Why the motion is not hashed: the same pybullet wheel steps to results that differ in the last
+bits on another CPU model (glibc picks its maths kernels per CPU; CI failed on exactly that), while
+a 1e-9 m nudge of the motion moves every pose by < 1e-8 m and flips no pixel of the segmentation —
+so poses within 1e-5 m, joints within 1e-5 and pixel counts per body within 0.1 % of the image
+still catch any change of the world's behaviour.
+
+History of the recording:
+
+* commit 35f2b86 (before thread scenes existed): everything.
+* issue 16 (two PSMs): the rest renders ("rest") still hash as recorded at 35f2b86, on both
+  backends — the second PSM is parked outside the view. The World part ("world_*") was recorded
+  again, deliberately: (1) the rig has psm2 (new bodies and joints in the snapshot), whose joint
+  motors Bullet solves in the same multibody solver pass as psm1's and the flap's contacts; the
+  pass stops on the pooled residual, so once the tool touches the flap its contacts settle
+  differently by ~1 µm (measured: flap poses 1.5 µm, psm1 joints 7e-13 rad apart after 30 steps of
+  the scripted motion, identical before contact); (2) the PSMs' wrist-yaw link now has its inertia
+  in the flap worlds too (q6 moves: the open jaws spread across the push); (3) with more bodies in
+  the scene the EGL renderer resolves the coincident end walls of neighbouring flap segments
+  differently (159 pixels of "world_t0" change colour, its depth and segmentation are unchanged;
+  the tiny renderer's "world_t0" is unchanged). Against the 35f2b86 recording, after the motion:
+  psm1's q6 0.070 rad (2), the flap segments' pose entries ≤ 2e-4, ≤ 74 pixels per body; poses,
+  joints and pixel counts per body recorded for both backends in main's format (psm2's included).
 """
 
 from __future__ import annotations

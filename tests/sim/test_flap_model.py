@@ -82,3 +82,23 @@ def test_no_flap_in_view_is_reported(model):
     det = detect_flap(frame, model)
     assert isinstance(det, NothingDetected)
     assert det.message == "no tissue flap detected"
+
+
+def test_flap_free_held_out_scenes_and_the_relief_rule(model):
+    """Issue 16 ("no flap, no plan"): the first 10 of the card's held-out flap-free scenes (seeds
+    9201…), rendered afresh, through the whole pipeline: the relief rule only ever removes
+    detections, and with it these weights answer "flap" on 2 of them (5 without it), as in the
+    card's evaluation (4 of 100). The issue's target, ≤ 1 in 50, is NOT met: see the card."""
+    from core.training.flap_data import render_frames
+
+    card = card_metrics()
+    assert card["flap_free_scenes"] >= 50 and card["flap_free_false_alarms"] == 4
+    assert (model.min_area, model.min_relief) == (0.02, 0.0025)
+    no_rule = replace(model, min_area=0.005, min_relief=0.0)
+    with_rule = without = 0
+    for _, frame in render_frames(range(9201, 9211), "flap-free held-out scenes", flap_free=True):
+        assert not frame.mask("flap").any()
+        a, b = (isinstance(detect_flap(frame, m), FlapDetection) for m in (model, no_rule))
+        assert a <= b                                                  # the rule never adds a region
+        with_rule, without = with_rule + a, without + b
+    assert (with_rule, without) == (2, 5)
