@@ -17,7 +17,7 @@ from core.tasks.supervisor import Supervisor
 from core.tasks.thread_grasp import DEFAULT_GRASP, ThreadGraspGesture
 from server.app import create_app
 from server.settings import Settings
-from tests.api.conftest import fake_settings, wait_for
+from tests.api.conftest import OPERATOR, OPERATOR_TOKEN, REVIEWER_TOKEN, fake_settings, wait_for
 from tests.unit._thread_fakes import CAMERA, FakeThreadPerception, FakeThreadRig
 
 SCENE = "thread-fake"
@@ -40,7 +40,7 @@ def client(tmp_path):
                              list_scenes=lambda: [SCENE, "reach-a"],
                              scene_task=lambda name: "thread-grasp" if name == SCENE else "reach",
                              tasks=("thread-grasp", "reach"))
-    with TestClient(create_app(settings)) as c:
+    with TestClient(create_app(settings), headers=OPERATOR) as c:
         yield c
 
 
@@ -105,8 +105,9 @@ def test_a_thread_session_is_refused_for_another_task_and_another_scene_for_thre
 
 @pytest.mark.slow
 def test_a_real_thread_scene_answers_the_click_with_a_plan_or_the_reason(tmp_path):
-    app = create_app(Settings(data_dir=tmp_path / "data", viser=False))
-    with TestClient(app) as c:
+    app = create_app(Settings(data_dir=tmp_path / "data", viser=False, operator_token=OPERATOR_TOKEN,
+                              reviewer_token=REVIEWER_TOKEN, allowed_hosts=("testserver",)))
+    with TestClient(app, headers=OPERATOR) as c:
         r = c.post("/api/v1/sessions", json={"task": "retraction", "scene": "thread-110-curved", "seed": 3})
         assert r.status_code == 422 and "thread-grasp" in r.json()["detail"]
         r = c.post("/api/v1/sessions", json={"task": "thread-grasp", "scene": "flap-left", "seed": 3})

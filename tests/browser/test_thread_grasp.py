@@ -1,7 +1,7 @@
 """Thread grasping in Debian's chromium (Playwright, headless), against the real server.
 
 Starts ``assent serve`` on a free loopback port, opens the console (the ``console`` fixture: the one
-place a login step goes when the console gets authentication), starts a thread scene, clicks the
+place the login happens: the operator token's login URL), starts a thread scene, clicks the
 cut tip on the live image, sees the plan (its figures in mm; the 3D view receives the plan's
 nodes), acknowledges the approach with the key, watches the trials run and the grasp confirmed,
 then runs the pull-up by holding the key — the tool moves while it is held and stops when it is
@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tests.browser.test_console import ARGS, CHROMIUM, close_viser_notice, free_port, get_json
+from tests.browser.test_console import ARGS, CHROMIUM, TOKEN, close_viser_notice, free_port, get_json
 
 pytestmark = pytest.mark.browser
 
@@ -52,7 +52,8 @@ def server(tmp_path_factory):
     data = tmp_path_factory.mktemp("thread-console")
     log = open(data / "server.log", "w")
     proc = subprocess.Popen([sys.executable, "-m", "server.cli", "serve", "--host", "127.0.0.1", "--port", str(port),
-                             "--data-dir", str(data)], cwd=REPO, stdout=log, stderr=subprocess.STDOUT)
+                             "--data-dir", str(data)], cwd=REPO, stdout=log, stderr=subprocess.STDOUT,
+                            env={**os.environ, "ASSENT_OPERATOR_TOKEN": TOKEN})
     url = f"http://127.0.0.1:{port}"
     try:
         for _ in range(300):
@@ -75,12 +76,13 @@ def server(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def console(server):
-    """A page on the console, ready to use (a login, once the console has one, goes here)."""
+    """A page on the console, signed in as the operator through the login URL."""
     from playwright.sync_api import sync_playwright
 
     with sync_playwright() as p:
         browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=ARGS)
-        pg = browser.new_page(viewport={"width": 1600, "height": 900})
+        # the test's own waits evaluate strings (Playwright's wait_for_function): exempt this page from the CSP
+        pg = browser.new_page(viewport={"width": 1600, "height": 900}, bypass_csp=True)
         pg.errors, pg.viser_frames = [], []
         pg.on("pageerror", lambda e: pg.errors.append(str(e)))
 
@@ -95,7 +97,8 @@ def console(server):
                     payload if isinstance(payload, bytes) else payload.encode()))
 
         pg.on("websocket", on_ws)
-        pg.goto(server + "/")
+        pg.goto(f"{server}/?token={TOKEN}")                  # the login URL: a session cookie, then the console
+        assert pg.url == server + "/"
         yield pg
         browser.close()
 
