@@ -95,21 +95,20 @@ def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def run(args) -> int:
-    import torch
-
-    from core.perception.thread3d import SSPConfig, reconstruct, reconstruct_naive
-    from core.perception.thread_trace import trace_stereo
-    from core.planning.thread_grasp import grasp_pose
-    from core.sim.thread_images import HELD_OUT_SEED_START, render_thread_sample
-    from core.tools.thread3d import detect_and_plan
-
     import json
     import os
     from pathlib import Path
 
+    import torch
+
     from core.bench.common import environment
     from core.geometry.camera import StereoFrame
+    from core.perception.thread3d import SSPConfig, reconstruct, reconstruct_naive
     from core.perception.thread_pipeline import ThreadDetection, detect_thread
+    from core.perception.thread_trace import trace_stereo
+    from core.planning.thread_grasp import grasp_pose
+    from core.sim.thread_images import HELD_OUT_SEED_START, render_thread_sample
+    from core.tools.thread3d import detect_and_plan
 
     torch.set_num_threads(2)
     segmenter, fast, plain, missing = None, None, None, []
@@ -221,7 +220,8 @@ def run(args) -> int:
         "n": sum(1 for r in rows if r["shape"] == sh and r["length_mm"] == L * 1e3 and "error_mm" in r),
         "failures": sum(1 for r in rows if r["shape"] == sh and r["length_mm"] == L * 1e3 and "failure" in r),
         "length_error_mm_mean": mean_abs("error_mm", lambda r, sh=sh, L=L: r["shape"] == sh and r["length_mm"] == L * 1e3),
-        "naive_length_error_mm_mean": mean_abs("naive_error_mm", lambda r, sh=sh, L=L: r["shape"] == sh and r["length_mm"] == L * 1e3),
+        "naive_length_error_mm_mean": mean_abs("naive_error_mm",
+                                               lambda r, sh=sh, L=L: r["shape"] == sh and r["length_mm"] == L * 1e3),
     } for sh, L in CLASSES}
     n_fail = sum(1 for r in rows if "failure" in r)
     class_means = [c["length_error_mm_mean"] for c in per_class.values() if c["length_error_mm_mean"] is not None]

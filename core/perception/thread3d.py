@@ -59,9 +59,9 @@ from dataclasses import dataclass, replace
 import cv2
 import numpy as np
 from scipy.sparse import csr_matrix
-from scipy.special import ndtri
 from scipy.sparse.csgraph import dijkstra
 from scipy.spatial import cKDTree
+from scipy.special import ndtri
 
 from core.geometry.camera import StereoCameraModel
 

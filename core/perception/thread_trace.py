@@ -448,7 +448,7 @@ def _walk(branches: list[_Branch], start_node: int, cfg: TraceConfig) -> tuple[l
             out_dir[id(b), r] = _direction(b.pts[::-1] if r else b.pts, cfg.dir_px)
     _join_broken_crossings(incident, out_dir, start_node, cfg)
     partner: dict[tuple[int, bool], tuple[_Branch, bool]] = {}
-    for node, arms in incident.items():
+    for arms in incident.values():
         if len(arms) < 4 or len(arms) % 2 or len(arms) > 8:
             continue
         best, best_score = None, -np.inf

@@ -29,8 +29,8 @@ Placement: the planar curve comes from its curvature κ(s) (smooth waves plus a 
 wanted loop), rejected until it has exactly the wanted number of crossings, each at ≥ 35° and
 ≥ 12 mm from the ends and from each other, with non-adjacent parts ≥ 1.5 mm apart elsewhere. The
 depth of the curve's centre is drawn uniformly between the nearest depth at which the curve fits
-both images (but ≥ 68 mm) and 138 mm (a 190 mm thread rarely fits nearer than ~100 mm). The curve is draped on the surface, its centre one
-radius above it, and scaled until the 3D polyline is exactly ``length`` long (to 0.1 µm).
+both images (but ≥ 68 mm) and 138 mm (a 190 mm thread rarely fits nearer than ~100 mm). The curve is draped
+on the surface, its centre one radius above it, and scaled until the 3D polyline is exactly ``length`` long (to 0.1 µm).
 
 Seeds: every sample is a pure function of ``(seed, shape, length, options)``. Assent's thread
 U-Net trains on seeds below 1_000_000 and is evaluated on seeds from 1_000_000 on

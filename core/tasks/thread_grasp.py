@@ -44,8 +44,19 @@ import numpy as np
 from core.geometry.se3 import inv_T, make_T, rotation_angle, transform_points
 from core.planning.thread_grasp import GraspConfig, GraspTrialPlan, grasped
 from core.robots.psm import SHAFT_RADIUS
-from core.tasks.gesture import (AskInput, ExecContext, Interrupted, Metrics, Outcome, Perceive, PerceiveContext,
-                                Propose, Record, Refuse, Run)
+from core.tasks.gesture import (
+    AskInput,
+    ExecContext,
+    Interrupted,
+    Metrics,
+    Outcome,
+    Perceive,
+    PerceiveContext,
+    Propose,
+    Record,
+    Refuse,
+    Run,
+)
 from core.tasks.retraction import CartesianMove
 from core.tasks.steps import Step, StepKind
 from core.tasks.view import Arrow, Figure, Frame, PlanView, Point, Polyline
@@ -787,8 +798,7 @@ class ThreadGraspGesture:
         self.grasp, self.trial_order, self.execution = grasp, trial_order, execution
         self.model_path: Path | None = None
         if perception is None:
-            from core.perception.thread_seg import (DEFAULT_MODEL, FAST_MODEL, load_fast_segmenter,
-                                                    load_thread_segmenter)
+            from core.perception.thread_seg import DEFAULT_MODEL, FAST_MODEL, load_fast_segmenter, load_thread_segmenter
 
             if model_path is None:                             # the fast path's segmenter (network, threads)
                 self.model_path = FAST_MODEL if FAST_MODEL.exists() else DEFAULT_MODEL

@@ -50,8 +50,15 @@ from core.perception.thread_seg import PixelShuffleUNet, build_thread_net, trans
 from core.perception.thread_seg import image_tensor as to_tensor
 from core.perception.unet import UNet, load_unet, save_unet
 from core.training import thread_data
-from core.training.thread_losses import (consistency_loss, contour_loss, distillation_loss, ema_decay, ema_update,
-                                         sigmoid_rampup, supervised_loss)
+from core.training.thread_losses import (
+    consistency_loss,
+    contour_loss,
+    distillation_loss,
+    ema_decay,
+    ema_update,
+    sigmoid_rampup,
+    supervised_loss,
+)
 
 
 def add_arguments(parser) -> None:

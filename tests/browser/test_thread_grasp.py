@@ -62,7 +62,7 @@ def server(tmp_path_factory):
                     break
             except OSError:
                 if proc.poll() is not None:
-                    raise AssertionError((data / "server.log").read_text())
+                    raise AssertionError((data / "server.log").read_text()) from None
                 time.sleep(0.1)
         yield url
     finally:
@@ -246,7 +246,8 @@ def test_thread_grasp_click_plan_acknowledge_trials_and_pull_up(console, server)
     time.sleep(1.0)
     assert np.linalg.norm(server_tool(server) - stopped) < 2e-4, "the tool kept moving after the release"
     # hold to the end
-    presses += hold(pg, server, sid, "document.querySelector('#banner-title').textContent.toLowerCase().includes('complete')", 120)
+    complete = "document.querySelector('#banner-title').textContent.toLowerCase().includes('complete')"
+    presses += hold(pg, server, sid, complete, 120)
     pg.keyboard.up("Space")
     for _ in range(200):
         s = get_json(f"{server}/api/v1/sessions/{sid}")

@@ -10,8 +10,8 @@ import pytest
 
 from core.perception.thread_seg import load_thread_segmenter
 from core.training import thread_eval
-from core.training.thread_data import is_low_contrast
 from core.training.thread import ridge_centres
+from core.training.thread_data import is_low_contrast
 from server.cli import main
 
 

@@ -15,8 +15,7 @@ from core.tasks.gesture import ExecContext, InputRefused
 from core.tasks.scripted import ScriptedSurgeon, run_session
 from core.tasks.steps import AckRefused
 from core.tasks.supervisor import Supervisor, SupervisorConfig
-from core.tasks.thread_grasp import (DEFAULT_GRASP, ExecutionConfig, PullUpExecutor, ThreadGraspGesture,
-                                     order_trials, tip_pose)
+from core.tasks.thread_grasp import DEFAULT_GRASP, ExecutionConfig, PullUpExecutor, ThreadGraspGesture, order_trials, tip_pose
 from tests.unit._thread_fakes import CAMERA, SURFACE_Z, FakeThreadPerception, FakeThreadRig
 
 CFG = SupervisorConfig(live_frame_period=None, heartbeat_timeout=None)

@@ -6,8 +6,18 @@ import cv2
 import numpy as np
 import pytest
 
-from core.sim.thread_images import (CURVE_STEP, DEPTH_RANGE, N_CROSSINGS, SHAPES, TISSUE_P, TISSUES, _tissue_kind,
-                                    dashed_mask, render_random_thread_sample, render_thread_sample)
+from core.sim.thread_images import (
+    CURVE_STEP,
+    DEPTH_RANGE,
+    N_CROSSINGS,
+    SHAPES,
+    TISSUE_P,
+    TISSUES,
+    _tissue_kind,
+    dashed_mask,
+    render_random_thread_sample,
+    render_thread_sample,
+)
 
 CASES = [(shape, length) for shape in SHAPES for length in (0.11, 0.19)]
 

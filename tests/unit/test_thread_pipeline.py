@@ -9,8 +9,7 @@ import numpy as np
 import pytest
 
 from core.geometry.camera import StereoFrame
-from core.perception.thread_pipeline import (ThreadDetection, ThreadRefusal, detect_thread, simi_observe,
-                                             simi_reference)
+from core.perception.thread_pipeline import ThreadDetection, ThreadRefusal, detect_thread, simi_observe, simi_reference
 from core.planning.thread_grasp import grasped
 from core.sim.thread_images import render_thread_sample
 
