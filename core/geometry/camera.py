@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 
 
@@ -91,3 +92,19 @@ class StereoFrame:
         if self.segmentation is None or label not in self.labels:
             raise KeyError(f"frame has no ground-truth segmentation for {label!r}")
         return self.segmentation == self.labels[label]
+
+
+def triangulate(camera: StereoCameraModel, uv_left: np.ndarray, uv_right: np.ndarray) -> np.ndarray:
+    """N×3 points (m, left camera frame) from N paired pixels (``cv2.triangulatePoints``); a pair
+    that meets at infinity or behind the camera gives a row of NaN."""
+    L = np.asarray(uv_left, dtype=float).reshape(-1, 2)
+    R = np.asarray(uv_right, dtype=float).reshape(-1, 2)
+    if len(L) != len(R):
+        raise ValueError(f"need as many left as right pixels, got {len(L)} and {len(R)}")
+    if len(L) == 0:
+        return np.zeros((0, 3))
+    Xh = cv2.triangulatePoints(camera.P_left, camera.P_right, np.ascontiguousarray(L.T), np.ascontiguousarray(R.T))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        X = (Xh[:3] / Xh[3]).T
+    X[~np.isfinite(X).all(axis=1) | (X[:, 2] <= 0)] = np.nan
+    return X

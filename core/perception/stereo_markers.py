@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from core.geometry.camera import StereoCameraModel
+from core.geometry.camera import StereoCameraModel, triangulate
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -144,17 +144,6 @@ def pair_stereo(uv_left: np.ndarray, uv_right: np.ndarray, camera: StereoCameraM
     il, ir = linear_sum_assignment(cost)
     keep = cost[il, ir] < big
     return il[keep], ir[keep]
-
-
-def triangulate(camera: StereoCameraModel, uv_left: np.ndarray, uv_right: np.ndarray) -> np.ndarray:
-    """N×3 points (left camera frame, m) from paired pixels, with ``cv2.triangulatePoints``."""
-    L, R = np.asarray(uv_left, dtype=float).reshape(-1, 2), np.asarray(uv_right, dtype=float).reshape(-1, 2)
-    if len(L) != len(R):
-        raise ValueError(f"need as many left as right pixels, got {len(L)} and {len(R)}")
-    if len(L) == 0:
-        return np.zeros((0, 3))
-    X = cv2.triangulatePoints(camera.P_left, camera.P_right, L.T, R.T)
-    return (X[:3] / X[3]).T
 
 
 def stereo_points(hsv_left: np.ndarray, hsv_right: np.ndarray, camera: StereoCameraModel, colour: HSVRange,

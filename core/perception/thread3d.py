@@ -56,14 +56,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 
-import cv2
 import numpy as np
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 from scipy.spatial import cKDTree
 from scipy.special import ndtri
 
-from core.geometry.camera import StereoCameraModel
+from core.geometry.camera import StereoCameraModel, triangulate
 
 
 class SequenceMismatch(ValueError):
@@ -139,17 +138,6 @@ def clustering_weight(N_clu: np.ndarray, s_clu: float = 10.0) -> np.ndarray:
     if np.any(N_clu < 0):
         raise ValueError("neighbour counts cannot be negative")
     return s_clu / (s_clu + N_clu)
-
-
-def triangulate(camera: StereoCameraModel, left_uv: np.ndarray, right_uv: np.ndarray) -> np.ndarray:
-    """N×3 points (m, left camera frame) from N pixel pairs (``cv2.triangulatePoints``)."""
-    Xh = cv2.triangulatePoints(camera.P_left, camera.P_right,
-                               np.ascontiguousarray(np.asarray(left_uv, float).T),
-                               np.ascontiguousarray(np.asarray(right_uv, float).T))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        X = (Xh[:3] / Xh[3]).T
-    X[~np.isfinite(X).all(axis=1) | (X[:, 2] <= 0)] = np.nan
-    return X
 
 
 def _interp(seq: np.ndarray, t: np.ndarray) -> np.ndarray:

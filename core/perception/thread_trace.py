@@ -50,6 +50,8 @@ import numpy as np
 from scipy import ndimage
 from skimage.morphology import remove_small_holes, skeletonize
 
+from core.geometry.polyline import resample
+
 _OFFSETS = [(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)]
 
 
@@ -704,18 +706,6 @@ def _split(b: _Branch, k: int, new: int, incident: dict, out_dir: dict, partner:
     return head, rest
 
 
-def _resample(poly: np.ndarray, step: float) -> np.ndarray:
-    seg = np.linalg.norm(np.diff(poly, axis=0), axis=1)
-    keep = np.concatenate([[True], seg > 1e-9])
-    poly = poly[keep]
-    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(poly, axis=0), axis=1))])
-    if s[-1] <= 0:
-        return poly[:1]
-    n = max(int(round(s[-1] / step)), 1)
-    t = np.linspace(0.0, s[-1], n + 1)
-    return np.stack([np.interp(t, s, poly[:, 0]), np.interp(t, s, poly[:, 1])], axis=1)
-
-
 def _smooth(poly: np.ndarray, sigma: float) -> np.ndarray:
     """Gaussian smoothing along the sequence with point-reflected ends (keeps the end points)."""
     if sigma <= 0 or len(poly) < 3:
@@ -861,7 +851,7 @@ def trace_thread(mask: np.ndarray, start_uv, cfg: TraceConfig | None = None, *,
         pts.append(p[:, ::-1].astype(float))    # (row, col) → (u, v)
     poly = np.concatenate(pts)
     arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(poly, axis=0), axis=1))])
-    out = _smooth(_resample(poly, cfg.step_px), cfg.smooth_px)
+    out = _smooth(resample(poly, cfg.step_px)[0], cfg.smooth_px)
     if cfg.refine:
         j_raw = [min(int(round(arc[a] / cfg.step_px)), len(out) - 1) for a in junction_at]
         out = _refine_centre(mask, dist, out, j_raw, cfg)
@@ -891,7 +881,7 @@ def trace_thread(mask: np.ndarray, start_uv, cfg: TraceConfig | None = None, *,
             ext = p + v * ext_len
             out = np.vstack([ext, out]) if end == 0 else np.vstack([out, ext])
             head = ext_len if end == 0 else head
-    out = _resample(out, cfg.step_px)
+    out = resample(out, cfg.step_px)[0]
     j = [min(int(round((arc[a] + head) / cfg.step_px)), len(out) - 1) for a in junction_at]
     if len(prep.joins):   # dashes joined in the mask that this walk went through count as gaps too
         from scipy.spatial import cKDTree

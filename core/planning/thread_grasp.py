@@ -46,6 +46,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from core.geometry.polyline import arc_length, resample_on_grid
 from core.geometry.se3 import make_T
 
 JAW_CLOSING, PULL_UP, TRANSVERSE, RETURN = "jaw_closing", "pull_up", "transverse", "return"
@@ -165,20 +166,6 @@ class GraspTrialPlan:
 
 # ----------------------------------------------------------------------------- geometry
 
-def _arc(points: np.ndarray) -> np.ndarray:
-    return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
-
-
-def _resample(points: np.ndarray, step: float, anchor: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
-    """Polyline resampled every ``step`` (m) on a grid through arc length ``anchor``, with both
-    end points kept; returns the vertices and their arc lengths."""
-    s = _arc(points)
-    t = np.arange(np.mod(anchor, step), s[-1], step)
-    t = np.unique(np.concatenate([[0.0], t, [s[-1]]]))
-    t = t[np.concatenate([[True], np.diff(t) > 1e-9 * step])]
-    return np.stack([np.interp(t, s, points[:, k]) for k in range(3)], axis=1), t
-
-
 def tangent_eq12(points: np.ndarray, g: int, n_t: int) -> np.ndarray:
     """Eq. 12: Gaussian-weighted sum of the unit chords around vertex ``g`` (unit vector)."""
     acc = np.zeros(3)
@@ -242,16 +229,16 @@ def grasp_pose(thread: np.ndarray, *, T_r_c: np.ndarray | None = None, cfg: Gras
     if T_r_c.shape != (4, 4):
         raise ValueError(f"the hand-eye transform must be 4×4, got {T_r_c.shape}")
     rng = np.random.default_rng(rng)
-    total = _arc(P)[-1]
+    total = arc_length(P)[-1]
     if total < cfg.grasp_distance + 2 * cfg.tangent_step:
         raise ValueError(f"the thread is {total * 1e3:.1f} mm long: too short for a grasp "
                          f"{cfg.grasp_distance * 1e3:.0f} mm from its tip")
     # eq. 12's chords i = −n_t…n_t join X_{g+i−1} → X_{g+i}: the sum is centred on the chord
     # X_{g−1} → X_g, so the grid is laid with X_g half a step beyond the grasp point, which
     # then sits at that chord's middle (no half-step bias of the tangent on a curved thread).
-    Q, s = _resample(P, cfg.tangent_step, anchor=cfg.grasp_distance + cfg.tangent_step / 2)
+    Q, s = resample_on_grid(P, cfg.tangent_step, anchor=cfg.grasp_distance + cfg.tangent_step / 2)
     g = int(np.argmin(np.abs(s - (cfg.grasp_distance + cfg.tangent_step / 2))))
-    s_all = _arc(P)
+    s_all = arc_length(P)
     X_g = np.array([np.interp(cfg.grasp_distance, s_all, P[:, k]) for k in range(3)])
     jX = tangent_eq12(Q, g, cfg.n_t)                                     # eq. 12
     surface = fit_resting_surface(P, cfg.ridge, X_g, cfg.surface_radius)

@@ -23,6 +23,7 @@ from typing import Mapping
 
 import numpy as np
 
+from core.robots.dh import rot_z
 from core.robots.ecm import SCOPE_RADIUS, ECMKinematics, T_tip_cam_left
 from core.robots.psm import JAW_LENGTH, PITCH_TO_YAW, SHAFT_RADIUS, PSMKinematics
 from core.sim.scenes import CHECKER_SQUARES, FlapSpec, SceneSpec
@@ -285,11 +286,6 @@ def psm_visuals(shaft_length: float = 0.35, name: str = "psm") -> list[BodyVisua
     ]
 
 
-def _rot_z(a: float) -> np.ndarray:
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
 def psm_link_poses(T_world_base: np.ndarray, q: np.ndarray, jaw: float, name: str = "psm") -> dict[str, np.ndarray]:
     """World poses of the PSM's visual links for joints q (6,) and jaw angle (rad); ``name``: the
     body's name (:data:`PSM_BODIES`)."""
@@ -299,8 +295,8 @@ def psm_link_poses(T_world_base: np.ndarray, q: np.ndarray, jaw: float, name: st
         f"{name}/shaft": T_world_base @ F[2],
         f"{name}/housing": T_world_base @ F[3],
         f"{name}/clevis": T_world_base @ F[4],
-        f"{name}/jaw1": T6 @ _T(_rot_z(-jaw / 2)),
-        f"{name}/jaw2": T6 @ _T(_rot_z(jaw / 2)),
+        f"{name}/jaw1": T6 @ _T(rot_z(-jaw / 2)),
+        f"{name}/jaw2": T6 @ _T(rot_z(jaw / 2)),
     }
 
 

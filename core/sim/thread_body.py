@@ -47,9 +47,10 @@ import numpy as np
 import pybullet as pb
 from scipy.spatial.transform import Rotation
 
+from core.geometry.polyline import resample, self_crossings
 from core.geometry.se3 import make_T
 from core.sim.scenes import ThreadSpec, TissueSpec
-from core.sim.thread_images import _crossings, _random_texture, _resample
+from core.sim.thread_images import random_tissue_texture
 
 #: width (m, each side) of the lift of a crossing's upper pass
 CROSSING_HALF_WIDTH = 0.003
@@ -129,7 +130,7 @@ def tissue_texture_image(t: TissueSpec) -> np.ndarray:
     fractions of the extent)."""
     x0, y0, x1, y1 = tissue_bounds(t)
     rng = np.random.default_rng([int(t.texture_seed) & 0x7FFFFFFF, 0x7155])
-    tex, kind = _random_texture(rng, x0, y0, x1, y1, tissues=(t.kind,))
+    tex, kind = random_tissue_texture(rng, x0, y0, x1, y1, tissues=(t.kind,))
     assert kind == t.kind
     img = np.clip(np.rint(tex.rgb * 255.0), 0, 255).astype(np.uint8)
     # the EGL renderer draws a texture whose sides are not powers of two without its colours
@@ -141,9 +142,9 @@ def tissue_texture_image(t: TissueSpec) -> np.ndarray:
 def path_crossings(path_xy: np.ndarray, step: float = 0.0005) -> np.ndarray:
     """Self-crossings of a planar path as K×2 arc lengths (first pass, second pass), in order
     of the first pass (m from the path's start)."""
-    P, s = _resample(np.asarray(path_xy, dtype=float), step)
+    P, s = resample(np.asarray(path_xy, dtype=float), step, min_segments=2)
     out = []
-    for i, ti, j, tj in _crossings(P):
+    for i, ti, j, tj in self_crossings(P):
         out.append((s[i] + ti * (s[i + 1] - s[i]), s[j] + tj * (s[j + 1] - s[j])))
     return np.array(sorted(out), dtype=float).reshape(-1, 2)
 
@@ -171,7 +172,7 @@ def thread_rest_points(thread: ThreadSpec, tissue: TissueSpec) -> np.ndarray:
     """(n + 1)×3 joint points of the chain at rest (world, m), cut tip first (see module doc)."""
     r = thread.diameter / 2
     n = max(int(round(thread.length / thread.link_length)), 2)
-    P, s = _resample(np.asarray(thread.path_xy, dtype=float), 0.0001)
+    P, s = resample(np.asarray(thread.path_xy, dtype=float), 0.0001, min_segments=2)
     lift = np.full(len(s), r)
     for (sa, sb), o in zip(path_crossings(thread.path_xy), thread.over):
         u = np.clip(np.abs(s - (sa if o == 0 else sb)) / CROSSING_HALF_WIDTH, 0.0, 1.0)

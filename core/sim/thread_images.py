@@ -46,6 +46,7 @@ import cv2
 import numpy as np
 
 from core.geometry.camera import StereoCameraModel
+from core.geometry.polyline import resample, self_crossings
 
 #: Assent's dVRK-like endoscope: 640×480, f = 860 px, baseline 5 mm.
 DEFAULT_CAMERA = StereoCameraModel(width=640, height=480, fx=860.0, fy=860.0, cx=320.0, cy=240.0,
@@ -205,18 +206,6 @@ def _turning_curve(rng: np.random.Generator, length: float, n_loops: int, n: int
     return xy, s
 
 
-def _crossings(xy: np.ndarray) -> list[tuple[int, float, int, float]]:
-    """Proper intersections between non-adjacent segments of a polyline: (i, ti, j, tj), i < j."""
-    a, r = xy[:-1], np.diff(xy, axis=0)
-    qp = a[None, :, :] - a[:, None, :]                       # [i, j] = a_j − a_i
-    den = r[:, None, 0] * r[None, :, 1] - r[:, None, 1] * r[None, :, 0]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t = (qp[..., 0] * r[None, :, 1] - qp[..., 1] * r[None, :, 0]) / den
-        w = (qp[..., 0] * r[:, None, 1] - qp[..., 1] * r[:, None, 0]) / den
-    i, j = np.nonzero(np.triu((np.abs(den) > 1e-15) & (t >= 0) & (t < 1) & (w >= 0) & (w < 1), k=2))
-    return [(int(ii), float(t[ii, jj]), int(jj), float(w[ii, jj])) for ii, jj in zip(i, j)]
-
-
 def _acceptable(xy: np.ndarray, s: np.ndarray, crossings, min_gap: float) -> bool:
     """Crossings at ≥ 35° and ≥ 12 mm from each other and from the ends; elsewhere non-adjacent
     parts of the thread stay ≥ ``min_gap`` apart (so a crossing is never confused with a touch)."""
@@ -243,15 +232,6 @@ def _acceptable(xy: np.ndarray, s: np.ndarray, crossings, min_gap: float) -> boo
         nb = np.abs(S - sb) < 0.006
         near_cross |= (na[:, None] & nb[None]) | (nb[:, None] & na[None])
     return not np.any(far & ~near_cross & (D < min_gap))
-
-
-def _resample(points: np.ndarray, step: float) -> tuple[np.ndarray, np.ndarray]:
-    """Points at equal arc-length spacing (≈ step) along a polyline, and their arc lengths."""
-    seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
-    s = np.concatenate([[0.0], np.cumsum(seg)])
-    n = max(int(round(s[-1] / step)), 2) + 1
-    t = np.linspace(0.0, s[-1], n)
-    return np.stack([np.interp(t, s, points[:, k]) for k in range(points.shape[1])], axis=1), t
 
 
 # ----------------------------------------------------------------------------- rasterising tubes
@@ -390,7 +370,7 @@ def _tissue_kind(u: float, tissues: tuple[str, ...] | None) -> str:
     return kinds[min(int(np.searchsorted(sub / sub[-1], w, side="right")), len(kinds) - 1)]
 
 
-def _random_texture(rng: np.random.Generator, x0: float, y0: float, x1: float, y1: float,
+def random_tissue_texture(rng: np.random.Generator, x0: float, y0: float, x1: float, y1: float,
                     near: tuple[float, float] | None = None,
                     tissues: tuple[str, ...] | None = None) -> tuple[_Texture, str]:
     """A tissue albedo + wetness map and its kind; ``near`` = (hue °, saturation) forces a phantom of
@@ -498,7 +478,7 @@ def _place_curve(rng, camera, length, n_loops, diameter):
         z_need = 1.15 * max(ext[0] / fov_x, ext[1] / fov_y)
         if z_need > z_max:
             continue
-        cr = _crossings(xy)
+        cr = self_crossings(xy)
         if len(cr) != n_loops or not _acceptable(xy, s, cr, min_gap=max(1.5e-3, 5 * diameter)):
             continue
         z0 = rng.uniform(max(z_min, z_need), z_max)  # the depth at which this curve fits, or farther
@@ -511,7 +491,7 @@ def _place_curve(rng, camera, length, n_loops, diameter):
         over = rng.integers(0, 2, size=len(cr))  # which pass lies on top: 0 → first pass (nearer the tip)
         scale = 1.0
         for _ in range(8):  # scale the planar curve until the draped 3D polyline has the wanted length
-            fine, sf = _resample(centre + (xy0 - centre) * scale, CURVE_STEP * scale)
+            fine, sf = resample(centre + (xy0 - centre) * scale, CURVE_STEP * scale, min_segments=2)
             sf = sf / scale  # arc length of the unscaled planar curve
             P, n = surface.point_normal(fine[:, 0], fine[:, 1])
             lift = np.full(len(sf), r)
@@ -520,7 +500,7 @@ def _place_curve(rng, camera, length, n_loops, diameter):
                 lift += 2 * r * 0.5 * (1 + np.cos(np.pi * u))  # the upper strand rests on the lower
             draped = P + lift[:, None] * n
             s3 = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(draped, axis=0), axis=1))])
-            curve, _ = _resample(draped, CURVE_STEP)
+            curve, _ = resample(draped, CURVE_STEP, min_segments=2)
             L3 = np.linalg.norm(np.diff(curve, axis=0), axis=1).sum()
             if abs(L3 - length) < 1e-7:
                 break
@@ -631,7 +611,7 @@ def render_thread_sample(seed: int, *, shape: str = "curved", length: float = 0.
     near = None if thread_hsv is None else (thread_hsv[0], thread_hsv[1])
     if grey:  # a phantom of saturation 0.05–0.15 (the `near` fold around saturation 0)
         near = (0.0, 0.0)
-    tex, tissue = _random_texture(rng, allP[:, 0].min() - 0.002, allP[:, 1].min() - 0.002,
+    tex, tissue = random_tissue_texture(rng, allP[:, 0].min() - 0.002, allP[:, 1].min() - 0.002,
                                   allP[:, 0].max() + 0.002, allP[:, 1].max() + 0.002,
                                   near=near, tissues=tissues)
     light = _Lighting(light=np.array([camera.baseline / 2 + rng.uniform(-0.004, 0.004), rng.uniform(-0.004, 0.004), 0.0]),

@@ -30,6 +30,7 @@ from dataclasses import replace
 
 import numpy as np
 
+from core.geometry.polyline import self_crossings
 from core.geometry.se3 import inv_T, transform_points
 from core.sim.scenes import (
     CalibrationSpec,
@@ -49,7 +50,6 @@ from core.sim.thread_images import (
     N_CROSSINGS,
     SHAPES,
     _acceptable,
-    _crossings,
     _hsv_to_rgb,
     _tissue_kind,
 )
@@ -104,7 +104,7 @@ def design_path(rng: np.random.Generator, length: float, n_loops: int, diameter:
     d = np.stack([np.cos(theta), np.sin(theta)], axis=1)
     xy = np.concatenate([[np.zeros(2)], np.cumsum(0.5 * (d[1:] + d[:-1]) * ds, axis=0)])
     coarse, sc = xy[::2], s[::2]
-    cr = _crossings(coarse)
+    cr = self_crossings(coarse)
     if len(cr) != n_loops or not _acceptable(coarse, sc, cr, min_gap=max(1.5e-3, 5 * diameter)):
         return None
     first = [min(sc[i] + ti * (sc[i + 1] - sc[i]), sc[j] + tj * (sc[j + 1] - sc[j])) for i, ti, j, tj in cr]

@@ -31,8 +31,9 @@ from dataclasses import replace
 
 import numpy as np
 
+from core.geometry.polyline import resample, self_crossings
 from core.geometry.se3 import transform_points
-from core.sim.thread_images import CURVE_STEP, HELD_OUT_SEED_START, ThreadSample, _crossings, _resample
+from core.sim.thread_images import CURVE_STEP, HELD_OUT_SEED_START, ThreadSample
 
 __all__ = ["render_thread_frame", "thread_ground_truth", "HELD_OUT_SEED_START"]
 
@@ -92,7 +93,7 @@ def thread_ground_truth(spec, points_cam: np.ndarray, lab, *, seed: int) -> Thre
 
     cam = camera_model(spec)
     f = lab.frame
-    curve, s = _resample(np.asarray(points_cam, dtype=float), CURVE_STEP)
+    curve, s = resample(np.asarray(points_cam, dtype=float), CURVE_STEP, min_segments=2)
     n_links = len(points_cam) - 1
     link_of_sample = np.minimum((s / (s[-1] / n_links)).astype(int), n_links - 1)
     T_wc = np.asarray(f.T_world_cam, dtype=float)
@@ -135,7 +136,7 @@ def _crossings_from_curve(cam, curve: np.ndarray, s: np.ndarray) -> np.ndarray:
         idx = np.append(idx, len(curve) - 1)
     uv = cam.project(curve[idx])
     out = []
-    for i, ti, j, tj in _crossings(uv):
+    for i, ti, j, tj in self_crossings(uv):
         sa = s[idx[i]] + ti * (s[idx[i + 1]] - s[idx[i]])
         sb = s[idx[j]] + tj * (s[idx[j + 1]] - s[idx[j]])
         za = np.interp(sa, s, curve[:, 2])

@@ -20,7 +20,6 @@ Writes the weights (``save_unet``, float16, the pipeline settings in the metadat
 from __future__ import annotations
 
 import copy
-import hashlib
 import json
 import shlex
 import sys
@@ -37,6 +36,7 @@ from core.perception.flap import PAPER_THRESHOLD, FlapModel
 from core.perception.stereo import StereoConfig
 from core.perception.unet import UNet, save_unet
 from core.training import flap_data
+from core.versions import file_sha256 as sha256
 
 
 def dice_loss(p: torch.Tensor, y: torch.Tensor, eps: float = 1.0, pooled: bool = False) -> torch.Tensor:
@@ -128,10 +128,6 @@ def train_unet(X: np.ndarray, Y: np.ndarray, *, epochs: int, seed: int, base: in
     net.load_state_dict(best[1])
     net.eval()
     return net, history
-
-
-def sha256(path: str | Path) -> str:
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
 def add_arguments(parser) -> None:

@@ -35,7 +35,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import copy
-import hashlib
 import json
 import shlex
 import sys
@@ -59,6 +58,7 @@ from core.training.thread_losses import (
     sigmoid_rampup,
     supervised_loss,
 )
+from core.versions import file_sha256 as sha256
 
 
 def add_arguments(parser) -> None:
@@ -456,10 +456,6 @@ def load_thread_net(path: str | Path) -> torch.nn.Module:
     net, meta = load_unet(path)
     r = int(meta.get("space_to_depth", 1))
     return PixelShuffleUNet(net, r).eval() if r > 1 else net
-
-
-def sha256(path: Path) -> str:
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
 def run(args) -> int:

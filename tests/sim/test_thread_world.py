@@ -11,11 +11,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from core.geometry.polyline import self_crossings
 from core.geometry.se3 import inv_T, transform_points
 from core.planning.thread_grasp import grasp_pose
 from core.sim.render import StereoRenderer
 from core.sim.thread_body import tissue_height
-from core.sim.thread_images import N_CROSSINGS, _crossings
+from core.sim.thread_images import N_CROSSINGS
 from core.sim.thread_scenes import T_tip_from_e
 from core.sim.world import World
 
@@ -63,7 +64,7 @@ def test_thread_rests_keeps_its_length_and_crossing_and_falls_asleep(settled):
     z = p1[:, 2] - tissue_height(w.spec.tissue, p1[:, 0], p1[:, 1])[0]
     assert np.median(z) == pytest.approx(th.diameter / 2, abs=0.1e-3)    # lying on the tissue
     uv = w.camera_true.project(w.thread_points_cam())
-    cr = _crossings(uv)
+    cr = self_crossings(uv)
     assert len(cr) == N_CROSSINGS[th.shape] == 1
     i, ti, j, tj = cr[0]
     Pc = w.thread_points_cam()

@@ -6,6 +6,7 @@ emergency stop in every phase, abort, inputs, interlocks, robot faults, failing 
 from __future__ import annotations
 
 import concurrent.futures
+import time
 
 import numpy as np
 import pytest
@@ -548,7 +549,10 @@ def test_perception_runs_on_the_worker_thread_and_the_tick_does_not_wait_for_it(
             sup.tick()                        # returns while the job waits
         assert sup.snapshot().phase == "perceiving" and rig.time == pytest.approx(20 * rig.control_period)
         gate.set()
-        until(sup, lambda s: s.finished)
+        end = time.monotonic() + 10           # the worker renders in its own time: tick until it is done
+        while not sup.snapshot().finished and time.monotonic() < end:
+            sup.tick()
+            time.sleep(0.001)
         assert where[0].startswith("perception") and sup.snapshot().message == "(120, 160, 3)"
         assert sup.latest_frame() is not None
     finally:

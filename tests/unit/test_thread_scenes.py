@@ -8,6 +8,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from core.geometry.polyline import self_crossings
 from core.geometry.se3 import inv_T, transform_points
 from core.sim.calibration import (
     draw_calibration_error,
@@ -19,7 +20,7 @@ from core.sim.calibration import (
 from core.sim.render import camera_model
 from core.sim.scenes import CalibrationSpec, SceneSpec, TissueSpec, list_scenes, load_scene
 from core.sim.thread_body import path_crossings, thread_rest_points, tissue_height, tissue_normal
-from core.sim.thread_images import N_CROSSINGS, TISSUES, _crossings
+from core.sim.thread_images import N_CROSSINGS, TISSUES
 from core.sim.thread_scenes import SCENE_FILES, sample_thread_scene, trial_poses_reachable
 
 THREAD_SCENES = sorted(SCENE_FILES)
@@ -30,7 +31,7 @@ def _rest_cam(spec: SceneSpec) -> np.ndarray:
 
 
 def _image_crossings(spec: SceneSpec) -> int:
-    return len(_crossings(camera_model(spec).project(_rest_cam(spec))))
+    return len(self_crossings(camera_model(spec).project(_rest_cam(spec))))
 
 
 def test_scene_files_name_task_robots_and_objects():
