@@ -85,6 +85,12 @@ SEND_QUEUE = 256
 #: a client with messages waiting and no successful send for this long (s) is disconnected: it
 #: stopped reading (a busy browser tab that merely reads slowly loses states and frames instead)
 MAX_STALL_S = 10.0
+#: with more live clients than this, the pages that do not hold control get every
+#: CROWD_STATE_EVERY-th state and every CROWD_FRAME_EVERY-th camera frame (5 Hz and 2 Hz at the
+#: 10 Hz broadcast): on a small CPU a crowd of watchers must not starve the controller's stream
+CROWD = 8
+CROWD_STATE_EVERY = 2
+CROWD_FRAME_EVERY = 5
 #: longest refusal reason sent back (characters)
 MAX_REASON = 300
 
@@ -222,6 +228,7 @@ class Hub:
         self._queue: asyncio.Queue | None = None
         self._task: asyncio.Task | None = None
         self._stopping = False
+        self._tick = 0
         self._last_frame_id: int | None = None
         self._last_heartbeat: float | None = None
         self._interlocked_sup: Any = None
@@ -339,14 +346,19 @@ class Hub:
                 self._keep_audit_interlock()
                 if not self.clients:
                     continue
+                self._tick += 1
+                crowd = len(self.clients) > CROWD
                 state = await asyncio.to_thread(self.console.live_state)
                 base = json.dumps({"type": "state", **state, "audit": self.audit_view()})
                 for c in list(self.clients.values()):
-                    self._offer(c, self._state_text(base, c), "state")
+                    if not crowd or c.id == self.controller or self._tick % CROWD_STATE_EVERY == 0:
+                        self._offer(c, self._state_text(base, c), "state")
                 jpeg = await asyncio.to_thread(self.console.live_jpeg, self._last_frame_id)
                 if jpeg is not None:
                     self._last_frame_id, data = jpeg
-                    self._send_all(data, "frame")
+                    for c in list(self.clients.values()):
+                        if not crowd or c.id == self.controller or self._tick % CROWD_FRAME_EVERY == 0:
+                            self._offer(c, data, "frame")
             except asyncio.CancelledError:
                 raise
             except Exception:
