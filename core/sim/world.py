@@ -155,6 +155,9 @@ TISSUE_MARGIN = 0.0005
 #: inertia (kg·m²) given to every PSM's wrist-yaw link (≈ m·l²/12 of its 20 g, 9 mm): SimPSM's yaw link
 #: (DH frame 6) has no collision shape, so pybullet gives it zero inertia and q6 would never move
 WRIST_YAW_INERTIA = 1.4e-7
+#: m, Bullet's default contact breaking threshold (gContactBreakingThreshold), set explicitly by
+#: the flap worlds because the value is process-wide and the thread worlds change it
+BULLET_CONTACT_BREAKING = 0.02
 
 #: Bullet inflates convex hulls by a collision margin of about 1 mm (measured: a hull rests
 #: 0.99 mm above a plane); the flap's hull is drawn in by that much top and bottom so that it
@@ -206,8 +209,11 @@ class World:
         pb.resetSimulation(physicsClientId=c)
         pb.setGravity(0, 0, -9.81, physicsClientId=c)
         if spec.thread is None:
+            # contactBreakingThreshold is one global of the Bullet library, not of this client: a thread
+            # world built earlier in the process would otherwise leave its own value here
             pb.setPhysicsEngineParameter(fixedTimeStep=self.physics_dt, numSubSteps=1, numSolverIterations=30,
-                                         deterministicOverlappingPairs=1, physicsClientId=c)
+                                         deterministicOverlappingPairs=1,
+                                         contactBreakingThreshold=BULLET_CONTACT_BREAKING, physicsClientId=c)
             half = max(spec.background_size / 2, 0.25)          # the table reaches beyond the drawn plane
             col = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=[half, half, 0.005], physicsClientId=c)
             self.background_uid = pb.createMultiBody(0, col, -1, basePosition=[0, 0, -0.005], physicsClientId=c)

@@ -5,11 +5,13 @@ motion (numbers, compared within tolerances).
 ``python -m tests.sim._flap_fingerprint OUT.json`` records them (``ASSENT_RENDERER=egl`` / ``tiny``);
 the test in test_world.py compares against ``tests/sim/data/flap_fingerprint.json``.
 
-Why the motion is not hashed: the same pybullet wheel steps to results that differ in the last
-bits on another CPU model (glibc picks its maths kernels per CPU; CI failed on exactly that), while
-a 1e-9 m nudge of the motion moves every pose by < 1e-8 m and flips no pixel of the segmentation —
-so poses within 1e-5 m, joints within 1e-5 and pixel counts per body within 0.1 % of the image
-still catch any change of the world's behaviour.
+Why the motion is compared within tolerances, not hashed: float noise (another CPU's maths
+kernels) must not fail it, while any change of the world's behaviour must — a 1e-9 m nudge of the
+motion moves every pose by < 1e-8 m and flips no pixel of the segmentation, so poses within
+1e-5 m, joints within 1e-5 and pixel counts per body within 0.1 % of the image are tight. (The CI
+failure that led here was not the CPU: a thread world built earlier in the same process had left
+Bullet's process-wide contact breaking threshold at 0.3 mm, which moved the flap by 94 µm; the
+flap worlds now set it themselves, and test_world checks that order.)
 
 History of the recording:
 

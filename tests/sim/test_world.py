@@ -344,6 +344,21 @@ def test_hand_eye_estimate_differs_from_truth_by_the_documented_error():
     assert len({round(mm, 6) for mm, _ in errs}) == 5          # seeded: each seed its own error
 
 
+def test_a_thread_world_earlier_in_the_process_leaves_the_flap_worlds_unchanged():
+    """Bullet keeps some settings per process, not per client (the contact breaking threshold): a
+    thread world built first must not change how a flap world steps."""
+    import json
+    from pathlib import Path
+
+    from tests.sim._flap_fingerprint import compare, fingerprint
+
+    with World.from_scene("thread-110-curved", seed=1) as w:
+        w.step(10)
+    recorded = json.loads((Path(__file__).parent / "data" / "flap_fingerprint.json").read_text())
+    now = fingerprint()
+    assert compare(now, recorded[now["backend"]]) == []
+
+
 def test_flap_scenes_render_and_step_as_before_thread_scenes():
     """The retraction figures stand on these worlds: rest renders of the three scene files hash
     exactly, and flap-left seed 0 after a scripted motion matches within float noise, as recorded
