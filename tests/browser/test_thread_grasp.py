@@ -204,6 +204,11 @@ def test_thread_grasp_click_plan_acknowledge_trials_and_pull_up(console, server)
             raise AssertionError(f"the 3D view never received {name!r} ({len(pg.viser_frames)} frames from "
                                  f"{pg.ws_urls})")
 
+    # The 3D view is checked; hide it now. Headless chromium draws WebGL with swiftshader on the CPU,
+    # and on a 2-core machine its redraws of the moving thread starve the page's main thread: its
+    # 100 ms heartbeats went out 1.7 s apart and the supervisor (rightly) kept halting the pull-up.
+    # A hidden iframe is not drawn; its websocket stays connected.
+    pg.evaluate("document.getElementById('viser').style.display = 'none'")
     # acknowledge the approach with the key; the trials run by themselves until the grasp is confirmed
     pg.keyboard.press("Space")
     wait_banner(pg, "hold", 420_000)                      # the pull-up awaits a fresh press
