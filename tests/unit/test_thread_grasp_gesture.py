@@ -319,8 +319,7 @@ def test_a_thread_scene_needs_the_thread_grasp_gesture_and_it_refuses_a_flap_sce
     from core.sim.scenes import list_scenes
 
     thread_scenes = [s for s in list_scenes() if s.startswith("thread-")]
-    if not thread_scenes:
-        pytest.skip("no thread scenes in this checkout yet")
+    assert len(thread_scenes) >= 6, thread_scenes            # the shipped thread scenes (issue 11)
     with pytest.raises(ValueError, match="thread-grasp"):
         Supervisor.for_scene("retraction", thread_scenes[0], 0, config=CFG)
     gesture = ThreadGraspGesture(perception=FakeThreadPerception(DEFAULT_GRASP))
