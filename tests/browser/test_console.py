@@ -9,75 +9,24 @@ with the plan on screen. Also checks that viser's 3D view connects through the p
 
 from __future__ import annotations
 
-import json
 import os
-import shutil
-import socket
-import subprocess
-import sys
 import time
-import urllib.request
-from pathlib import Path
 
 import pytest
 
+from tests.browser.conftest import REPO, TOKEN, close_viser_notice, console_server, get_json, open_browser, sign_in
+
 pytestmark = pytest.mark.browser
 
-REPO = Path(__file__).resolve().parents[2]
-CHROMIUM = os.environ.get("ASSENT_CHROMIUM", "/usr/bin/chromium")
-ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
-        "--use-gl=swiftshader", "--enable-unsafe-swiftshader"]
 #: ``ASSENT_SCREENSHOT=1`` refreshes the README's screenshot (docs/console.png); otherwise it goes to a
 #: temporary file, so a test run never changes a tracked file
 SCREENSHOT = REPO / "docs" / "console.png" if os.environ.get("ASSENT_SCREENSHOT") else None
-#: the operator token of the console under test (the page signs in through the login URL)
-TOKEN = os.environ.get("ASSENT_OPERATOR_TOKEN") or "browser-test-operator-token-0123456789"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def get_json(url: str):
-    req = urllib.request.Request(url, headers={"Authorization": f"Bearer {TOKEN}"})
-    with urllib.request.urlopen(req, timeout=10) as r:
-        return json.loads(r.read())
 
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
-    if not Path(CHROMIUM).exists() and shutil.which("chromium") is None:
-        pytest.fail("Debian's chromium is not installed: `make test` installs it (make chromium)")
-    url = os.environ.get("ASSENT_CONSOLE_URL")  # an already running console (development)
-    if url:
+    with console_server(tmp_path_factory) as url:
         yield url
-        return
-    port = free_port()
-    data = tmp_path_factory.mktemp("console-data")
-    log = open(data / "server.log", "w")
-    proc = subprocess.Popen([sys.executable, "-m", "server.cli", "serve", "--host", "127.0.0.1", "--port", str(port),
-                             "--data-dir", str(data)], cwd=REPO, stdout=log, stderr=subprocess.STDOUT,
-                            env={**os.environ, "ASSENT_OPERATOR_TOKEN": TOKEN})
-    url = f"http://127.0.0.1:{port}"
-    try:
-        for _ in range(300):
-            try:
-                if get_json(url + "/healthz")["status"] == "ok":
-                    break
-            except OSError:
-                if proc.poll() is not None:
-                    raise AssertionError((data / "server.log").read_text()) from None
-                time.sleep(0.1)
-        yield url
-    finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-        log.close()
 
 
 @pytest.fixture(scope="module")
@@ -85,7 +34,7 @@ def page(server):
     from playwright.sync_api import sync_playwright
 
     with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=ARGS)
+        browser = open_browser(p)
         # the console's own scripts must run under its Content-Security-Policy (script-src 'self'):
         # a plain page signs in and loads the console; no CSP violation may be reported
         strict = browser.new_page()
@@ -103,31 +52,14 @@ def page(server):
         pg.on("request", lambda r: pg.requests.append(r.url))
         pg.goto(server + "/")  # not signed in: the login page
         assert pg.title().endswith("sign in")
-        pg.goto(f"{server}/?token={TOKEN}")  # the login URL: a session cookie, then the console at /
-        assert pg.url == server + "/", "the token must leave the address bar"
+        sign_in(pg, server)
         yield pg
         browser.close()
-
-
-def close_viser_notice(pg) -> None:
-    """viser warns that WebGL is software-rendered (swiftshader); dismiss it."""
-    for _ in range(20):
-        if pg.evaluate("""() => {
-            const d = document.getElementById('viser').contentDocument;
-            const b = d && d.querySelector('#webgl-software-rendering button');
-            if (b) b.click();
-            return !!b; }"""):
-            pg.wait_for_timeout(800)  # its fade-out
-            return
-        pg.wait_for_timeout(250)
 
 
 def tool_pos(pg) -> str:
     return pg.inner_text("[data-testid=tool-pos]")
 
-
-def banner(pg) -> str:
-    return pg.inner_text("#banner-title").lower()
 
 
 def test_console_retraction_by_keys(page, server, tmp_path):

@@ -10,20 +10,15 @@ released — to the end of the session, which the store keeps as ``done``.
 
 from __future__ import annotations
 
-import os
-import subprocess
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-from tests.browser.test_console import ARGS, CHROMIUM, TOKEN, close_viser_notice, free_port, get_json
+from tests.browser.conftest import close_viser_notice, console_server, get_json, open_browser, sign_in, wait_banner
 
 pytestmark = pytest.mark.browser
 
-REPO = Path(__file__).resolve().parents[2]
 #: seed 7 draws a small calibration error (E3 ≈ 0.6 mm): the grasp comes at the third trial, so the
 #: test stays short on a loaded machine; the retries of large errors are `assent bench grasp`'s
 SCENE, SEED = "thread-110-curved", 7
@@ -44,34 +39,8 @@ def true_tip_px(scene: str, seed: int) -> tuple[float, float]:
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
-    url = os.environ.get("ASSENT_CONSOLE_URL")
-    if url:
+    with console_server(tmp_path_factory, "thread-console") as url:
         yield url
-        return
-    port = free_port()
-    data = tmp_path_factory.mktemp("thread-console")
-    log = open(data / "server.log", "w")
-    proc = subprocess.Popen([sys.executable, "-m", "server.cli", "serve", "--host", "127.0.0.1", "--port", str(port),
-                             "--data-dir", str(data)], cwd=REPO, stdout=log, stderr=subprocess.STDOUT,
-                            env={**os.environ, "ASSENT_OPERATOR_TOKEN": TOKEN})
-    url = f"http://127.0.0.1:{port}"
-    try:
-        for _ in range(300):
-            try:
-                if get_json(url + "/healthz")["status"] == "ok":
-                    break
-            except OSError:
-                if proc.poll() is not None:
-                    raise AssertionError((data / "server.log").read_text()) from None
-                time.sleep(0.1)
-        yield url
-    finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-        log.close()
 
 
 @pytest.fixture(scope="module")
@@ -80,7 +49,7 @@ def console(server):
     from playwright.sync_api import sync_playwright
 
     with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=ARGS)
+        browser = open_browser(p)
         # the test's own waits evaluate strings (Playwright's wait_for_function): exempt this page from the CSP
         pg = browser.new_page(viewport={"width": 1600, "height": 900}, bypass_csp=True)
         pg.errors, pg.viser_frames = [], []
@@ -97,8 +66,7 @@ def console(server):
                     payload if isinstance(payload, bytes) else payload.encode()))
 
         pg.on("websocket", on_ws)
-        pg.goto(f"{server}/?token={TOKEN}")                  # the login URL: a session cookie, then the console
-        assert pg.url == server + "/"
+        sign_in(pg, server)                                  # the login URL: a session cookie, then the console
         yield pg
         browser.close()
 
@@ -116,22 +84,6 @@ def viser_messages(frames: list[bytes]) -> list[bytes]:
         raw, size = struct.unpack("<QQ", f[:16])
         out.append(d.decompress(f[16:16 + size], max_output_size=raw))
     return out
-
-
-def banner(pg) -> str:
-    return pg.inner_text("#banner-title").lower()
-
-
-def wait_banner(pg, word: str, timeout: float) -> None:
-    from playwright.sync_api import TimeoutError as PlaywrightTimeout
-
-    try:
-        pg.wait_for_function(f"document.querySelector('#banner-title').textContent.toLowerCase().includes('{word}')",
-                             timeout=timeout)
-    except PlaywrightTimeout:
-        raise AssertionError(f"no {word!r} in the banner after {timeout / 1e3:.0f} s: "
-                             f"{pg.inner_text('#banner-title')!r} — {pg.inner_text('#banner-detail')!r}; "
-                             f"steps: {pg.inner_text('#steps')!r}") from None
 
 
 def hold(pg, server: str, sid: str, done_js: str, timeout_s: float) -> int:
