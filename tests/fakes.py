@@ -9,6 +9,8 @@
   target in the rendered frame, proposes a plan, then runs an acknowledge step (``approach``: above
   the target), an automatic step (``descend``: onto it) and a hold-to-run step (``retract``: 10 mm
   along +x while the pedal is held); after an interruption it still measures how far the tool went.
+  Its plan's recheck finds the target again and calls the plan stale when it moved more than
+  ``stale_px``; :meth:`FakeRig.disturb` moves the target (a disturbance of the scene).
 - :class:`ProgramGesture`: a gesture whose program is any generator function (edge cases).
 """
 
@@ -22,7 +24,18 @@ import numpy as np
 
 from core.geometry.camera import StereoCameraModel, StereoFrame
 from core.geometry.se3 import make_T
-from core.tasks.gesture import AskInput, Interrupted, Metrics, Outcome, Perceive, Propose, Record, Refuse, Run
+from core.tasks.gesture import (
+    AskInput,
+    Interrupted,
+    Metrics,
+    Outcome,
+    Perceive,
+    PlanWithdrawn,
+    Propose,
+    Record,
+    Refuse,
+    Run,
+)
 from core.tasks.steps import Step, StepKind
 from core.tasks.view import Arrow, Figure, Frame, Mask, PlanView, Point, Polyline
 
@@ -142,6 +155,10 @@ class FakeRig:
         self.renderers: list[FakeRenderer] = []
         self.closed = False
         self.steps = 0
+
+    def disturb(self, du: float, dv: float) -> None:
+        """Move the target disc by (du, dv) pixels (what every renderer draws from now on)."""
+        self.target_uv += np.array([du, dv], float)
 
     def step(self) -> None:
         self.arm.update()
@@ -297,8 +314,10 @@ class ReachGesture:
     main_robot = "arm"
 
     def __init__(self, *, click: bool = True, near_px: float = 15.0, fail_job: bool = False,
-                 approach_speed: float = 0.05, retract_speed: float = 0.004, model_path=None) -> None:
-        self.click, self.near_px, self.fail_job = click, near_px, fail_job
+                 approach_speed: float = 0.05, retract_speed: float = 0.004, model_path=None,
+                 stale_px: float | None = None) -> None:
+        self.click, self.near_px, self.fail_job, self.stale_px = click, near_px, fail_job, stale_px
+        self.rechecks = 0
         self.approach_speed, self.retract_speed = approach_speed, retract_speed
         self.results: list = []
 
@@ -320,6 +339,16 @@ class ReachGesture:
             return uv, CAMERA.backproject(uv, Z)[0], frame
         return job
 
+    def _recheck(self, plan: "ReachPlan"):
+        def job(ctx):
+            self.rechecks += 1
+            uv = find_target(ctx.render())
+            if uv is None:
+                return "the target is gone"
+            moved = float(np.linalg.norm(uv - plan.target_px))
+            return f"the target moved {moved:.1f} px (tolerance {self.stale_px} px)" if moved > self.stale_px else None
+        return job
+
     @staticmethod
     def _measure(ctx):
         return ctx.state.tool.copy()
@@ -328,39 +357,46 @@ class ReachGesture:
         click = None
         if self.click:
             click = (yield AskInput("click", "click the target on the left image")).value
-        while True:
-            found = yield Perceive(self._detect(click), "finding the target")
-            if not isinstance(found, str):
-                break
-            if click is None:
-                return Outcome("nothing_detected", found)
-            yield Refuse(found)
-            click = (yield AskInput("click", "click the target on the left image")).value
-        uv, p, frame = found
-        yield Record("detection", {"target_px": uv.tolist()},
-                     images={"left": frame.left, "target_mask": (find_mask(frame) * 255).astype(np.uint8)})
-        plan = ReachPlan(target_px=uv, click_px=None if click is None else np.asarray(click, float), p_target=p,
-                         T_cam_above=make_T(p=p - [0, 0, 0.015]), T_cam_contact=make_T(p=p - [0, 0, 0.003]),
-                         T_cam_final=make_T(p=p - [0, 0, 0.003] + [0.01, 0, 0]))
-        steps = [Step(id="approach", name="approach", kind=StepKind.ACKNOWLEDGE, digest=plan.digest,
-                      description="above the target"),
-                 Step(id="descend", name="descend", kind=StepKind.AUTOMATIC, digest=plan.digest,
-                      description="onto the target"),
-                 Step(id="retract", name="retract", kind=StepKind.HOLD_TO_RUN, digest=plan.digest,
-                      description="10 mm along +x while held")]
-        yield Propose(plan, steps)
-        outcome = Outcome("done", "reached")
-        try:
-            for step, ex in ((steps[0], MoveTo(plan.T_cam_above, self.approach_speed)),
-                             (steps[1], MoveTo(plan.T_cam_contact, self.approach_speed)),
-                             (steps[2], HoldLine(plan.T_cam_contact, plan.T_cam_final, self.retract_speed))):
-                result = yield Run(step.id, ex)
-                self.results.append((step.id, result))
-                if not result.done:
-                    outcome = Outcome("failed", f"step '{step.name}' failed: {result.reason}")
+        while True:                                    # until a plan is run (a withdrawn plan: perceive again)
+            while True:
+                found = yield Perceive(self._detect(click), "finding the target")
+                if not isinstance(found, str):
                     break
-        except Interrupted as stop:
-            outcome = Outcome(stop.outcome, stop.reason)
+                if click is None:
+                    return Outcome("nothing_detected", found)
+                yield Refuse(found)
+                click = (yield AskInput("click", "click the target on the left image")).value
+            uv, p, frame = found
+            yield Record("detection", {"target_px": uv.tolist()},
+                         images={"left": frame.left, "target_mask": (find_mask(frame) * 255).astype(np.uint8)})
+            plan = ReachPlan(target_px=uv, click_px=None if click is None else np.asarray(click, float), p_target=p,
+                             T_cam_above=make_T(p=p - [0, 0, 0.015]), T_cam_contact=make_T(p=p - [0, 0, 0.003]),
+                             T_cam_final=make_T(p=p - [0, 0, 0.003] + [0.01, 0, 0]))
+            steps = [Step(id="approach", name="approach", kind=StepKind.ACKNOWLEDGE, digest=plan.digest,
+                          description="above the target"),
+                     Step(id="descend", name="descend", kind=StepKind.AUTOMATIC, digest=plan.digest,
+                          description="onto the target"),
+                     Step(id="retract", name="retract", kind=StepKind.HOLD_TO_RUN, digest=plan.digest,
+                          description="10 mm along +x while held")]
+            yield Propose(plan, steps, recheck=None if self.stale_px is None else self._recheck(plan),
+                          recheck_steps=("approach",))
+            outcome = Outcome("done", "reached")
+            try:
+                for step, ex in ((steps[0], MoveTo(plan.T_cam_above, self.approach_speed)),
+                                 (steps[1], MoveTo(plan.T_cam_contact, self.approach_speed)),
+                                 (steps[2], HoldLine(plan.T_cam_contact, plan.T_cam_final, self.retract_speed))):
+                    result = yield Run(step.id, ex)
+                    self.results.append((step.id, result))
+                    if not result.done:
+                        outcome = Outcome("failed", f"step '{step.name}' failed: {result.reason}")
+                        break
+            except PlanWithdrawn as stale:
+                yield Record("message", {"message": f"plan withdrawn ({stale.reason}): finding the target again"})
+                click = None
+                continue
+            except Interrupted as stop:
+                outcome = Outcome(stop.outcome, stop.reason)
+            break
         tool = yield Perceive(self._measure, "measuring", phase="measuring")
         travel = float(np.linalg.norm(tool - plan.T_cam_contact[:3, 3]))
         yield Metrics({"travel_m": travel}, figures=(Figure(label="travel", value=travel * 1e3, unit="mm"),))

@@ -181,6 +181,7 @@ function render() {
   else if (cur && cur.state === "awaiting_ack") setBanner("await", cur.kind === "hold_to_run" ? `Hold ${keyName(keys.hold0)} to run: ${cur.name}` : `Acknowledge: ${cur.name}`, `${cur.description || ""} — press ${keyName(keys.hold0)} / ${keyName(keys.hold1)} or the button`);
   else if (moving || runs) setBanner("moving", `Moving: ${cur ? cur.name : ""}`, cur && cur.kind === "hold_to_run" ? "release the key to stop" : `${cur.name} runs to completion — Escape stops`);
   else if (cur && cur.state === "executing") setBanner("halted", "Halted", `hold ${keyName(keys.hold0)} to resume`);
+  else if (snap.withdrawn && !snap.plan) setBanner("await", "Plan withdrawn — the scene moved", `${snap.withdrawn.reason}; planning again`);
   else setBanner("busy", snap.phase || "working", snap.message);
   // the plan's figures and the measurements, with the units the gesture gives
   const ov = st.overlay;

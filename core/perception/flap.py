@@ -216,3 +216,23 @@ def detect_flap(frame: StereoFrame, model: FlapModel) -> FlapDetection | Nothing
     return FlapDetection(mask=mask, probability=probability, disparity=disparity, depth_map=dm,
                          threshold=model.threshold, flap_fraction=float(mask.mean()),
                          d_flap=d_flap, d_background=d_bg, Z_flap=Z_flap, Z_background=Z_bg)
+
+
+def seen_past_occluders(then: FlapDetection, now: FlapDetection, *, nearer_px: float = 1.5,
+                        dilate_px: int = 5) -> tuple[np.ndarray, np.ndarray, float]:
+    """The flap seen ``now``, with what an occluder that arrived since ``then`` hides filled in from
+    ``then`` (stale plans, issue 14): ``(mask, disparity, occluded)``.
+
+    A pixel is newly occluded where its disparity grew by more than ``nearer_px`` (something came
+    nearer the camera) or it lost its stereo match, and the network does not call it flap now (an
+    instrument, not the flap sliding over the background), grown by ``dilate_px`` pixels; there the
+    mask and the disparity of ``then`` stand in. ``occluded``: the fraction of the image so filled."""
+    d0, d1 = np.asarray(then.disparity, np.float32), np.asarray(now.disparity, np.float32)
+    nearer = (~np.isfinite(d1) & np.isfinite(d0)) | (np.nan_to_num(d1 - d0, nan=0.0) > nearer_px)
+    occluded = nearer & ~now.mask
+    if dilate_px > 0 and occluded.any():
+        k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * dilate_px + 1, 2 * dilate_px + 1))
+        occluded = cv2.dilate(occluded.astype(np.uint8), k).astype(bool)
+    mask = np.where(occluded, then.mask, now.mask)
+    disparity = np.where(occluded, d0, d1)
+    return mask, disparity, float(occluded.mean())

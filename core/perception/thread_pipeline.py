@@ -216,6 +216,45 @@ def simi_reference(frame: StereoFrame, pixels_1_to_g, segmenter, *, margin_px: i
                          mask=_segment_box(segmenter, img, box))
 
 
+def _distance_and_change(ref: SimiReference, frame: StereoFrame, segmenter,
+                         ring_px: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Per reference pixel: the distance to the nearest thread pixel of the new left image (px,
+    segmented in the reference box) and how much the tissue changed in a ring ``ring_px`` around
+    the old thread (largest channel's change, of 255, averaged over the ring)."""
+    img = np.asarray(frame.left)
+    u0, v0, u1, v1 = ref.box
+    if img.shape[0] < v1 or img.shape[1] < u1:
+        raise ValueError(f"the frame ({img.shape[1]}×{img.shape[0]}) does not contain the reference box {ref.box}")
+    rgb = img[v0:v1, u0:u1].astype(np.float32)
+    mask = _segment_box(segmenter, img, ref.box)
+    dist = cv2.distanceTransform((~mask).astype(np.uint8), cv2.DIST_L2, 3)
+    old = ref.mask.astype(np.uint8)
+    inner = cv2.dilate(old, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * ring_px[0] + 1,) * 2))
+    outer = cv2.dilate(old, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * ring_px[1] + 1,) * 2))
+    ring = ((outer > 0) & (inner == 0)).astype(np.float32)
+    moved = np.abs(rgb - ref.rgb).max(axis=2) * ring
+    k = 2 * ring_px[1] + 1
+    local = cv2.boxFilter(moved, -1, (k, k), normalize=False) / np.maximum(
+        cv2.boxFilter(ring, -1, (k, k), normalize=False), 1e-6)
+    uv = ref.pixels - np.array([u0, v0], dtype=float)
+    iu = np.clip(np.round(uv[:, 0]).astype(int), 0, u1 - u0 - 1)
+    iv = np.clip(np.round(uv[:, 1]).astype(int), 0, v1 - v0 - 1)
+    return dist[iv, iu].astype(float), local[iv, iu].astype(float)
+
+
+def thread_displacement(ref: SimiReference, frame: StereoFrame, segmenter, *, ring_px: tuple[int, int] = (4, 10),
+                        change: float = 25.0, hidden_px: float = 1.5, min_judged: float = 0.3) -> float | None:
+    """How far the thread between its tip and the grasp point has moved since ``ref`` (px): the
+    median distance from its reference pixels to the thread seen now, over the pixels a tool does
+    not hide (hidden: the tissue around changed by more than ``change`` and no thread within
+    ``hidden_px``, as :func:`simi_observe`). None when fewer than ``min_judged`` can be judged."""
+    dist, local = _distance_and_change(ref, frame, segmenter, ring_px)
+    keep = ~((local > change) & (dist > hidden_px))
+    if keep.sum() < max(min_judged * len(dist), 2):
+        return None
+    return float(np.median(dist[keep]))
+
+
 def simi_observe(ref: SimiReference, frame: StereoFrame, segmenter, *, reach_px: float = 3.0,
                  ring_px: tuple[int, int] = (4, 10), change: float = 25.0,
                  min_judged: float = 0.3) -> SimiObservation:
@@ -231,29 +270,9 @@ def simi_observe(ref: SimiReference, frame: StereoFrame, segmenter, *, reach_px:
     where no thread is seen now, is hidden and left
     out of both vectors. With fewer than ``min_judged`` of the pixels left, the check is
     ``undetermined`` and SIMI is 1 (not grasped)."""
-    img = np.asarray(frame.left)
-    u0, v0, u1, v1 = ref.box
-    if img.shape[0] < v1 or img.shape[1] < u1:
-        raise ValueError(f"the frame ({img.shape[1]}×{img.shape[0]}) does not contain the reference box {ref.box}")
-    rgb = img[v0:v1, u0:u1].astype(np.float32)
-    mask = _segment_box(segmenter, img, ref.box)
-    # presence of the thread now: 1 − d/reach on the distance to the nearest thread pixel
-    dist = cv2.distanceTransform((~mask).astype(np.uint8), cv2.DIST_L2, 3)
-    presence = np.clip(1.0 - dist / reach_px, 0.0, 1.0).astype(np.float32)
-    # the tissue's change away from the old thread: the ring between ring_px[0] and ring_px[1] of it
-    old = ref.mask.astype(np.uint8)
-    inner = cv2.dilate(old, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * ring_px[0] + 1,) * 2))
-    outer = cv2.dilate(old, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * ring_px[1] + 1,) * 2))
-    ring = ((outer > 0) & (inner == 0)).astype(np.float32)
-    moved = np.abs(rgb - ref.rgb).max(axis=2) * ring
-    k = 2 * ring_px[1] + 1
-    local = cv2.boxFilter(moved, -1, (k, k), normalize=False) / np.maximum(
-        cv2.boxFilter(ring, -1, (k, k), normalize=False), 1e-6)
-    uv = ref.pixels - np.array([u0, v0], dtype=float)
-    iu = np.clip(np.round(uv[:, 0]).astype(int), 0, u1 - u0 - 1)
-    iv = np.clip(np.round(uv[:, 1]).astype(int), 0, v1 - v0 - 1)
-    cur = presence[iv, iu].astype(float)
-    hidden = (local[iv, iu] > change) & (cur < 0.5)
+    dist, local = _distance_and_change(ref, frame, segmenter, ring_px)
+    cur = np.clip(1.0 - dist / reach_px, 0.0, 1.0)
+    hidden = (local > change) & (cur < 0.5)
     keep = ~hidden
     a, b = np.ones(int(keep.sum())), cur[keep]
     judged = int(keep.sum())

@@ -225,9 +225,10 @@ class ThreadBody:
                                                    [0, 0, -seg / 2], physicsClientId=c))
             pb.setCollisionFilterPair(a, b, -1, -1, 0, physicsClientId=c)
         self.anchor: int | None = None
+        self.stitch: int | None = None
         if thread.anchored:                   # to a static point (pybullet joins rigid bodies, not the world)
-            stitch = pb.createMultiBody(0, -1, -1, basePosition=pts[-1].tolist(), useMaximalCoordinates=True,
-                                        physicsClientId=c)
+            self.stitch = stitch = pb.createMultiBody(0, -1, -1, basePosition=pts[-1].tolist(),
+                                                      useMaximalCoordinates=True, physicsClientId=c)
             self.anchor = pb.createConstraint(self.uids[-1], -1, stitch, -1, pb.JOINT_POINT2POINT, [0, 0, 0],
                                               [0, 0, seg / 2], [0, 0, 0], physicsClientId=c)
             pb.changeConstraint(self.anchor, maxForce=thread.anchor_force, physicsClientId=c)
@@ -257,6 +258,24 @@ class ThreadBody:
         mean of the two link ends it joins (they coincide up to the constraint's error)."""
         poses = self.link_poses() if poses is None else poses
         return points_from_link_poses(poses, self.link_length)
+
+    def slide(self, dx: float, dy: float, tissue: TissueSpec) -> None:
+        """Move the thread (every link and its stitch) by (dx, dy) along the table, each point
+        following the tissue surface's height (a disturbance of the scene; m)."""
+        c = self._c
+
+        def moved(p) -> list[float]:
+            z_old = float(tissue_height(tissue, p[0], p[1])[0])
+            z_new = float(tissue_height(tissue, p[0] + dx, p[1] + dy)[0])
+            return [p[0] + dx, p[1] + dy, p[2] + z_new - z_old]
+
+        for uid in self.uids:
+            p, q = pb.getBasePositionAndOrientation(uid, physicsClientId=c)
+            pb.resetBasePositionAndOrientation(uid, moved(p), q, physicsClientId=c)
+        if self.stitch is not None:
+            p, q = pb.getBasePositionAndOrientation(self.stitch, physicsClientId=c)
+            pb.resetBasePositionAndOrientation(self.stitch, moved(p), q, physicsClientId=c)
+        self.anchor_point = np.asarray(moved(self.anchor_point), float)
 
     def max_speed(self) -> float:
         """Largest linear speed of any link (m/s)."""

@@ -407,6 +407,20 @@ class World:
     def run_for(self, seconds: float) -> None:
         self.step(int(round(seconds / self.control_period)))
 
+    def disturb(self, offset) -> None:
+        """Slide the scene's tissue object by ``offset`` (world x, y; m): the flap (its whole chain)
+        or the thread (every link and its stitch, following the tissue surface). The disturbance a
+        stale plan must be withdrawn for (issue 14); tests and benches call it between steps."""
+        self._claim()
+        dx, dy = (float(v) for v in offset)
+        if self.thread is not None:
+            self.thread.slide(dx, dy, self.spec.tissue)
+        elif self.flap_uid is not None:
+            p, q = pb.getBasePositionAndOrientation(self.flap_uid, physicsClientId=self._c)
+            pb.resetBasePositionAndOrientation(self.flap_uid, [p[0] + dx, p[1] + dy, p[2]], q, physicsClientId=self._c)
+        else:
+            raise ValueError(f"scene {self.spec.name!r} has no flap or thread to move")
+
     # --------------------------------------------------------------------------- truth
     def T_world_cam(self) -> np.ndarray:
         """True left-camera pose (OpenCV axes) from the ECM's measured joints."""

@@ -7,7 +7,7 @@ generator that yields effects and returns an :class:`Outcome`::
     res   = yield Perceive(job, "detecting …")        # job(ctx) on the perception worker → its result
     click = yield AskInput("click", "click the tip")  # → Input(kind, value, source, t)
     yield Refuse("no thread near the click")          # answer to that input; then AskInput again
-    yield Propose(plan, steps)                        # plan.digest / to_dict() / view(); steps await ack
+    yield Propose(plan, steps, recheck=job)           # plan.digest / to_dict() / view(); steps await ack
     r     = yield Run("approach", executor)           # → StepResult("done" | "failed", reason)
     yield Record("trial", {...}, images)              # an event of the session
     yield Metrics({...}, figures)                     # merged into the snapshot's metrics
@@ -19,6 +19,12 @@ the program at its current ``yield``. The program may catch it to ``Perceive`` /
 ``Record`` (retraction measures the visible background after an abort) and return; a ``Run``,
 ``AskInput`` or ``Propose`` after an interruption closes the program. A program that raises ends
 the session ``failed`` with the error recorded in an ``error`` event.
+
+A plan can go stale: ``Propose(…, recheck=job)`` names a perception job that says why the scene
+no longer matches the plan (or ``None``). The supervisor runs it while a guarded step awaits its
+acknowledgement and once more just before that step moves; when it names a reason, the plan is
+withdrawn (its acknowledgement refused) and :class:`PlanWithdrawn` is thrown into the program at its
+``Run``, which perceives again and proposes a fresh plan.
 
 Everything here is pure data (frozen dataclasses) and protocols: no threads, no pybullet.
 """
@@ -32,11 +38,11 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from core.tasks.steps import Step
+from core.tasks.steps import Step, StepKind
 from core.tasks.view import Figure, PlanView
 
 __all__ = ["Gesture", "Plan", "Executor", "Effect", "Perceive", "AskInput", "Refuse", "Propose", "Run", "Record",
-           "Metrics", "Outcome", "Interrupted", "Input", "InputRefused", "StepResult", "ExecContext",
+           "Metrics", "Outcome", "Interrupted", "PlanWithdrawn", "Input", "InputRefused", "StepResult", "ExecContext",
            "PerceiveContext", "INPUT_KINDS", "OUTCOMES", "PHASES_PERCEIVE", "click_value"]
 
 #: the inputs a program may ask the surgeon for
@@ -94,14 +100,33 @@ class Refuse:
 @dataclass(frozen=True)
 class Propose:
     """Show ``plan`` (its ``digest``, ``to_dict()`` and ``view()``) and make ``steps`` current; every
-    step must carry the plan's digest. ``data`` is added to the ``plan`` event (e.g. timings)."""
+    step must carry the plan's digest. ``data`` is added to the ``plan`` event (e.g. timings).
+
+    ``recheck``: a perception job ``job(ctx) -> str | None`` saying why the scene has moved beyond the
+    gesture's tolerance since the plan was computed (``None``: it still holds); ``recheck_steps``:
+    the steps it guards (default: every acknowledge and hold-to-run step) — while one awaits its
+    acknowledgement the job runs every ``SupervisorConfig.recheck_period``, and once more after the
+    acknowledgement, before the step moves.
+    """
 
     plan: "Plan"
     steps: tuple[Step, ...]
     data: Mapping[str, Any] = field(default_factory=dict)
+    recheck: Callable[["PerceiveContext"], str | None] | None = None
+    recheck_steps: tuple[str, ...] | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "steps", tuple(self.steps))
+        if self.recheck is not None and not callable(self.recheck):
+            raise TypeError("Propose recheck must be a callable job(ctx) -> reason | None")
+        if self.recheck_steps is None:
+            guarded = tuple(s.id for s in self.steps if s.kind is not StepKind.AUTOMATIC)
+        else:
+            guarded = tuple(str(x) for x in self.recheck_steps)
+            unknown = sorted(set(guarded) - {s.id for s in self.steps})
+            if unknown:
+                raise ValueError(f"recheck_steps names steps that are not proposed: {unknown}")
+        object.__setattr__(self, "recheck_steps", guarded)
         if not self.steps:
             raise ValueError("a proposal needs at least one step")
         ids = [s.id for s in self.steps]
@@ -197,6 +222,16 @@ class Interrupted(Exception):
     def __init__(self, outcome: str, reason: str) -> None:
         super().__init__(f"{outcome}: {reason}")
         self.outcome, self.reason = outcome, reason
+
+
+class PlanWithdrawn(Exception):
+    """Thrown into the program at its ``Run`` when the plan's recheck found the scene moved: the plan
+    is withdrawn (its steps aborted, an acknowledgement of its digest refused); ``reason`` says what
+    moved. The program perceives again and proposes a fresh plan (or returns an Outcome)."""
+
+    def __init__(self, reason: str, digest: str = "") -> None:
+        super().__init__(reason)
+        self.reason, self.digest = reason, digest
 
 
 class InputRefused(Exception):

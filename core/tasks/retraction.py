@@ -12,6 +12,11 @@
    (Fig. 12) visible background after, the tool holding     Perceive(measure) → Metrics
 ```
 
+A plan goes stale when the flap moves before the tool does (issue 14): while the approach awaits
+its acknowledgement, and again after it before the tool moves, the recheck detects and plans the
+flap again and compares with the plan (:class:`RecheckConfig`); beyond the tolerance the plan is
+withdrawn and the gesture perceives and plans again.
+
 The plan is in the left camera frame; the executors command the plan's arm (``plan.arm``, psm1 or
 psm2; the other stays parked outside the view) in its base frame through the *estimated*
 hand-eye transform ``robot.T_cam_base_estimate`` (as a real dVRK would: the true transform is
@@ -47,6 +52,7 @@ from core.tasks.gesture import (
     Outcome,
     Perceive,
     PerceiveContext,
+    PlanWithdrawn,
     Propose,
     Record,
     Run,
@@ -88,6 +94,43 @@ class ExecutionConfig:
             raise ValueError(f"tool_reach must be ≥ 0 m, got {self.tool_reach}")
         if self.jaw_open_time < 0:
             raise ValueError("jaw_open_time must be ≥ 0")
+
+
+@dataclass(frozen=True, kw_only=True)
+class RecheckConfig:
+    """When a retraction plan is stale (the flap slid between the plan and the motion).
+
+    The flap is detected again on a fresh render (what an instrument that came into view since
+    hides is taken from the plan's detection, :func:`core.perception.flap.seen_past_occluders`) and
+    planned again; the plan is stale when its contact tip CT, base CB or grasping point GP moved
+    more than ``shift`` (m, 3D), or the flap can no longer be planned. ``steps``: the steps guarded
+    (each rechecked after its acknowledgement, before it moves) — the approach only: it ends with
+    the tool on the flap, which it moves itself (its tip by up to 10–15 mm on flap-left seed 7 and
+    flap-right seed 3), so the retraction, which starts from there, is not rechecked. Undisturbed,
+    the replanned points stay within 0.4 mm (same scenes); ``max_replans``: plans withdrawn in a
+    row before the session fails ("the scene keeps moving").
+    """
+
+    shift: float = 0.002
+    steps: tuple[str, ...] = ("approach",)
+    max_replans: int = 3
+
+    def __post_init__(self) -> None:
+        if not self.shift > 0 or self.max_replans < 0:
+            raise ValueError(f"shift must be positive and max_replans ≥ 0, got {self.shift!r}, {self.max_replans!r}")
+
+    def reason(self, plan: RetractionPlan, again) -> str | None:
+        """Why ``plan`` is stale against ``again`` (the plan made on the flap seen now, or the
+        planner's refusal), or None."""
+        if not isinstance(again, RetractionPlan):
+            return f"the flap can no longer be planned: {getattr(again, 'message', again)}"
+        moved = {k: float(np.linalg.norm(np.asarray(getattr(again, f"p_{k}")) - np.asarray(getattr(plan, f"p_{k}"))))
+                 for k in ("CT", "CB", "GP")}
+        worst = max(moved, key=moved.get)
+        if moved[worst] > self.shift:
+            return (f"the flap moved: {worst} is {moved[worst] * 1e3:.1f} mm from the plan's "
+                    f"(tolerance {self.shift * 1e3:.1f} mm)")
+        return None
 
 
 # ----------------------------------------------------------------------------- perception
@@ -569,12 +612,12 @@ class RetractionGesture:
     name = "retraction"
 
     def __init__(self, *, model_path: str | Path | None = None, planner: RetractionConfig = RetractionConfig(),
-                 execution: ExecutionConfig = ExecutionConfig()) -> None:
+                 execution: ExecutionConfig = ExecutionConfig(), recheck: RecheckConfig = RecheckConfig()) -> None:
         from core.perception.flap import DEFAULT_MODEL_PATH, FlapModel
 
         self.model_path = Path(model_path) if model_path is not None else DEFAULT_MODEL_PATH
         self.model = FlapModel.load(self.model_path)
-        self.planner, self.execution = planner, execution
+        self.planner, self.execution, self.recheck = planner, execution, recheck
         self.main_robot = "psm1"
         self._arms: list[ArmModel] = []
         self._checker = None
@@ -596,6 +639,18 @@ class RetractionGesture:
     def _measure(self, ctx: PerceiveContext):
         return ctx.render(), self._references(ctx)
 
+    def _recheck_job(self, res: PerceptionResult):
+        """The plan's recheck: the flap detected and planned again, compared with the plan."""
+        def job(ctx: PerceiveContext) -> str | None:
+            from core.perception.flap import detect_flap, seen_past_occluders
+
+            det = detect_flap(ctx.render(), self.model)
+            if not hasattr(det, "mask"):
+                return f"the flap is no longer detected ({det.message})"
+            mask, disparity, _ = seen_past_occluders(res.detection, det)
+            return self.recheck.reason(res.plan, plan_retraction(mask, disparity, res.frame.camera, self.planner))
+        return job
+
     def program(self, rig):
         """Alg. 1: perceive (and choose the arm) → propose (approach, retract) → approach → retract →
         visible background after (also after an abort, an emergency stop or a failed step: the
@@ -603,28 +658,40 @@ class RetractionGesture:
         self.main_robot = "psm1"
         self._arms = arm_models(rig)
         self._checker = checker_truth(rig)
-        res = yield Perceive(self._perceive, "perceiving: rendering the stereo pair, disparity, flap U-Net, planning")
-        yield Record("detection", res.detection_data(), res.detection_images())
-        if res.visible_before is not None:
-            before = res.visible_before.as_dict("before")
-            yield Metrics(before, figures=visible_figures(before))
-        if res.plan is None:                                   # line 1: nothing to retract
-            yield Record("message", {"message": res.message})
-            return Outcome("nothing_detected", res.message)
-        plan = res.plan
-        if plan.arm is not None:
-            self.main_robot = plan.arm
-        proposed = steps(plan)
-        yield Propose(plan, proposed, data={"timings_ms": res.timings_ms})
-        try:
-            outcome = Outcome("done", "retraction complete")
-            for step in proposed:                              # approach (lines 9–13), retract (14–15)
-                result = yield Run(step.id, executor_for(step, plan, self.execution))
-                if not result.done:
-                    outcome = Outcome("failed", f"step '{step.name}' failed: {result.reason}")
-                    break
-        except Interrupted as stop:
-            outcome = Outcome(stop.outcome, stop.reason)
+        replans = 0
+        while True:                                            # a withdrawn plan: perceive and plan again
+            res = yield Perceive(self._perceive, "perceiving: rendering the stereo pair, disparity, flap U-Net, "
+                                                 "planning")
+            yield Record("detection", res.detection_data(), res.detection_images())
+            if res.visible_before is not None:
+                before = res.visible_before.as_dict("before")
+                yield Metrics(before, figures=visible_figures(before))
+            if res.plan is None:                               # line 1: nothing to retract
+                yield Record("message", {"message": res.message})
+                return Outcome("nothing_detected", res.message)
+            plan = res.plan
+            if plan.arm is not None:
+                self.main_robot = plan.arm
+            proposed = steps(plan)
+            guarded = tuple(s for s in self.recheck.steps if s in {p.id for p in proposed})
+            yield Propose(plan, proposed, data={"timings_ms": res.timings_ms},
+                          recheck=self._recheck_job(res) if guarded else None, recheck_steps=guarded)
+            try:
+                outcome = Outcome("done", "retraction complete")
+                for step in proposed:                          # approach (lines 9–13), retract (14–15)
+                    result = yield Run(step.id, executor_for(step, plan, self.execution))
+                    if not result.done:
+                        outcome = Outcome("failed", f"step '{step.name}' failed: {result.reason}")
+                        break
+            except PlanWithdrawn as stale:
+                replans += 1
+                if replans > self.recheck.max_replans:
+                    return Outcome("failed", f"the scene keeps moving: {replans} plans withdrawn in a row "
+                                             f"(last: {stale.reason})")
+                continue
+            except Interrupted as stop:
+                outcome = Outcome(stop.outcome, stop.reason)
+            break
         if res.visible_before is None:                         # no ground truth: nothing to measure
             return outcome
         try:
@@ -643,7 +710,7 @@ class RetractionGesture:
         return outcome
 
 
-__all__ = ["RetractionGesture", "ExecutionConfig", "ExecContext", "PerceptionResult", "References", "Visibility",
+__all__ = ["RetractionGesture", "ExecutionConfig", "RecheckConfig", "ExecContext", "PerceptionResult", "References", "Visibility",
            "perceive", "visible", "measure_visibility", "tissue_free", "clear_view", "metrics_dict", "visible_figures",
            "arm_models", "checker_truth", "steps", "executor_for", "ApproachExecutor", "RetractExecutor",
            "CartesianMove"]

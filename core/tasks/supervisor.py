@@ -71,6 +71,7 @@ from core.tasks.gesture import (
     Outcome,
     Perceive,
     PerceiveContext,
+    PlanWithdrawn,
     Propose,
     Record,
     Refuse,
@@ -89,7 +90,7 @@ __all__ = ["Supervisor", "SupervisorConfig", "SupervisorSnapshot", "Event", "Ack
 #: (``detection``, ``trial``, ``simi``, ``message``, ``error``, …)
 EVENT_KINDS = ("session_started", "plan", "step_state", "ack", "ack_refused", "pedal", "halt", "heartbeat_lost",
                "connection_lost", "estop", "abort", "trace", "metrics", "input", "input_refused", "interlock",
-               "fault", "error", "message", "session_ended")
+               "fault", "plan_withdrawn", "error", "message", "session_ended")
 _RESERVED = frozenset(EVENT_KINDS) - {"error", "message"}
 
 #: effects a program may yield in a row without waiting (a program that loops without waiting is a bug)
@@ -112,6 +113,8 @@ class SupervisorConfig:
     render_process: render in a child process (:mod:`core.tasks.render_process`) — pybullet holds
         the GIL while it renders, which would stall the control thread; ``None``: a process when an
         executor is given, in the calling thread when inline (tests).
+    recheck_period: how often a plan's recheck job (``Propose.recheck``) runs while a guarded step
+        awaits its acknowledgement (``None``: only once, after the acknowledgement, before it moves).
     """
 
     heartbeat_timeout: float | None = 0.5
@@ -119,8 +122,11 @@ class SupervisorConfig:
     live_frame_period: float | None = 0.1
     state_period: float = 1.0 / 30.0
     render_process: bool | None = None
+    recheck_period: float | None = 1.0
 
     def __post_init__(self) -> None:
+        if self.recheck_period is not None and self.recheck_period <= 0:
+            raise ValueError(f"recheck_period must be positive or None, got {self.recheck_period}")
         if self.heartbeat_timeout is not None and self.heartbeat_timeout <= 0:
             raise ValueError(f"heartbeat_timeout must be positive or None, got {self.heartbeat_timeout}")
         if self.trace_period <= 0 or self.state_period <= 0:
@@ -153,6 +159,7 @@ class SupervisorSnapshot:
     "T_cam_tool_estimate": 4×4 list (the tool in the camera frame as the robot believes it)}``;
     metrics: what the program measured; measurements: how to show them (``Figure.to_json()``);
     interlocks: name → reason of every interlock set; faults: robot name → fault reason;
+    withdrawn: the last plan withdrawn as stale ``{digest, reason, t}`` or None;
     outcome: None until decided, then 'done' | 'aborted' | 'emergency_stop' | 'failed' | 'nothing_detected'.
     """
 
@@ -172,6 +179,7 @@ class SupervisorSnapshot:
     measurements: tuple[dict, ...]
     interlocks: dict
     faults: dict
+    withdrawn: dict | None
     pedal_held: bool
     moving: bool
     estopped: bool
@@ -262,6 +270,15 @@ class Supervisor:
         self._to_start: set[str] = set()
         self._fresh: set[str] = set()          # steps that started executing during this tick's program run
         self._last_run: Step | None = None
+        # staleness: the plan's recheck job, the steps it guards, the one in flight, withdrawn digests
+        self._recheck: Callable[[PerceiveContext], str | None] | None = None
+        self._recheck_steps: frozenset[str] = frozenset()
+        self._recheck_future: concurrent.futures.Future | None = None
+        self._recheck_gate = False             # the job in flight was submitted after the acknowledgement
+        self._t_last_recheck = -np.inf
+        self._gate: set[str] = set()           # acknowledged steps waiting for a recheck before they move
+        self._withdrawn: dict[str, str] = {}   # digest → why it was withdrawn
+        self._last_withdrawn: dict | None = None
         # the program
         self._program = None
         self._wait: _Wait | None = None
@@ -394,8 +411,11 @@ class Supervisor:
         """
         with self._lock:
             t = self.now()
+            withdrawn = self._withdrawn.get(digest)
+            if withdrawn is not None:
+                withdrawn = f"plan {digest!r} was withdrawn: {withdrawn}; acknowledge the fresh plan"
             reason = ("session is finished" if self._ended else self._interlock_reason()
-                      or ack_refusal(self._steps, step_id, digest))
+                      or withdrawn or ack_refusal(self._steps, step_id, digest))
             if reason is not None:
                 self._emit("ack_refused", t, step_id=step_id,
                            data={"reason": reason, "digest": digest, "source": source})
@@ -493,6 +513,7 @@ class Supervisor:
             self._check_heartbeat(t)
             self._check_faults(t)
             self._check_interlocks(t)
+            self._check_plan(t)
             self._drive(t)
         self.rig.step()
         with self._lock:
@@ -649,6 +670,8 @@ class Supervisor:
         self._plan, self._plan_dict, self._view, self._view_json = plan, plan_dict, view, view.to_json()
         self._steps = list(effect.steps)
         self._executors, self._to_start, self._last_run = {}, set(), None
+        self._recheck, self._recheck_steps = effect.recheck, frozenset(effect.recheck_steps or ())
+        self._cancel_recheck()
         self._emit("plan", t, None, {"plan": plan_dict, "digest": plan.digest, "view": self._view_json,
                                      **dict(effect.data)})
         self._input_error = None
@@ -711,7 +734,7 @@ class Supervisor:
                 self._resume(t, inp)
             else:
                 step = w.step
-                if ticked or step.state is not StepState.EXECUTING or step.id in self._fresh:
+                if ticked or step.state is not StepState.EXECUTING or step.id in self._fresh or step.id in self._gate:
                     return
                 ticked = True
                 result = self._tick_step(step, t)
@@ -831,6 +854,7 @@ class Supervisor:
             if s.state is StepState.EXECUTING and fail_current:
                 self._transition(s, StepState.FAILED, t, step_reason)
         self._abort_remaining(t, step_reason)
+        self._cancel_recheck()
         self._answer_input(exc=InputRefused(f"the session was interrupted: {reason}"))
         w, self._wait = self._wait, None
         if w is not None and w.future is not None:
@@ -908,6 +932,9 @@ class Supervisor:
         self._to_start.add(step.id)          # the control thread starts it (it owns the robots)
         self._phase = "executing"
         self._message = f"running step '{step.name}'"
+        if self._recheck is not None and step.id in self._recheck_steps:
+            self._gate.add(step.id)          # it moves once a recheck begun after this ack finds the scene unchanged
+            self._message = f"re-checking the scene before step '{step.name}' moves"
 
     def _apply_commands(self, t: float) -> None:
         while self._commands:
@@ -996,6 +1023,60 @@ class Supervisor:
         self._emit("fault", t, None, {"robot": VIEW_FAULT, "reason": reason})
         self._interrupt_session(t, "failed", reason, step_reason=reason, fail_current=True)
 
+    def _check_plan(self, t: float) -> None:
+        """Stale plans: while a guarded step awaits its acknowledgement, run the plan's recheck every
+        ``recheck_period``; after the acknowledgement hold the step until a recheck submitted since
+        then finds the scene unchanged. A reason from the job withdraws the plan."""
+        step = self._running_step()
+        if self._recheck is None or self._ended or step is None or step.id not in self._recheck_steps:
+            return
+        gating = step.state is StepState.EXECUTING and step.id in self._gate
+        watching = step.state is StepState.AWAITING_ACK
+        if not (gating or watching):
+            return
+        f = self._recheck_future
+        if f is not None:
+            if not f.done():
+                return
+            self._recheck_future = None
+            try:
+                reason = f.result()
+            except Exception as err:  # noqa: BLE001 - a scene that cannot be re-checked is not known to hold
+                reason = f"the scene could not be re-checked: {err}"
+            if reason:
+                self._withdraw(t, str(reason))
+                return
+            if gating and self._recheck_gate:
+                self._gate.discard(step.id)
+                self._message = f"running step '{step.name}'"
+                return
+        period = self.config.recheck_period
+        if gating or (period is not None and t - self._t_last_recheck >= period):
+            ctx = PerceiveContext(self.rig.snapshot(), getattr(self.rig, "camera", None), self._render)
+            self._t_last_recheck, self._recheck_gate = t, gating
+            self._recheck_future = self._executor.submit(self._recheck, ctx)
+
+    def _withdraw(self, t: float, reason: str) -> None:
+        """Withdraw the current plan as stale: its steps aborted, its digest refused from now on,
+        :class:`PlanWithdrawn` thrown into the program (which re-perceives and proposes again)."""
+        digest = str(getattr(self._plan, "digest", ""))
+        self._withdrawn[digest] = reason
+        self._last_withdrawn = {"digest": digest, "reason": reason, "t": t}
+        self._emit("plan_withdrawn", t, None, {"digest": digest, "reason": reason})
+        self._abort_remaining(t, f"plan withdrawn: {reason}")
+        self._recheck, self._recheck_steps, self._gate = None, frozenset(), set()
+        self._cancel_recheck()
+        self._plan, self._plan_dict, self._view, self._view_json = None, None, None, None
+        self._phase, self._message = "perceiving", f"plan withdrawn: {reason} — planning again"
+        self._wait = None
+        self._resume(t, exc=PlanWithdrawn(reason, digest))
+
+    def _cancel_recheck(self) -> None:
+        f, self._recheck_future = self._recheck_future, None
+        if f is not None:
+            f.cancel()
+        self._gate = set()
+
     def _check_interlocks(self, t: float) -> None:
         reason = self._interlock_reason()
         if reason is None:
@@ -1069,7 +1150,8 @@ class Supervisor:
             steps=tuple(s.view() for s in self._steps), current_step=current.id if current else None,
             plan=self._plan_dict, view=self._view_json, input=inp, message=self._message, tool=dict(self._tool),
             metrics=dict(self._metrics), measurements=tuple(self._measurements.values()),
-            interlocks=dict(self._interlocks), faults=dict(self._faults), pedal_held=self._pedal_held,
+            interlocks=dict(self._interlocks), faults=dict(self._faults),
+            withdrawn=dict(self._last_withdrawn) if self._last_withdrawn else None, pedal_held=self._pedal_held,
             moving=self._moving, estopped=self._estopped, finished=self._finished, outcome=self._outcome)
 
     def _tool_view(self) -> dict:

@@ -16,6 +16,11 @@
 22 "Grasping Fail"                                        Outcome("failed", "all N trials failed")
 ```
 
+A plan goes stale when the thread is displaced before the approach moves (issue 14): while the
+approach awaits its acknowledgement, and again after it, the tip-to-grasp thread is segmented on a
+fresh image and compared with the plan's (:class:`RecheckConfig`); beyond the tolerance the plan
+is withdrawn and the surgeon is asked to click the tip again.
+
 Perception sees only the rendered stereo pair and the camera model the rig gives it (with the
 rig's stereo calibration error), and plans through the robot's estimated hand-eye; the simulator's
 truth (is the thread held, E3 = the computed grasp point against the true one, paper 002 Table IV)
@@ -52,6 +57,7 @@ from core.tasks.gesture import (
     Outcome,
     Perceive,
     PerceiveContext,
+    PlanWithdrawn,
     Propose,
     Record,
     Refuse,
@@ -147,6 +153,22 @@ class ExecutionConfig:
             raise ValueError(f"crop must be in [0, 0.5), got {self.crop!r}")
 
 
+@dataclass(frozen=True, kw_only=True)
+class RecheckConfig:
+    """When a thread-grasp plan is stale: the thread between the tip and the grasp point, segmented
+    again on a fresh left image, lies more than ``shift`` (m, at the grasp point's depth; the median
+    over its pixels a tool does not hide) from where the plan saw it. Guards the approach (the
+    trials and the pull-up move the thread themselves); ``max_replans`` plans withdrawn in a row
+    end the session."""
+
+    shift: float = 0.0015
+    max_replans: int = 3
+
+    def __post_init__(self) -> None:
+        if not self.shift > 0 or self.max_replans < 0:
+            raise ValueError(f"shift must be positive and max_replans ≥ 0, got {self.shift!r}, {self.max_replans!r}")
+
+
 # ----------------------------------------------------------------------------- perception adapter
 
 class Perception(Protocol):
@@ -214,6 +236,12 @@ class ThreadPerception:
 
         obs = simi_observe(reference, frame, self.box_segmenter)
         return SimiCheck(simi=float(obs.simi), occluded=float(obs.occluded), undetermined=bool(obs.undetermined))
+
+    def displacement(self, reference: Any, frame: Any) -> float | None:
+        """How far the tip-to-grasp thread moved since ``reference`` (px), None if a tool hides it."""
+        from core.perception.thread_pipeline import thread_displacement
+
+        return thread_displacement(reference, frame, self.box_segmenter)
 
 
 # ----------------------------------------------------------------------------- the plan
@@ -792,10 +820,11 @@ class ThreadGraspGesture:
 
     def __init__(self, *, model_path: str | Path | None = None, perception: Perception | None = None,
                  grasp: GraspConfig = DEFAULT_GRASP, trial_order: str = "lateral-major",
-                 execution: ExecutionConfig = ExecutionConfig(), seed: int = 0) -> None:
+                 execution: ExecutionConfig = ExecutionConfig(), recheck: RecheckConfig = RecheckConfig(),
+                 seed: int = 0) -> None:
         if trial_order not in TRIAL_ORDERS:
             raise ValueError(f"trial_order must be one of {TRIAL_ORDERS}, got {trial_order!r}")
-        self.grasp, self.trial_order, self.execution = grasp, trial_order, execution
+        self.grasp, self.trial_order, self.execution, self.recheck = grasp, trial_order, execution, recheck
         self.model_path: Path | None = None
         if perception is None:
             from core.perception.thread_seg import DEFAULT_MODEL, FAST_MODEL, load_fast_segmenter, load_thread_segmenter
@@ -846,42 +875,71 @@ class ThreadGraspGesture:
             return check, (time.perf_counter() - t0) * 1e3, frame
         return job
 
-    def _ask(self):
-        return AskInput("click", "click the thread's cut tip on the left image")
+    def _recheck_job(self, plan: "ThreadGraspPlan", reference: Any):
+        """The plan's recheck: the thread moved beyond :class:`RecheckConfig` ``shift`` since the plan."""
+        def job(ctx: PerceiveContext) -> str | None:
+            frame = ctx.render()
+            d_px = self.perception.displacement(reference, frame)
+            if d_px is None:
+                return None                                    # hidden by a tool: no evidence of a move
+            d = d_px * float(plan.X_g[2]) / float(frame.camera.fx)
+            if d > self.recheck.shift:
+                return (f"the thread moved {d * 1e3:.1f} mm since the plan (tolerance "
+                        f"{self.recheck.shift * 1e3:.1f} mm)")
+            return None
+        return job
+
+    def _ask(self, again: str | None = None):
+        prompt = "click the thread's cut tip on the left image"
+        return AskInput("click", prompt if again is None else f"{again}: {prompt}")
 
     def program(self, rig):
         """Alg. 2: click → detect and plan → approach → trials (SIMI after each; return on a miss)
         → pull-up; a clear outcome when every trial fails."""
         robot = rig.robots[self.main_robot]
         T_r_c = inv_T(np.asarray(robot.T_cam_base_estimate, dtype=float))
-        # the click, refused and asked again until a plan comes from it
-        while True:
-            inp = yield self._ask()
-            click = (float(inp.value[0]), float(inp.value[1]))
-            t_click = float(getattr(rig, "time", inp.t))
-            res: Detected = yield Perceive(self._detect_job(click, T_r_c, getattr(robot, "kin", None)),
-                                           "perceiving: rendering, thread U-Net on both images, tracing "
-                                           "from the click, 3D thread, grasp pose, trials")
-            if res.plan is not None:
-                break
-            yield Record("detection", {"found": False, "click_px": list(click), "stage": res.refusal.stage,
-                                       "reason": res.refusal.reason, "timings_ms": res.timings_ms},
-                         {"left": res.frame.left})
-            yield Refuse(res.refusal.reason)
-        plan = res.plan
-        truth0 = _truth(rig, plan.X_g, self.grasp.grasp_distance)
-        yield Record("detection", {"found": True, "click_px": list(click), "timings_ms": res.timings_ms,
-                                   "thread_length_m": plan.thread_length, "trials": len(plan.trials),
-                                   "truth": truth0},
-                     {"left": res.frame.left, "thread_mask": np.asarray(res.detection.mask_left, np.uint8) * 255})
-        proposed = steps(plan)
-        yield Propose(plan, proposed, data={"timings_ms": res.timings_ms})
-        m: dict = {"grasped": False, "trials": 0, "detect_plan_ms": res.timings_ms.get("detect_plan"),
-                   "e3_mm": truth0.get("e3_mm"), "simi_values": []}
-        try:
-            outcome = yield from self._execute(rig, plan, res, m, t_click)
-        except Interrupted as stop:
-            outcome = Outcome(stop.outcome, stop.reason)
+        replans, again = 0, None
+        while True:                                            # a withdrawn plan: the surgeon clicks again
+            # the click, refused and asked again until a plan comes from it
+            while True:
+                inp = yield self._ask(again)
+                click = (float(inp.value[0]), float(inp.value[1]))
+                t_click = float(getattr(rig, "time", inp.t))
+                res: Detected = yield Perceive(self._detect_job(click, T_r_c, getattr(robot, "kin", None)),
+                                               "perceiving: rendering, thread U-Net on both images, tracing "
+                                               "from the click, 3D thread, grasp pose, trials")
+                if res.plan is not None:
+                    break
+                yield Record("detection", {"found": False, "click_px": list(click), "stage": res.refusal.stage,
+                                           "reason": res.refusal.reason, "timings_ms": res.timings_ms},
+                             {"left": res.frame.left})
+                yield Refuse(res.refusal.reason)
+            plan = res.plan
+            truth0 = _truth(rig, plan.X_g, self.grasp.grasp_distance)
+            yield Record("detection", {"found": True, "click_px": list(click), "timings_ms": res.timings_ms,
+                                       "thread_length_m": plan.thread_length, "trials": len(plan.trials),
+                                       "truth": truth0},
+                         {"left": res.frame.left,
+                          "thread_mask": np.asarray(res.detection.mask_left, np.uint8) * 255})
+            proposed = steps(plan)
+            guard = hasattr(self.perception, "displacement")
+            yield Propose(plan, proposed, data={"timings_ms": res.timings_ms},
+                          recheck=self._recheck_job(plan, res.reference) if guard else None,
+                          recheck_steps=("approach",) if guard else ())
+            m: dict = {"grasped": False, "trials": 0, "detect_plan_ms": res.timings_ms.get("detect_plan"),
+                       "e3_mm": truth0.get("e3_mm"), "simi_values": []}
+            try:
+                outcome = yield from self._execute(rig, plan, res, m, t_click)
+            except PlanWithdrawn as stale:
+                replans += 1
+                if replans > self.recheck.max_replans:
+                    return Outcome("failed", f"the thread keeps moving: {replans} plans withdrawn in a row "
+                                             f"(last: {stale.reason})")
+                again = stale.reason
+                continue
+            except Interrupted as stop:
+                outcome = Outcome(stop.outcome, stop.reason)
+            break
         m["simi_values"] = [float(v) for v in m["simi_values"]]
         yield Metrics(dict(m), figures=self.figures(m))
         return outcome
@@ -958,7 +1016,7 @@ class ThreadGraspGesture:
 
 
 __all__ = ["ThreadGraspGesture", "ThreadGraspPlan", "ThreadPerception", "Perception", "Refusal", "SimiCheck", "Trial",
-           "ExecutionConfig", "DEFAULT_GRASP", "TRIAL_ORDERS", "order_trials", "deployment_targets", "make_plan",
+           "ExecutionConfig", "RecheckConfig", "DEFAULT_GRASP", "TRIAL_ORDERS", "order_trials", "deployment_targets", "make_plan",
            "steps", "Motions", "PullUpExecutor", "approach_executor", "trial_executor", "return_executor", "tip_pose",
            "choose_jaw_flip", "R_FLIP",
            "R_E_TIP"]

@@ -56,6 +56,7 @@ def test_a_whole_retraction_raises_visible_background(left_session):
     kinds = [e.kind for e in events]
     for k in ("session_started", "detection", "plan", "ack", "metrics", "session_ended"):
         assert k in kinds, k
+    assert kinds.count("plan") == 1 and "plan_withdrawn" not in kinds   # rechecked, not withdrawn
     ack = next(e for e in events if e.kind == "ack" and e.step_id == "approach")
     assert ack.data["source"] == "scripted" and ack.data["latency_s"] >= 0.25 - 1e-9
     assert ack.data["digest"] == snap.plan["digest"]

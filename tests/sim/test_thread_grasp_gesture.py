@@ -65,6 +65,8 @@ def test_the_thread_is_grasped_for_real_and_pulled_up_toward_the_deployment_targ
     assert np.linalg.norm(held - plan.deploy_r[m["pull_up_target"] - 1]) < 0.002
     halts = [e for e in events if e.kind == "halt" and e.step_id == "pull-up"]
     assert halts, "the release during the pull-up did not halt it"
+    kinds = [e.kind for e in events]
+    assert kinds.count("plan") == 1 and "plan_withdrawn" not in kinds   # rechecked before the approach, kept
 
 
 def test_every_trial_simi_and_e3_are_events_and_simi_agrees_with_the_truth(grasp_session):

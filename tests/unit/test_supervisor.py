@@ -571,3 +571,65 @@ def test_a_scripted_surgeon_clicks_acknowledges_and_holds_through_the_whole_gest
     assert [f.result(timeout=0)[0] for f in surgeon.answers] == ["refused", "plan"]
     assert [a[0] for a in surgeon.acks] == ["approach"]          # the automatic step needed nothing
     assert snap.metrics["travel_m"] == pytest.approx(0.01, abs=1e-6)
+
+
+# ----------------------------------------------------------------------------- stale plans
+
+def stale_session(period: float | None):
+    return session(click=False, config=SupervisorConfig(live_frame_period=None, heartbeat_timeout=0.2,
+                                                        recheck_period=period), stale_px=2.0)
+
+
+def test_a_scene_moved_while_the_plan_awaits_its_ack_withdraws_it_refuses_its_ack_and_nothing_moves():
+    sup, rig, events = stale_session(period=0.05)
+    until(sup, lambda s: s.phase == "awaiting_ack")
+    old = step_of(sup, "approach")["digest"]
+    ticks(sup, 30)                                         # unchanged scene: rechecks pass, the plan stands
+    assert sup.gesture.rechecks >= 3 and step_of(sup, "approach")["state"] == "awaiting_ack"
+    p0, servos0 = tip(rig), rig.arm.servos
+    rig.disturb(6.0, 0.0)                                  # the target slides 6 px (tolerance 2 px)
+    until(sup, lambda s: s.withdrawn is not None)
+    withdrawn = [e for e in events if e.kind == "plan_withdrawn"]
+    assert len(withdrawn) == 1 and withdrawn[0].data["digest"] == old
+    assert "moved 6.0 px" in withdrawn[0].data["reason"]
+    with pytest.raises(AckRefused, match="withdrawn"):
+        sup.acknowledge("approach", old, "test")
+    until(sup, lambda s: s.phase == "awaiting_ack")       # a fresh plan, of the target where it is now
+    fresh = step_of(sup, "approach")["digest"]
+    assert fresh != old
+    assert np.allclose(sup.plan.target_px, rig.target_uv, atol=0.5)
+    assert np.array_equal(tip(rig), p0) and rig.arm.servos == servos0, "a withdrawn plan moved the arm"
+    sup.acknowledge("approach", fresh, "test")
+    until(sup, lambda s: step_of(sup, "approach")["state"] == "done")
+    assert np.linalg.norm(tip(rig) - sup.plan.T_cam_above[:3, 3]) < 1e-3
+
+
+def test_the_recheck_after_the_ack_holds_the_step_and_a_moved_scene_withdraws_the_plan_before_it_moves():
+    sup, rig, events = stale_session(period=None)          # no rechecks while waiting: only the one after the ack
+    until(sup, lambda s: s.phase == "awaiting_ack")
+    assert sup.gesture.rechecks == 0
+    old = step_of(sup, "approach")["digest"]
+    rig.disturb(0.0, -5.0)
+    sup.acknowledge("approach", old, "test")               # accepted: the plan is not yet known to be stale
+    assert "re-checking" in sup.snapshot().message
+    until(sup, lambda s: s.withdrawn is not None)
+    assert rig.arm.servos == 0, "the step moved before its recheck"
+    assert {e.data["to"] for e in events if e.kind == "step_state" and e.step_id == "approach"} >= {"aborted"}
+    assert sup.snapshot().plan is None or sup.snapshot().plan["digest"] != old
+
+
+def test_an_unchanged_scene_passes_the_recheck_after_the_ack_and_the_step_runs():
+    sup, rig, events = stale_session(period=None)
+    until(sup, lambda s: s.phase == "awaiting_ack")
+    sup.acknowledge("approach", step_of(sup, "approach")["digest"], "test")
+    until(sup, lambda s: step_of(sup, "approach")["state"] == "done")
+    assert sup.gesture.rechecks == 1 and not [e for e in events if e.kind == "plan_withdrawn"]
+
+
+def test_recheck_steps_must_name_proposed_steps():
+    plan = ReachPlan(target_px=np.zeros(2), click_px=None, p_target=np.zeros(3), T_cam_above=np.eye(4),
+                     T_cam_contact=np.eye(4), T_cam_final=np.eye(4))
+    steps = [Step(id="approach", name="approach", kind=StepKind.ACKNOWLEDGE, digest=plan.digest)]
+    with pytest.raises(ValueError, match="not proposed"):
+        Propose(plan, steps, recheck=lambda ctx: None, recheck_steps=("retract",))
+    assert Propose(plan, steps, recheck=lambda ctx: None).recheck_steps == ("approach",)

@@ -1,0 +1,81 @@
+"""Stale plans on the simulated rigs (issue 14 part 4): the scene is disturbed between the plan and
+its acknowledgement; the plan is withdrawn with the reason, its acknowledgement is refused, nothing
+moves, and a fresh plan — of the scene as it is now — is proposed and runs. (That an undisturbed
+scene keeps its plan, rechecked, is asserted by the whole-gesture tests of each gesture.)"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from core.tasks.scripted import ScriptedSurgeon, run_session
+from core.tasks.steps import AckRefused
+from core.tasks.supervisor import Supervisor, SupervisorConfig, run_inline
+
+pytestmark = pytest.mark.slow
+
+CONFIG = SupervisorConfig(live_frame_period=None, recheck_period=0.5)
+
+
+def joints(sup) -> dict:
+    return {n: np.asarray(r.measured_jp(), float).copy() for n, r in sup.robots.items()}
+
+
+def withdraw_then_run(sup, disturbance, surgeon):
+    """Wait for the first plan, disturb the scene, see it withdrawn (robots unmoved, its ack
+    refused), then let the surgeon run the fresh plan to the end."""
+    events = []
+    sup.add_listener(events.append)
+    snap = run_inline(sup, lambda s: s.phase == "awaiting_ack", max_time=30.0)
+    assert snap.current_step == "approach" and snap.phase == "awaiting_ack", snap.message
+    old = snap.plan["digest"]
+    q0 = joints(sup)
+    sup.world.disturb(disturbance)
+    snap = run_inline(sup, lambda s: s.withdrawn is not None or s.finished, max_time=3.0)
+    assert snap.withdrawn is not None and snap.withdrawn["digest"] == old, snap.message
+    with pytest.raises(AckRefused, match="withdrawn"):
+        sup.acknowledge("approach", old, "test")
+    for name, q in joints(sup).items():
+        assert np.allclose(q, q0[name], atol=1e-6), f"{name} moved while the plan was withdrawn"  # m, rad
+    end = run_session(sup, surgeon, max_time=90.0)
+    return snap.withdrawn, end, events
+
+
+def test_a_flap_slid_before_the_ack_withdraws_the_plan_and_the_fresh_plan_retracts():
+    sup = Supervisor.for_scene("retraction", "flap-left", 7, config=CONFIG)
+    try:
+        first = None
+        events = []
+        sup.add_listener(events.append)
+        snap = run_inline(sup, lambda s: s.phase == "awaiting_ack", max_time=30.0)
+        first = snap.plan
+        withdrawn, end, _ = withdraw_then_run(sup, (0.003, 0.0), ScriptedSurgeon(reaction=0.25))
+        assert "the flap moved" in withdrawn["reason"]
+        assert end.outcome == "done", end.message
+        # the fresh plan is of the flap where it is now: its tip moved with the flap, in the image
+        fresh = next(e.data["plan"] for e in reversed(events) if e.kind == "plan")
+        assert fresh["digest"] != first["digest"]
+        assert sum(e.kind == "plan_withdrawn" for e in events) == 1
+        assert end.metrics["gain_whole_pp"] >= 20.0
+    finally:
+        sup.close()
+
+
+def test_a_displaced_thread_withdraws_the_plan_and_the_surgeon_clicks_again():
+    sup = Supervisor.for_scene("thread-grasp", "thread-110-curved", 7, config=CONFIG)
+    w = sup.world
+    surgeon = ScriptedSurgeon(reaction=0.3, click=lambda _s: tuple(w.camera_true.project(w.thread_points_cam()[:1])[0]))
+    try:
+        for _ in range(int(30 / sup.control_period)):           # the surgeon clicks; the plan awaits its ack
+            if sup.snapshot().phase == "awaiting_ack":
+                break
+            surgeon.act(sup)
+            sup.tick()
+        withdrawn, end, events = withdraw_then_run(sup, (0.004, 0.0), surgeon)
+        assert "the thread moved" in withdrawn["reason"]
+        assert len(surgeon.answers) == 2, "the surgeon was not asked for the tip again"
+        prompts = [e.data for e in events if e.kind == "input"]
+        assert len(prompts) == 1                                 # the second click (the first came before)
+        assert end.outcome == "done" and end.metrics["grasped"], end.message
+    finally:
+        sup.close()
