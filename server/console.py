@@ -161,6 +161,31 @@ class Console:
             raise Refused(reason) from e
         return {"type": "ack", "accepted": True, "step_id": step_id, "digest": digest, "source": source}
 
+    def edit_plan(self, session_id: str, digest: str, edit: dict, source: str,
+                  timeout: float = INPUT_TIMEOUT_S) -> dict:
+        """The surgeon's edit of the plan shown: the edited plan (new digest, awaiting its
+        acknowledgement), :class:`InputNotTaken` with the reason the gesture's rules refuse it (or the
+        edit's form is wrong), :class:`Refused` when the plan cannot be edited now (an older digest, a
+        step already acknowledged)."""
+        from core.tasks.gesture import InputRefused
+
+        sup = self.supervisor(session_id)
+        if sup is None:
+            raise Refused("no session is running; nothing was changed")
+        try:
+            fut = sup.edit_plan(digest, edit, source)
+        except InputRefused as e:
+            raise Refused(e.reason) from e
+        except ValueError as e:
+            raise InputNotTaken(str(e)) from e
+        try:
+            kind, body = fut.result(timeout=timeout)
+        except concurrent.futures.TimeoutError:
+            raise Refused(f"the gesture did not answer the edit within {timeout:.0f} s") from None
+        if kind != "plan":
+            raise InputNotTaken(str(body))
+        return {"accepted": True, "plan": body, "digest": (body or {}).get("digest")}
+
     # ------------------------------------------------------------ inputs (a click on the left image)
     def submit_input(self, kind: str, value: Any, source: str, session_id: str | None = None
                      ) -> concurrent.futures.Future:

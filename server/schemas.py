@@ -52,6 +52,21 @@ class AckBody(BaseModel):
     source: Source = "api"
 
 
+class PlanEditBody(BaseModel):
+    """The surgeon's edit of the plan shown, before its first step is acknowledged: ``digest`` names
+    the plan edited; ``edit`` what changes, per gesture — retraction ``{"GP_px": [u, v]}`` and/or
+    ``{"direction_deg": a}``, thread grasping ``{"grasp_distance_mm": d}``, the reach fake
+    ``{"target_px": [u, v]}`` (at most 8 fields, numbers or lists of at most 8 numbers)."""
+
+    model_config = ConfigDict(extra="forbid")
+    digest: Digest
+    edit: dict[Annotated[str, StringConstraints(min_length=1, max_length=32, pattern=r"^[A-Za-z][A-Za-z0-9_]*$")],
+               Annotated[float, Field(allow_inf_nan=False)]
+               | Annotated[list[Annotated[float, Field(allow_inf_nan=False)]], Field(max_length=8)]] = Field(
+        max_length=8, examples=[{"GP_px": [330.0, 250.0]}])
+    source: Source = "api"
+
+
 class SourceBody(BaseModel):
     model_config = ConfigDict(extra="forbid")
     source: Source = "api"

@@ -10,7 +10,8 @@
   the target), an automatic step (``descend``: onto it) and a hold-to-run step (``retract``: 10 mm
   along +x while the pedal is held); after an interruption it still measures how far the tool went.
   Its plan's recheck finds the target again and calls the plan stale when it moved more than
-  ``stale_px``; :meth:`FakeRig.disturb` moves the target (a disturbance of the scene).
+  ``stale_px``; :meth:`FakeRig.disturb` moves the target (a disturbance of the scene). The surgeon
+  may edit the plan's ``target_px`` (``{"target_px": [u, v]}``) to within ``near_px`` of the target seen.
 - :class:`ProgramGesture`: a gesture whose program is any generator function (edge cases).
 """
 
@@ -349,6 +350,31 @@ class ReachGesture:
             return f"the target moved {moved:.1f} px (tolerance {self.stale_px} px)" if moved > self.stale_px else None
         return job
 
+    def _edit(self, seen: np.ndarray, click):
+        def edit(value):
+            if not isinstance(value, dict) or set(value) != {"target_px"}:
+                raise ValueError(f"a reach plan edit is {{'target_px': [u, v]}}, got {value!r}")
+            uv = np.asarray(value["target_px"], float).reshape(-1)
+            if uv.shape != (2,) or not np.all(np.isfinite(uv)):
+                raise ValueError("target_px must be two finite numbers")
+
+            def job(ctx):
+                off = float(np.linalg.norm(uv - seen))
+                if off > self.near_px:
+                    raise ValueError(f"the edited target is {off:.0f} px from the target seen (at most "
+                                     f"{self.near_px:.0f} px)")
+                return self._plan(uv, click)
+            return job
+        return edit
+
+    @staticmethod
+    def _plan(uv, click) -> "ReachPlan":
+        Z = SURFACE_Z
+        p = CAMERA.backproject(np.asarray(uv, float), Z)[0]
+        return ReachPlan(target_px=np.asarray(uv, float), click_px=None if click is None else np.asarray(click, float),
+                         p_target=p, T_cam_above=make_T(p=p - [0, 0, 0.015]), T_cam_contact=make_T(p=p - [0, 0, 0.003]),
+                         T_cam_final=make_T(p=p - [0, 0, 0.003] + [0.01, 0, 0]))
+
     @staticmethod
     def _measure(ctx):
         return ctx.state.tool.copy()
@@ -357,21 +383,23 @@ class ReachGesture:
         click = None
         if self.click:
             click = (yield AskInput("click", "click the target on the left image")).value
+        edited = None
         while True:                                    # until a plan is run (a withdrawn plan: perceive again)
-            while True:
-                found = yield Perceive(self._detect(click), "finding the target")
-                if not isinstance(found, str):
-                    break
-                if click is None:
-                    return Outcome("nothing_detected", found)
-                yield Refuse(found)
-                click = (yield AskInput("click", "click the target on the left image")).value
-            uv, p, frame = found
-            yield Record("detection", {"target_px": uv.tolist()},
-                         images={"left": frame.left, "target_mask": (find_mask(frame) * 255).astype(np.uint8)})
-            plan = ReachPlan(target_px=uv, click_px=None if click is None else np.asarray(click, float), p_target=p,
-                             T_cam_above=make_T(p=p - [0, 0, 0.015]), T_cam_contact=make_T(p=p - [0, 0, 0.003]),
-                             T_cam_final=make_T(p=p - [0, 0, 0.003] + [0.01, 0, 0]))
+            if edited is None:
+                while True:
+                    found = yield Perceive(self._detect(click), "finding the target")
+                    if not isinstance(found, str):
+                        break
+                    if click is None:
+                        return Outcome("nothing_detected", found)
+                    yield Refuse(found)
+                    click = (yield AskInput("click", "click the target on the left image")).value
+                uv, p, frame = found
+                yield Record("detection", {"target_px": uv.tolist()},
+                             images={"left": frame.left, "target_mask": (find_mask(frame) * 255).astype(np.uint8)})
+                plan = self._plan(uv, click)
+            else:
+                plan, edited = edited, None
             steps = [Step(id="approach", name="approach", kind=StepKind.ACKNOWLEDGE, digest=plan.digest,
                           description="above the target"),
                      Step(id="descend", name="descend", kind=StepKind.AUTOMATIC, digest=plan.digest,
@@ -379,7 +407,7 @@ class ReachGesture:
                      Step(id="retract", name="retract", kind=StepKind.HOLD_TO_RUN, digest=plan.digest,
                           description="10 mm along +x while held")]
             yield Propose(plan, steps, recheck=None if self.stale_px is None else self._recheck(plan),
-                          recheck_steps=("approach",))
+                          recheck_steps=("approach",), edit=self._edit(uv, click))
             outcome = Outcome("done", "reached")
             try:
                 for step, ex in ((steps[0], MoveTo(plan.T_cam_above, self.approach_speed)),
@@ -391,6 +419,9 @@ class ReachGesture:
                         outcome = Outcome("failed", f"step '{step.name}' failed: {result.reason}")
                         break
             except PlanWithdrawn as stale:
+                if stale.replacement is not None:      # the surgeon's edit: proposed in place of the plan
+                    edited = stale.replacement
+                    continue
                 yield Record("message", {"message": f"plan withdrawn ({stale.reason}): finding the target again"})
                 click = None
                 continue

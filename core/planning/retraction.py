@@ -63,6 +63,7 @@ from __future__ import annotations
 import hashlib
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 
 from core.geometry.camera import StereoCameraModel
@@ -85,6 +86,10 @@ class RetractionConfig:
         still never leaves them.
     depth_window: half-size (px) of the window whose median disparity gives a point's depth.
     border_step: sampling step (px) of the march from CT toward CB that finds GP.
+    edit_border_px: a grasping point the surgeon moved must lie this close to the flap's border (px);
+        it is placed on the border pixel nearest to it.
+    edit_max_turn: a retraction direction the surgeon turned must stay within this angle of CB → CT
+        (rad; 90°: it still pushes the flap toward the border, not over the background).
     """
 
     approach_fraction: float = 0.25
@@ -94,6 +99,8 @@ class RetractionConfig:
     calibration_margin: float = 0.003
     depth_window: int = 7
     border_step: float = 0.25
+    edit_border_px: float = 10.0
+    edit_max_turn: float = np.pi / 2
 
     def __post_init__(self) -> None:
         if not 0.0 < self.approach_fraction < 1.0:
@@ -333,6 +340,19 @@ def _border_crossing(mask: np.ndarray, CT: np.ndarray, CB: np.ndarray, step: flo
     return 0.5 * (pts[i] + pts[i + 1])
 
 
+def _nearest_border(mask: np.ndarray, uv: np.ndarray) -> tuple[np.ndarray, float]:
+    """The flap's border pixel (a flap pixel with a background 4-neighbour) nearest to ``uv``, and
+    its distance (px; inf without a border)."""
+    m = mask.astype(np.uint8)
+    inner = cv2.erode(m, cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3)), borderType=cv2.BORDER_REPLICATE)
+    vv, uu = np.nonzero(m.astype(bool) & ~inner.astype(bool))
+    if uu.size == 0:
+        return np.asarray(uv, dtype=float), float("inf")
+    d2 = (uu - uv[0]) ** 2 + (vv - uv[1]) ** 2
+    i = int(np.argmin(d2))
+    return np.array([uu[i], vv[i]], dtype=float), float(np.sqrt(d2[i]))
+
+
 def _window_disparity(disparity: np.ndarray, cls: np.ndarray, uv: np.ndarray, r: int) -> float:
     h, w = disparity.shape
     u, v = int(round(uv[0])), int(round(uv[1]))
@@ -377,11 +397,15 @@ def in_bounds(uv: np.ndarray, bounds: np.ndarray, tol: float = 1e-6) -> np.ndarr
 
 
 def plan_retraction(mask: np.ndarray, disparity: np.ndarray, camera: StereoCameraModel,
-                    cfg: RetractionConfig = RetractionConfig()) -> RetractionPlan | NoPlan:
+                    cfg: RetractionConfig = RetractionConfig(), *, GP=None, direction_px=None
+                    ) -> RetractionPlan | NoPlan:
     """Paper 003 Alg. 1: the retraction plan for a flap ``mask`` (H×W bool) and ``disparity`` (H×W px).
 
-    Returns :class:`NoPlan` with a message for the surgeon when there is nothing (sensible) to do;
-    raises ValueError for malformed input.
+    ``GP`` / ``direction_px``: the surgeon's edit of the grasping point (u, v px; it must lie within
+    ``cfg.edit_border_px`` of the flap's border, and is moved onto it) and of the retraction direction in the image (a
+    vector; within ``cfg.edit_max_turn`` of CB → CT); everything else is planned as Alg. 1 does.
+    Returns :class:`NoPlan` with a message for the surgeon when there is nothing (sensible) to do
+    (or the edit breaks a rule); raises ValueError for malformed input.
     """
     mask = _check_mask(mask)
     disparity = np.asarray(disparity, dtype=float)
@@ -392,7 +416,16 @@ def plan_retraction(mask: np.ndarray, disparity: np.ndarray, camera: StereoCamer
     feats = flap_features(mask, cfg.border_step)
     if isinstance(feats, NoPlan):
         return feats
-    CT, CB, GP = feats.CT, feats.CB, feats.GP
+    CT, CB = feats.CT, feats.CB
+    if GP is None:
+        GP = feats.GP
+    else:
+        GP = np.asarray(GP, dtype=float).reshape(-1)
+        on, off = _nearest_border(mask, GP)
+        if off > cfg.edit_border_px:
+            return NoPlan(message=f"the grasping point ({GP[0]:.0f}, {GP[1]:.0f}) px is {off:.0f} px from the flap's "
+                                  f"border (at most {cfg.edit_border_px:.0f} px)")
+        GP = on
 
     background = ~mask
     d_CT = _window_disparity(disparity, mask, CT, cfg.depth_window)
@@ -432,6 +465,13 @@ def plan_retraction(mask: np.ndarray, disparity: np.ndarray, camera: StereoCamer
                               f"{cfg.crop * 100:.0f} %")
     du = CT - CB                      # retraction in the image: CB → CT, toward the flap and the border
     du = du / np.linalg.norm(du)
+    if direction_px is not None:
+        edited = np.asarray(direction_px, dtype=float).reshape(-1)
+        turn = float(np.arccos(np.clip(edited @ du / np.linalg.norm(edited), -1.0, 1.0)))
+        if turn > cfg.edit_max_turn:
+            return NoPlan(message=f"the retraction direction is {np.degrees(turn):.0f}° from CB → CT (at most "
+                                  f"{np.degrees(cfg.edit_max_turn):.0f}°): it would not push the flap toward the border")
+        du = edited / np.linalg.norm(edited)
     final_px = approach_px + _exit_distance(approach_px, du, limit) * du
 
     p_contact = camera.backproject(approach_px, Z_contact)[0]

@@ -24,7 +24,9 @@ A plan can go stale: ``Propose(…, recheck=job)`` names a perception job that s
 no longer matches the plan (or ``None``). The supervisor runs it while a guarded step awaits its
 acknowledgement and once more just before that step moves; when it names a reason, the plan is
 withdrawn (its acknowledgement refused) and :class:`PlanWithdrawn` is thrown into the program at its
-``Run``, which perceives again and proposes a fresh plan.
+``Run``, which perceives again and proposes a fresh plan. The surgeon may also edit a plan before
+acknowledging it (``Propose(…, edit=fn)``): an accepted edit withdraws the plan the same way, with
+the edited plan as the exception's ``replacement``, which the program proposes in its place.
 
 Everything here is pure data (frozen dataclasses) and protocols: no threads, no pybullet.
 """
@@ -107,6 +109,11 @@ class Propose:
     the steps it guards (default: every acknowledge and hold-to-run step) — while one awaits its
     acknowledgement the job runs every ``SupervisorConfig.recheck_period``, and once more after the
     acknowledgement, before the step moves.
+
+    ``edit``: how the surgeon may edit the plan before acknowledging its first step:
+    ``edit(value) -> job`` checks the edit's form at once (ValueError naming what is wrong) and
+    returns a perception job ``job(ctx) -> Plan`` that re-plans with the same rules as the gesture's
+    own plan, raising ValueError with the reason it refuses.
     """
 
     plan: "Plan"
@@ -114,11 +121,14 @@ class Propose:
     data: Mapping[str, Any] = field(default_factory=dict)
     recheck: Callable[["PerceiveContext"], str | None] | None = None
     recheck_steps: tuple[str, ...] | None = None
+    edit: Callable[[Any], Callable[["PerceiveContext"], Any]] | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "steps", tuple(self.steps))
         if self.recheck is not None and not callable(self.recheck):
             raise TypeError("Propose recheck must be a callable job(ctx) -> reason | None")
+        if self.edit is not None and not callable(self.edit):
+            raise TypeError("Propose edit must be a callable edit(value) -> job(ctx) -> Plan")
         if self.recheck_steps is None:
             guarded = tuple(s.id for s in self.steps if s.kind is not StepKind.AUTOMATIC)
         else:
@@ -225,13 +235,14 @@ class Interrupted(Exception):
 
 
 class PlanWithdrawn(Exception):
-    """Thrown into the program at its ``Run`` when the plan's recheck found the scene moved: the plan
-    is withdrawn (its steps aborted, an acknowledgement of its digest refused); ``reason`` says what
-    moved. The program perceives again and proposes a fresh plan (or returns an Outcome)."""
+    """Thrown into the program at its ``Run`` when the plan is withdrawn (its steps aborted, an
+    acknowledgement of its ``digest`` refused): the recheck found the scene moved (``reason`` says
+    what moved; the program perceives again and proposes a fresh plan, or returns an Outcome), or
+    the surgeon edited it (``replacement``: the edited plan, which the program proposes instead)."""
 
-    def __init__(self, reason: str, digest: str = "") -> None:
+    def __init__(self, reason: str, digest: str = "", replacement: Any = None) -> None:
         super().__init__(reason)
-        self.reason, self.digest = reason, digest
+        self.reason, self.digest, self.replacement = reason, digest, replacement
 
 
 class InputRefused(Exception):

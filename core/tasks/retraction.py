@@ -639,8 +639,9 @@ class RetractionGesture:
     def _measure(self, ctx: PerceiveContext):
         return ctx.render(), self._references(ctx)
 
-    def _recheck_job(self, res: PerceptionResult):
-        """The plan's recheck: the flap detected and planned again, compared with the plan."""
+    def _recheck_job(self, res: PerceptionResult, plan: RetractionPlan):
+        """The plan's recheck: the flap detected and planned again (with the surgeon's edits of
+        ``plan``, if any), compared with ``plan``."""
         def job(ctx: PerceiveContext) -> str | None:
             from core.perception.flap import detect_flap, seen_past_occluders
 
@@ -648,8 +649,45 @@ class RetractionGesture:
             if not hasattr(det, "mask"):
                 return f"the flap is no longer detected ({det.message})"
             mask, disparity, _ = seen_past_occluders(res.detection, det)
-            return self.recheck.reason(res.plan, plan_retraction(mask, disparity, res.frame.camera, self.planner))
+            edited = plan.digest != res.plan.digest          # the surgeon's GP and direction, kept
+            again = plan_retraction(mask, disparity, res.frame.camera, self.planner,
+                                    GP=plan.GP if edited else None,
+                                    direction_px=plan.final_px - plan.approach_px if edited else None)
+            return self.recheck.reason(plan, again)
         return job
+
+    #: what a surgeon's edit of a retraction plan may change (``Supervisor.edit_plan``)
+    EDIT_FIELDS = ("GP_px", "direction_deg")
+
+    def _edit(self, res: PerceptionResult):
+        """The surgeon's edit: ``{"GP_px": [u, v]}`` (the grasping point, on the flap's border) and/or
+        ``{"direction_deg": a}`` (the retraction direction in the image, degrees from +u toward +v),
+        re-planned on the plan's own detection with Alg. 1's rules and the arm choice's reach."""
+        def edit(value):
+            if not isinstance(value, dict) or not value or set(value) - set(self.EDIT_FIELDS):
+                raise ValueError(f"a retraction plan edit names {' and/or '.join(self.EDIT_FIELDS)}, got {value!r}")
+            GP = direction = None
+            if "GP_px" in value:
+                GP = np.asarray(value["GP_px"], dtype=float).reshape(-1)
+                if GP.shape != (2,) or not np.all(np.isfinite(GP)):
+                    raise ValueError(f"GP_px must be two finite pixel coordinates, got {value['GP_px']!r}")
+            if "direction_deg" in value:
+                a = float(value["direction_deg"])
+                if not np.isfinite(a):
+                    raise ValueError("direction_deg must be finite")
+                direction = np.array([np.cos(np.radians(a)), np.sin(np.radians(a))])
+
+            def job(ctx: PerceiveContext) -> RetractionPlan:
+                det = res.detection
+                out = plan_retraction(det.mask, det.disparity, res.frame.camera, self.planner, GP=GP,
+                                      direction_px=direction)
+                if isinstance(out, RetractionPlan) and self._arms:
+                    out = with_arm(out, self._arms)
+                if not isinstance(out, RetractionPlan):
+                    raise ValueError(out.message)
+                return out
+            return job
+        return edit
 
     def program(self, rig):
         """Alg. 1: perceive (and choose the arm) → propose (approach, retract) → approach → retract →
@@ -658,24 +696,28 @@ class RetractionGesture:
         self.main_robot = "psm1"
         self._arms = arm_models(rig)
         self._checker = checker_truth(rig)
-        replans = 0
+        replans, edited = 0, None
         while True:                                            # a withdrawn plan: perceive and plan again
-            res = yield Perceive(self._perceive, "perceiving: rendering the stereo pair, disparity, flap U-Net, "
-                                                 "planning")
-            yield Record("detection", res.detection_data(), res.detection_images())
-            if res.visible_before is not None:
-                before = res.visible_before.as_dict("before")
-                yield Metrics(before, figures=visible_figures(before))
-            if res.plan is None:                               # line 1: nothing to retract
-                yield Record("message", {"message": res.message})
-                return Outcome("nothing_detected", res.message)
-            plan = res.plan
+            if edited is None:
+                res = yield Perceive(self._perceive, "perceiving: rendering the stereo pair, disparity, flap U-Net, "
+                                                     "planning")
+                yield Record("detection", res.detection_data(), res.detection_images())
+                if res.visible_before is not None:
+                    before = res.visible_before.as_dict("before")
+                    yield Metrics(before, figures=visible_figures(before))
+                if res.plan is None:                           # line 1: nothing to retract
+                    yield Record("message", {"message": res.message})
+                    return Outcome("nothing_detected", res.message)
+                plan = res.plan
+            else:                                              # the surgeon's edit of the plan shown
+                plan, edited = edited, None
             if plan.arm is not None:
                 self.main_robot = plan.arm
             proposed = steps(plan)
             guarded = tuple(s for s in self.recheck.steps if s in {p.id for p in proposed})
             yield Propose(plan, proposed, data={"timings_ms": res.timings_ms},
-                          recheck=self._recheck_job(res) if guarded else None, recheck_steps=guarded)
+                          recheck=self._recheck_job(res, plan) if guarded else None, recheck_steps=guarded,
+                          edit=self._edit(res))
             try:
                 outcome = Outcome("done", "retraction complete")
                 for step in proposed:                          # approach (lines 9–13), retract (14–15)
@@ -684,6 +726,9 @@ class RetractionGesture:
                         outcome = Outcome("failed", f"step '{step.name}' failed: {result.reason}")
                         break
             except PlanWithdrawn as stale:
+                if stale.replacement is not None:
+                    edited = stale.replacement
+                    continue
                 replans += 1
                 if replans > self.recheck.max_replans:
                     return Outcome("failed", f"the scene keeps moving: {replans} plans withdrawn in a row "

@@ -90,7 +90,7 @@ __all__ = ["Supervisor", "SupervisorConfig", "SupervisorSnapshot", "Event", "Ack
 #: (``detection``, ``trial``, ``simi``, ``message``, ``error``, …)
 EVENT_KINDS = ("session_started", "plan", "step_state", "ack", "ack_refused", "pedal", "halt", "heartbeat_lost",
                "connection_lost", "estop", "abort", "trace", "metrics", "input", "input_refused", "interlock",
-               "fault", "plan_withdrawn", "error", "message", "session_ended")
+               "fault", "plan_withdrawn", "plan_edited", "edit_refused", "error", "message", "session_ended")
 _RESERVED = frozenset(EVENT_KINDS) - {"error", "message"}
 
 #: effects a program may yield in a row without waiting (a program that loops without waiting is a bug)
@@ -279,6 +279,10 @@ class Supervisor:
         self._gate: set[str] = set()           # acknowledged steps waiting for a recheck before they move
         self._withdrawn: dict[str, str] = {}   # digest → why it was withdrawn
         self._last_withdrawn: dict | None = None
+        # the surgeon's plan edits: how (Propose.edit), the one being re-planned, the answer awaited
+        self._edit: Callable[[Any], Any] | None = None
+        self._editing: tuple | None = None      # (job future, reply future, digest, value, source)
+        self._edit_reply: concurrent.futures.Future | None = None
         # the program
         self._program = None
         self._wait: _Wait | None = None
@@ -424,6 +428,40 @@ class Supervisor:
             self._accept_ack(step, source, t)
             self._snapshot = self._build_snapshot(t)
 
+    def edit_plan(self, digest: str, value: Any, source: str) -> concurrent.futures.Future:
+        """The surgeon's edit of the plan shown (digest ``digest``), before its first step is
+        acknowledged. The Future resolves to ``("plan", plan_dict)`` — the edited plan, with a new
+        digest, now awaiting acknowledgement — or ``("refused", reason)`` when the gesture's rules
+        refuse it (nothing changes). Raises :class:`InputRefused` at once when no plan can be edited
+        now (none shown, an older digest, a step already acknowledged, an edit already being checked,
+        an interlock, a finished session) and ValueError for an edit of the wrong form."""
+        with self._lock:
+            t = self.now()
+            current = getattr(self._plan, "digest", None)
+            if self._ended:
+                reason = "the session is finished"
+            elif self._interlock_reason() is not None:
+                reason = self._interlock_reason()
+            elif current is None or self._edit is None:
+                reason = "no plan that can be edited is shown"
+            elif digest != current:
+                was = self._withdrawn.get(digest)
+                reason = (f"plan {digest!r} is not the plan shown (current digest {current!r})"
+                          + (f": it was withdrawn ({was})" if was else ""))
+            elif any(s.state not in (StepState.PLANNED, StepState.AWAITING_ACK) for s in self._steps):
+                reason = "a step of this plan was already acknowledged: the plan can no longer be edited"
+            elif self._editing is not None or any(c[0] == "edit" for c in self._commands):
+                reason = "an edit of this plan is already being checked"
+            else:
+                reason = None
+            if reason is not None:
+                self._emit("edit_refused", t, None, {"reason": reason, "digest": digest, "source": source})
+                raise InputRefused(reason)
+            job = self._edit(value)                 # ValueError: the edit's form is wrong
+            reply: concurrent.futures.Future = concurrent.futures.Future()
+            self._commands.append(("edit", t, (digest, job, _jsonable_edit(value), reply), source))
+            return reply
+
     def pedal(self, pressed: bool, source: str) -> None:
         """Pedal (or hold key) pressed/released. A press acknowledges an awaiting hold-to-run step."""
         self._commands.append(("pedal", self.now(), bool(pressed), source))
@@ -514,6 +552,7 @@ class Supervisor:
             self._check_faults(t)
             self._check_interlocks(t)
             self._check_plan(t)
+            self._check_edit(t)
             self._drive(t)
         self.rig.step()
         with self._lock:
@@ -672,6 +711,10 @@ class Supervisor:
         self._executors, self._to_start, self._last_run = {}, set(), None
         self._recheck, self._recheck_steps = effect.recheck, frozenset(effect.recheck_steps or ())
         self._cancel_recheck()
+        self._edit = effect.edit
+        reply, self._edit_reply = self._edit_reply, None
+        if reply is not None and not reply.done():   # the surgeon's edit, proposed in place of the plan
+            reply.set_result(("plan", plan_dict))
         self._emit("plan", t, None, {"plan": plan_dict, "digest": plan.digest, "view": self._view_json,
                                      **dict(effect.data)})
         self._input_error = None
@@ -809,6 +852,7 @@ class Supervisor:
 
     def _conclude(self, t: float, outcome: str, message: str) -> None:
         self._abort_remaining(t, f"session ended ({outcome})")
+        self._refuse_edit(f"the session ended ({outcome})")
         self._answer_input(exc=InputRefused(f"the session ended ({outcome}) before answering"))
         self._outcome, self._message = outcome, message
         self._end(t)
@@ -855,6 +899,7 @@ class Supervisor:
                 self._transition(s, StepState.FAILED, t, step_reason)
         self._abort_remaining(t, step_reason)
         self._cancel_recheck()
+        self._refuse_edit(f"the session was interrupted: {reason}")
         self._answer_input(exc=InputRefused(f"the session was interrupted: {reason}"))
         w, self._wait = self._wait, None
         if w is not None and w.future is not None:
@@ -972,6 +1017,16 @@ class Supervisor:
                 self._emit("abort", t, current.id if current else None, {"source": source})
                 if not self._ended:
                     self._interrupt_session(t, "aborted", f"aborted by {source}", step_reason=f"aborted by {source}")
+            elif kind == "edit":
+                digest, job, edit, reply = value
+                if self._ended or getattr(self._plan, "digest", None) != digest or any(
+                        s.state not in (StepState.PLANNED, StepState.AWAITING_ACK) for s in self._steps):
+                    reason = "the plan changed before the edit was checked: nothing was changed"
+                    self._emit("edit_refused", t, None, {"reason": reason, "digest": digest, "source": source})
+                    reply.set_result(("refused", reason))
+                    continue
+                ctx = PerceiveContext(self.rig.snapshot(), getattr(self.rig, "camera", None), self._render)
+                self._editing = (self._executor.submit(job, ctx), reply, digest, edit, source)
             elif kind == "input":
                 w = self._wait
                 if self._ended or w is None or w.kind != "input" or w.effect.kind != value.kind:
@@ -1056,20 +1111,55 @@ class Supervisor:
             self._t_last_recheck, self._recheck_gate = t, gating
             self._recheck_future = self._executor.submit(self._recheck, ctx)
 
-    def _withdraw(self, t: float, reason: str) -> None:
-        """Withdraw the current plan as stale: its steps aborted, its digest refused from now on,
-        :class:`PlanWithdrawn` thrown into the program (which re-perceives and proposes again)."""
+    def _check_edit(self, t: float) -> None:
+        """The surgeon's edit, once its re-planning job is done: refused (the reason answered, nothing
+        changes) or accepted — the plan shown is withdrawn with the edited plan as its replacement."""
+        if self._editing is None or not self._editing[0].done():
+            return
+        job, reply, digest, edit, source = self._editing
+        self._editing = None
+        try:
+            plan = job.result()
+        except Exception as err:  # noqa: BLE001 - the gesture's rules refuse the edit: the reason goes back
+            reason = str(err) or type(err).__name__
+            self._emit("edit_refused", t, None, {"reason": reason, "digest": digest, "edit": edit, "source": source})
+            reply.set_result(("refused", reason))
+            return
+        if self._ended or getattr(self._plan, "digest", None) != digest or self._running_step() is None:
+            reply.set_result(("refused", "the plan changed before the edit was checked: nothing was changed"))
+            return
+        new = str(getattr(plan, "digest", ""))
+        self._emit("plan_edited", t, None, {"from_digest": digest, "to_digest": new, "edit": edit, "source": source})
+        self._edit_reply = reply
+        self._withdraw(t, f"edited by {source}", replacement=plan)
+        if self._edit_reply is reply:               # the program did not propose the edited plan
+            self._edit_reply = None
+            if not reply.done():
+                reply.set_result(("refused", "the gesture did not take the edited plan"))
+
+    def _withdraw(self, t: float, reason: str, replacement: Any = None) -> None:
+        """Withdraw the current plan (stale, or edited: ``replacement``): its steps aborted, its digest
+        refused from now on, :class:`PlanWithdrawn` thrown into the program (which proposes the
+        replacement, or perceives and proposes again)."""
         digest = str(getattr(self._plan, "digest", ""))
         self._withdrawn[digest] = reason
-        self._last_withdrawn = {"digest": digest, "reason": reason, "t": t}
-        self._emit("plan_withdrawn", t, None, {"digest": digest, "reason": reason})
+        if replacement is None:
+            self._last_withdrawn = {"digest": digest, "reason": reason, "t": t}
+            self._emit("plan_withdrawn", t, None, {"digest": digest, "reason": reason})
         self._abort_remaining(t, f"plan withdrawn: {reason}")
-        self._recheck, self._recheck_steps, self._gate = None, frozenset(), set()
+        self._recheck, self._recheck_steps, self._gate, self._edit = None, frozenset(), set(), None
         self._cancel_recheck()
         self._plan, self._plan_dict, self._view, self._view_json = None, None, None, None
         self._phase, self._message = "perceiving", f"plan withdrawn: {reason} — planning again"
         self._wait = None
-        self._resume(t, exc=PlanWithdrawn(reason, digest))
+        self._resume(t, exc=PlanWithdrawn(reason, digest, replacement))
+
+    def _refuse_edit(self, reason: str) -> None:
+        editing, self._editing = self._editing, None
+        for reply in (editing[1] if editing else None, self._edit_reply):
+            if reply is not None and not reply.done():
+                reply.set_result(("refused", reason))
+        self._edit_reply = None
 
     def _cancel_recheck(self) -> None:
         f, self._recheck_future = self._recheck_future, None
@@ -1164,6 +1254,13 @@ class Supervisor:
         jaw = getattr(robot, "jaw", None)
         return {"robot": self._main, "T_cam_tool_estimate": T_cam_tool, "T_world_tool": T_world_tool,
                 "jaw": None if jaw is None else float(np.asarray(jaw.measured_jp()).reshape(-1)[0])}
+
+
+def _jsonable_edit(value: Any) -> Any:
+    """An edit as it is stored in the session's events (a dict of numbers, lists and strings)."""
+    if isinstance(value, dict):
+        return {str(k): _jsonable_value(v) for k, v in list(value.items())[:16]}
+    return _jsonable_value(value)
 
 
 def _jsonable_value(value: Any) -> Any:

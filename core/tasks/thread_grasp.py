@@ -804,6 +804,17 @@ class Detected:
     reference: Any
     timings_ms: dict
 
+    @property
+    def digest(self) -> str:
+        """The plan's digest (a surgeon's edit comes back as a Detected: the supervisor reads this)."""
+        return "" if self.plan is None else self.plan.digest
+
+
+#: the grasp point's distance from the cut tip a surgeon may choose by editing the plan (m; paper
+#: 002 grasps 20–30 mm from the tip; closer than 10 mm the jaws reach the tip, beyond 40 mm the
+#: trials leave the part of the thread the camera was shown)
+GRASP_DISTANCE_RANGE = (0.010, 0.040)
+
 
 class ThreadGraspGesture:
     """Paper 002's suture-thread grasping on the dVRK PSM (``psm1``), as a program the supervisor drives.
@@ -889,6 +900,29 @@ class ThreadGraspGesture:
             return None
         return job
 
+    def _edit(self, click: tuple[float, float], T_r_c: np.ndarray, kin: Any):
+        """The surgeon's edit ``{"grasp_distance_mm": d}``: the grasp point moved along the thread,
+        ``d`` from the cut tip (within :data:`GRASP_DISTANCE_RANGE`); detected and planned again from
+        the same click on a fresh image, with every rule of the gesture's own plan."""
+        def edit(value):
+            if not isinstance(value, dict) or set(value) != {"grasp_distance_mm"}:
+                raise ValueError(f"a thread-grasp plan edit is {{'grasp_distance_mm': d}}, got {value!r}")
+            d = float(value["grasp_distance_mm"]) * 1e-3
+            lo, hi = GRASP_DISTANCE_RANGE
+            if not lo <= d <= hi:
+                raise ValueError(f"grasp_distance_mm must be within {lo * 1e3:.0f}–{hi * 1e3:.0f} mm of the cut tip, "
+                                 f"got {value['grasp_distance_mm']!r}")
+            gesture = _Edited(self, replace(self.grasp, grasp_distance=d))
+            job = gesture._detect_job(click, T_r_c, kin)
+
+            def checked(ctx: PerceiveContext) -> Detected:
+                res = job(ctx)
+                if res.plan is None:
+                    raise ValueError(f"no plan with the grasp point {d * 1e3:.0f} mm from the tip: {res.refusal.reason}")
+                return res
+            return checked
+        return edit
+
     def _ask(self, again: str | None = None):
         prompt = "click the thread's cut tip on the left image"
         return AskInput("click", prompt if again is None else f"{again}: {prompt}")
@@ -898,10 +932,10 @@ class ThreadGraspGesture:
         → pull-up; a clear outcome when every trial fails."""
         robot = rig.robots[self.main_robot]
         T_r_c = inv_T(np.asarray(robot.T_cam_base_estimate, dtype=float))
-        replans, again = 0, None
+        replans, again, edited = 0, None, None
         while True:                                            # a withdrawn plan: the surgeon clicks again
-            # the click, refused and asked again until a plan comes from it
-            while True:
+            # the click, refused and asked again until a plan comes from it (or the surgeon's edit of it)
+            while edited is None:
                 inp = yield self._ask(again)
                 click = (float(inp.value[0]), float(inp.value[1]))
                 t_click = float(getattr(rig, "time", inp.t))
@@ -914,8 +948,10 @@ class ThreadGraspGesture:
                                            "reason": res.refusal.reason, "timings_ms": res.timings_ms},
                              {"left": res.frame.left})
                 yield Refuse(res.refusal.reason)
+            if edited is not None:
+                res, edited = edited, None
             plan = res.plan
-            truth0 = _truth(rig, plan.X_g, self.grasp.grasp_distance)
+            truth0 = _truth(rig, plan.X_g, plan.grasp.grasp_distance)
             yield Record("detection", {"found": True, "click_px": list(click), "timings_ms": res.timings_ms,
                                        "thread_length_m": plan.thread_length, "trials": len(plan.trials),
                                        "truth": truth0},
@@ -925,12 +961,16 @@ class ThreadGraspGesture:
             guard = hasattr(self.perception, "displacement")
             yield Propose(plan, proposed, data={"timings_ms": res.timings_ms},
                           recheck=self._recheck_job(plan, res.reference) if guard else None,
-                          recheck_steps=("approach",) if guard else ())
+                          recheck_steps=("approach",) if guard else (),
+                          edit=self._edit(click, T_r_c, getattr(robot, "kin", None)))
             m: dict = {"grasped": False, "trials": 0, "detect_plan_ms": res.timings_ms.get("detect_plan"),
                        "e3_mm": truth0.get("e3_mm"), "simi_values": []}
             try:
                 outcome = yield from self._execute(rig, plan, res, m, t_click)
             except PlanWithdrawn as stale:
+                if stale.replacement is not None:              # the surgeon's edit, proposed in its place
+                    edited = stale.replacement
+                    continue
                 replans += 1
                 if replans > self.recheck.max_replans:
                     return Outcome("failed", f"the thread keeps moving: {replans} plans withdrawn in a row "
@@ -1020,3 +1060,21 @@ __all__ = ["ThreadGraspGesture", "ThreadGraspPlan", "ThreadPerception", "Percept
            "steps", "Motions", "PullUpExecutor", "approach_executor", "trial_executor", "return_executor", "tip_pose",
            "choose_jaw_flip", "R_FLIP",
            "R_E_TIP"]
+
+
+class _Edited:
+    """The gesture's detection job with another :class:`GraspConfig` (a surgeon's edit)."""
+
+    def __init__(self, gesture: ThreadGraspGesture, grasp: GraspConfig) -> None:
+        self.grasp, self.trial_order, self.execution = grasp, gesture.trial_order, gesture.execution
+        p = gesture.perception
+        self.perception = (ThreadPerception(p.segmenter, grasp, p.seed) if isinstance(p, ThreadPerception)
+                           else _with_grasp(p, grasp))
+
+    _detect_job = ThreadGraspGesture._detect_job
+
+
+def _with_grasp(perception: Any, grasp: GraspConfig) -> Any:
+    """A perception adapter planning with ``grasp`` (one that takes it: ``with_grasp``), else itself."""
+    make = getattr(perception, "with_grasp", None)
+    return make(grasp) if make is not None else perception

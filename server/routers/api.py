@@ -26,7 +26,7 @@ from starlette.requests import HTTPConnection
 
 from ..auth import principal_of
 from ..console import UV_LIMIT, Busy, Console, InputNotTaken, Refused, TaskMismatch, UnknownScene, check_uv
-from ..schemas import INT32_MAX, AckBody, Listing, Problem, SessionCreate, Source, SourceBody
+from ..schemas import INT32_MAX, AckBody, Listing, PlanEditBody, Problem, SessionCreate, Source, SourceBody
 from ..settings import REPO_ROOT
 from ..store import sessions_summary
 
@@ -235,6 +235,24 @@ def click(session_id: SessionPath, body: ClickBody, console: Console = Depends(g
     _live_command(console, session_id)
     try:
         return redact_paths(console.click(session_id, uv, body.source), _roots(console))
+    except InputNotTaken as e:
+        raise HTTPException(422, str(e)) from e
+    except Refused as e:
+        raise HTTPException(409, str(e)) from e
+
+
+@router.post("/sessions/{session_id}/plan/edit", responses={
+    **NOT_FOUND, **CONFLICT, 422: {"model": Problem, "description": "the edit was refused (the reason says why: "
+                                                                  "off the flap's border, out of reach, …) or is malformed"}},
+             summary="Edit the plan shown before acknowledging it")
+def edit_plan(session_id: SessionPath, body: PlanEditBody, console: Console = Depends(get_console)):
+    """Re-plans with the surgeon's edit under the gesture's own rules and answers with the edited
+    plan (200: a new digest, which the acknowledgement must name; the session stores both plans and
+    the edit), or the reason it refuses (422: nothing changes); 409 for a plan that is no longer the
+    one shown or whose first step was already acknowledged."""
+    _live_command(console, session_id)
+    try:
+        return redact_paths(console.edit_plan(session_id, body.digest, dict(body.edit), body.source), _roots(console))
     except InputNotTaken as e:
         raise HTTPException(422, str(e)) from e
     except Refused as e:

@@ -129,3 +129,40 @@ def test_no_absolute_path_in_what_the_server_returns(clicking, tmp_path):
                                      "/api/v1/live/status", "/api/v1/scenes", f"/api/v1/sessions/{sid}/frames")]
     for t in texts:
         assert str(tmp_path) not in t and "/work/" not in t and "/home/" not in t
+
+
+def test_a_plan_edit_over_rest_answers_the_edited_plan_or_the_reason_and_the_old_ack_is_refused(client):
+    c = client
+    sid = c.post("/api/v1/sessions", json=BODY).json()["id"]
+    wait_for(lambda: any(s["id"] == "approach" and s["state"] == "awaiting_ack" for s in snapshot(c).get("steps", [])))
+    old = snapshot(c)["plan"]
+    url = f"/api/v1/sessions/{sid}/plan/edit"
+    u, v = old["target_px"]
+    # malformed bodies: 422 from the schema; an edit the gesture does not know: 422 with its reason
+    for bad in ({"edit": {"target_px": [u, v]}}, {"digest": old["digest"]}, {"digest": old["digest"], "edit": "x"},
+                {"digest": old["digest"], "edit": {"Target": [u]}}, {"digest": old["digest"], "edit": {}, "x": 1}):
+        assert c.post(url, json=bad).status_code == 422, bad
+    r = c.post(url, json={"digest": old["digest"], "edit": {"GP_px": [u, v]}})
+    assert r.status_code == 422 and "target_px" in r.json()["detail"]
+    r = c.post(url, json={"digest": old["digest"], "edit": {"target_px": [u + 40, v]}})
+    assert r.status_code == 422 and "from the target seen" in r.json()["detail"]
+    r = c.post(url, json={"digest": "0123456789abcdef", "edit": {"target_px": [u + 2, v]}})
+    assert r.status_code == 409 and "not the plan shown" in r.json()["detail"]
+    assert snapshot(c)["plan"]["digest"] == old["digest"]                     # nothing changed
+    r = c.post(url, json={"digest": old["digest"], "edit": {"target_px": [u + 3, v - 2]}, "source": "test"})
+    assert r.status_code == 200, r.text
+    new = r.json()["plan"]
+    assert new["digest"] != old["digest"] and new["target_px"] == pytest.approx([u + 3, v - 2])
+    wait_for(lambda: snapshot(c)["steps"][0]["digest"] == new["digest"])
+    r = c.post(f"/api/v1/sessions/{sid}/acknowledge", json={"step_id": "approach", "digest": old["digest"]})
+    assert r.status_code == 409 and "withdrawn" in r.json()["detail"]
+    r = c.post(url, json={"digest": old["digest"], "edit": {"target_px": [u, v]}})
+    assert r.status_code == 409 and "withdrawn" in r.json()["detail"]
+    assert c.post(f"/api/v1/sessions/{sid}/acknowledge",
+                  json={"step_id": "approach", "digest": new["digest"]}).status_code == 200
+    c.app.state.console.store.flush()
+    events = c.get(f"/api/v1/sessions/{sid}/events").json()["data"]
+    assert [e["data"]["digest"] for e in events if e["kind"] == "plan"] == [old["digest"], new["digest"]]
+    edited = [e["data"] for e in events if e["kind"] == "plan_edited"]
+    assert edited == [{"from_digest": old["digest"], "to_digest": new["digest"], "edit": {"target_px": [u + 3, v - 2]},
+                       "source": "test"}]

@@ -79,3 +79,65 @@ def test_a_displaced_thread_withdraws_the_plan_and_the_surgeon_clicks_again():
         assert end.outcome == "done" and end.metrics["grasped"], end.message
     finally:
         sup.close()
+
+
+def edit(sup, value):
+    fut = sup.edit_plan(sup.plan.digest, value, "surgeon")
+    for _ in range(2000):
+        if fut.done():
+            break
+        sup.heartbeat("test")
+        sup.tick()
+    return fut.result(timeout=0)
+
+
+def test_a_retraction_plan_edited_on_the_flap_border_is_replanned_and_the_approach_goes_there():
+    sup = Supervisor.for_scene("retraction", "flap-left", 7, config=CONFIG)
+    try:
+        run_inline(sup, lambda s: s.phase == "awaiting_ack", max_time=30.0)
+        first = sup.plan
+        kind, reason = edit(sup, {"GP_px": (first.GP + [40.0, 0.0]).tolist()})        # inside the flap
+        assert kind == "refused" and "from the flap's border" in reason and sup.plan is first
+        GP = first.GP + [-6.0, 30.0]                                   # near the border: placed on it
+        kind, plan = edit(sup, {"GP_px": GP.tolist(), "direction_deg": 170.0})
+        assert kind == "plan", plan
+        edited = sup.plan
+        assert edited.digest == plan["digest"] != first.digest
+        assert 0 < np.linalg.norm(edited.GP - GP) <= 10.0 and np.allclose(edited.CT, first.CT)
+        assert edited.flap_mask[int(edited.GP[1]), int(edited.GP[0])]                 # a flap pixel, on its border
+        d = edited.final_px - edited.approach_px
+        assert abs(np.degrees(np.arctan2(d[1], d[0])) - 170.0) < 1e-6
+        sup.acknowledge("approach", edited.digest, "test")
+        end = run_inline(sup, lambda s: s.steps[0]["state"] in ("done", "failed"), max_time=30.0)
+        assert end.steps[0]["state"] == "done", end.message
+        T = np.asarray(end.tool["T_cam_tool_estimate"])
+        # above the edited contact point, as the robot measures it (z: the tool frame, a jaw length above)
+        assert np.linalg.norm(T[:2, 3] - edited.T_cam_contact[:2, 3]) < 0.0005
+        assert np.linalg.norm(T[:2, 3] - first.T_cam_contact[:2, 3]) > 0.003
+    finally:
+        sup.close()
+
+
+def test_a_thread_grasp_plan_edited_to_20_mm_from_the_tip_grasps_there():
+    sup = Supervisor.for_scene("thread-grasp", "thread-110-curved", 7, config=CONFIG)
+    w = sup.world
+    surgeon = ScriptedSurgeon(reaction=0.3, click=lambda _s: tuple(w.camera_true.project(w.thread_points_cam()[:1])[0]))
+    try:
+        for _ in range(int(30 / sup.control_period)):
+            if sup.snapshot().phase == "awaiting_ack":
+                break
+            surgeon.act(sup)
+            sup.tick()
+        first = sup.plan
+        assert first.grasp.grasp_distance == pytest.approx(0.025)
+        with pytest.raises(ValueError, match="10–40 mm"):                 # the edit's form: refused at once
+            sup.edit_plan(first.digest, {"grasp_distance_mm": 60.0}, "surgeon")
+        kind, plan = edit(sup, {"grasp_distance_mm": 20.0})
+        assert kind == "plan", plan
+        edited = sup.plan
+        assert edited.digest != first.digest and edited.grasp.grasp_distance == pytest.approx(0.020)
+        # the grasp point is 20 mm along the reconstructed thread, and 20 mm from the true tip (E3)
+        assert np.linalg.norm(edited.X_g - first.X_g) > 0.003
+        assert w.grasp_point_error(edited.X_g, distance=0.020) < 0.003
+    finally:
+        sup.close()

@@ -633,3 +633,55 @@ def test_recheck_steps_must_name_proposed_steps():
     with pytest.raises(ValueError, match="not proposed"):
         Propose(plan, steps, recheck=lambda ctx: None, recheck_steps=("retract",))
     assert Propose(plan, steps, recheck=lambda ctx: None).recheck_steps == ("approach",)
+
+
+# ----------------------------------------------------------------------------- plan edits
+
+def edit_and_wait(sup, digest, value, source="surgeon"):
+    fut = sup.edit_plan(digest, value, source)
+    for _ in range(10):
+        if fut.done():
+            break
+        ticks(sup, 1)
+    return fut.result(timeout=0)
+
+
+def test_an_edited_plan_gets_a_new_digest_the_old_ack_is_refused_and_the_ack_binds_to_the_edit():
+    sup, rig, events = session()
+    to_approach(sup, rig)
+    old = step_of(sup, "approach")["digest"]
+    target = sup.plan.target_px + [4.0, -3.0]
+    kind, plan = edit_and_wait(sup, old, {"target_px": target.tolist()})
+    assert kind == "plan" and plan["digest"] != old
+    assert np.allclose(plan["target_px"], target)
+    assert step_of(sup, "approach")["state"] == "awaiting_ack" and step_of(sup, "approach")["digest"] == plan["digest"]
+    with pytest.raises(AckRefused, match="withdrawn"):
+        sup.acknowledge("approach", old, "test")
+    edited = [e for e in events if e.kind == "plan_edited"]
+    assert len(edited) == 1 and edited[0].data["from_digest"] == old and edited[0].data["to_digest"] == plan["digest"]
+    assert edited[0].data["edit"] == {"target_px": target.tolist()} and edited[0].data["source"] == "surgeon"
+    assert [e.data["digest"] for e in events if e.kind == "plan"] == [old, plan["digest"]]   # both plans stored
+    sup.acknowledge("approach", plan["digest"], "test")
+    until(sup, lambda s: step_of(sup, "approach")["state"] == "done")
+    assert np.linalg.norm(tip(rig) - sup.plan.T_cam_above[:3, 3]) < 1e-3
+
+
+def test_an_edit_the_rules_refuse_or_of_the_wrong_form_or_a_stale_digest_changes_nothing():
+    sup, rig, events = session()
+    to_approach(sup, rig)
+    digest = step_of(sup, "approach")["digest"]
+    far = (sup.plan.target_px + [40.0, 0.0]).tolist()
+    kind, reason = edit_and_wait(sup, digest, {"target_px": far})
+    assert kind == "refused" and "px from the target seen" in reason
+    with pytest.raises(ValueError, match="target_px"):
+        sup.edit_plan(digest, {"target_px": [1.0]}, "surgeon")
+    with pytest.raises(ValueError, match="reach plan edit"):
+        sup.edit_plan(digest, {"GP": [1.0, 2.0]}, "surgeon")
+    with pytest.raises(InputRefused, match="not the plan shown"):
+        sup.edit_plan("0123456789abcdef", {"target_px": sup.plan.target_px.tolist()}, "surgeon")
+    assert step_of(sup, "approach")["digest"] == digest and step_of(sup, "approach")["state"] == "awaiting_ack"
+    assert rig.arm.servos == 0 and not [e for e in events if e.kind == "plan_edited"]
+    assert [e.data["reason"] for e in events if e.kind == "edit_refused"][0] == reason
+    sup.acknowledge("approach", digest, "test")                  # the plan that was shown still runs
+    with pytest.raises(InputRefused, match="already acknowledged"):
+        sup.edit_plan(digest, {"target_px": sup.plan.target_px.tolist()}, "surgeon")
