@@ -279,11 +279,11 @@ class RetractionPlan:
                   xyz_cam=[p_contact, p_final], color=(230, 120, 255)),
             Point(id="CT", label="CT", uv=self.CT, xyz_cam=self.p_CT, color=(255, 196, 0)),
             Point(id="CB", label="CB", uv=self.CB, xyz_cam=self.p_CB, color=(60, 200, 120)),
-            Point(id="GP", label="GP", uv=self.GP, xyz_cam=self.p_GP, color=(255, 80, 80)),
+            Point(id="GP", label="GP", uv=self.GP, xyz_cam=self.p_GP, color=(255, 80, 80), edit="GP_px"),
             Point(id="approach", label="approach", uv=self.approach_px, xyz_cam=p_approach, color=(90, 170, 255),
                   marker="ring"),
             Point(id="final", label="final", uv=self.final_px, xyz_cam=p_final, color=(230, 120, 255),
-                  marker="diamond"),
+                  marker="diamond", edit="final_px"),
             *arm_prims,
         ), figures=tuple(figures))
 

@@ -657,20 +657,32 @@ class RetractionGesture:
         return job
 
     #: what a surgeon's edit of a retraction plan may change (``Supervisor.edit_plan``)
-    EDIT_FIELDS = ("GP_px", "direction_deg")
+    EDIT_FIELDS = ("GP_px", "direction_deg", "final_px")
 
-    def _edit(self, res: PerceptionResult):
-        """The surgeon's edit: ``{"GP_px": [u, v]}`` (the grasping point, on the flap's border) and/or
-        ``{"direction_deg": a}`` (the retraction direction in the image, degrees from +u toward +v),
-        re-planned on the plan's own detection with Alg. 1's rules and the arm choice's reach."""
+    def _edit(self, res: PerceptionResult, plan: RetractionPlan):
+        """The surgeon's edit of ``plan``: ``{"GP_px": [u, v]}`` (the grasping point, placed on the flap's
+        border) and/or the retraction direction in the image — ``{"direction_deg": a}`` (degrees from
+        +u toward +v) or ``{"final_px": [u, v]}`` (dragging the end point: the direction from the
+        approach point to it) — re-planned on the plan's own detection with Alg. 1's rules and the arm
+        choice's reach. An edit keeps what it does not name of ``plan``."""
+        def pixel(value, name):
+            uv = np.asarray(value[name], dtype=float).reshape(-1)
+            if uv.shape != (2,) or not np.all(np.isfinite(uv)):
+                raise ValueError(f"{name} must be two finite pixel coordinates, got {value[name]!r}")
+            return uv
+
         def edit(value):
-            if not isinstance(value, dict) or not value or set(value) - set(self.EDIT_FIELDS):
-                raise ValueError(f"a retraction plan edit names {' and/or '.join(self.EDIT_FIELDS)}, got {value!r}")
-            GP = direction = None
-            if "GP_px" in value:
-                GP = np.asarray(value["GP_px"], dtype=float).reshape(-1)
-                if GP.shape != (2,) or not np.all(np.isfinite(GP)):
-                    raise ValueError(f"GP_px must be two finite pixel coordinates, got {value['GP_px']!r}")
+            if not isinstance(value, dict) or not value or set(value) - set(self.EDIT_FIELDS) or (
+                    {"direction_deg", "final_px"} <= set(value)):
+                raise ValueError(f"a retraction plan edit names GP_px and/or one of direction_deg, final_px; "
+                                 f"got {value!r}")
+            edited = plan.digest != res.plan.digest
+            GP = pixel(value, "GP_px") if "GP_px" in value else (plan.GP if edited else None)
+            direction = (plan.final_px - plan.approach_px) if edited else None
+            if "final_px" in value:
+                direction = pixel(value, "final_px") - plan.approach_px
+                if not np.linalg.norm(direction) > 1.0:
+                    raise ValueError("final_px must lie away from the approach point")
             if "direction_deg" in value:
                 a = float(value["direction_deg"])
                 if not np.isfinite(a):
@@ -717,7 +729,7 @@ class RetractionGesture:
             guarded = tuple(s for s in self.recheck.steps if s in {p.id for p in proposed})
             yield Propose(plan, proposed, data={"timings_ms": res.timings_ms},
                           recheck=self._recheck_job(res, plan) if guarded else None, recheck_steps=guarded,
-                          edit=self._edit(res))
+                          edit=self._edit(res, plan))
             try:
                 outcome = Outcome("done", "retraction complete")
                 for step in proposed:                          # approach (lines 9–13), retract (14–15)

@@ -493,7 +493,7 @@ class ThreadGraspPlan:
             Point(id="click", label="click", uv=self.click_uv, marker="cross", color=(90, 170, 255)),
             Point(id="tip", label="cut tip", uv=self.thread_uv[0], xyz_cam=self.thread_cam[0], color=(255, 196, 0),
                   marker="ring"),
-            Point(id="grasp_point", label="grasp point", xyz_cam=self.X_g, color=(255, 80, 80)),
+            Point(id="grasp_point", label="grasp point", xyz_cam=self.X_g, color=(255, 80, 80), edit="grasp_px"),
             Frame(id="jaw_frame", label="jaw frame", T_cam=self.T_c_j, size_m=0.006),
             Point(id="pre_grasp", label="pre-grasp", xyz_cam=pre, color=(200, 200, 200), marker="ring"),
             Arrow(id="descent", label="descent", xyz_cam=[pre, self.X_g], color=(200, 200, 200)),
@@ -900,18 +900,24 @@ class ThreadGraspGesture:
             return None
         return job
 
-    def _edit(self, click: tuple[float, float], T_r_c: np.ndarray, kin: Any):
-        """The surgeon's edit ``{"grasp_distance_mm": d}``: the grasp point moved along the thread,
-        ``d`` from the cut tip (within :data:`GRASP_DISTANCE_RANGE`); detected and planned again from
-        the same click on a fresh image, with every rule of the gesture's own plan."""
+    def _edit(self, plan: "ThreadGraspPlan", click: tuple[float, float], T_r_c: np.ndarray, kin: Any):
+        """The surgeon's edit: the grasp point moved along the thread, ``{"grasp_distance_mm": d}`` from
+        the cut tip, or dragged on the image, ``{"grasp_px": [u, v]}`` (the thread point nearest to it,
+        within 15 px; its arc length from the tip on the plan's 3D thread) — within
+        :data:`GRASP_DISTANCE_RANGE`; detected and planned again from the same click on a fresh
+        image, with every rule of the gesture's own plan."""
         def edit(value):
-            if not isinstance(value, dict) or set(value) != {"grasp_distance_mm"}:
-                raise ValueError(f"a thread-grasp plan edit is {{'grasp_distance_mm': d}}, got {value!r}")
-            d = float(value["grasp_distance_mm"]) * 1e-3
+            if not isinstance(value, dict) or len(value) != 1 or set(value) - {"grasp_distance_mm", "grasp_px"}:
+                raise ValueError("a thread-grasp plan edit is {'grasp_distance_mm': d} or {'grasp_px': [u, v]}, "
+                                 f"got {value!r}")
+            if "grasp_px" in value:
+                d = _arc_length_at(plan, value["grasp_px"])
+            else:
+                d = float(value["grasp_distance_mm"]) * 1e-3
             lo, hi = GRASP_DISTANCE_RANGE
             if not lo <= d <= hi:
-                raise ValueError(f"grasp_distance_mm must be within {lo * 1e3:.0f}–{hi * 1e3:.0f} mm of the cut tip, "
-                                 f"got {value['grasp_distance_mm']!r}")
+                raise ValueError(f"the grasp point must be {lo * 1e3:.0f}–{hi * 1e3:.0f} mm from the cut tip, "
+                                 f"got {d * 1e3:.1f} mm")
             gesture = _Edited(self, replace(self.grasp, grasp_distance=d))
             job = gesture._detect_job(click, T_r_c, kin)
 
@@ -962,7 +968,7 @@ class ThreadGraspGesture:
             yield Propose(plan, proposed, data={"timings_ms": res.timings_ms},
                           recheck=self._recheck_job(plan, res.reference) if guard else None,
                           recheck_steps=("approach",) if guard else (),
-                          edit=self._edit(click, T_r_c, getattr(robot, "kin", None)))
+                          edit=self._edit(plan, click, T_r_c, getattr(robot, "kin", None)))
             m: dict = {"grasped": False, "trials": 0, "detect_plan_ms": res.timings_ms.get("detect_plan"),
                        "e3_mm": truth0.get("e3_mm"), "simi_values": []}
             try:
@@ -1060,6 +1066,24 @@ __all__ = ["ThreadGraspGesture", "ThreadGraspPlan", "ThreadPerception", "Percept
            "steps", "Motions", "PullUpExecutor", "approach_executor", "trial_executor", "return_executor", "tip_pose",
            "choose_jaw_flip", "R_FLIP",
            "R_E_TIP"]
+
+
+def _arc_length_at(plan: "ThreadGraspPlan", uv: Any, max_px: float = 15.0) -> float:
+    """Arc length (m) from the cut tip along the plan's 3D thread to the point whose image is nearest
+    to ``uv``; ValueError when ``uv`` is not within ``max_px`` of the traced thread."""
+    uv = np.asarray(uv, dtype=float).reshape(-1)
+    if uv.shape != (2,) or not np.all(np.isfinite(uv)):
+        raise ValueError(f"grasp_px must be two finite pixel coordinates, got {uv.tolist()!r}")
+    P = np.asarray(plan.thread_cam, dtype=float)
+    cam = plan.camera
+    fx, fy, cx, cy = (float(cam[k]) for k in ("fx", "fy", "cx", "cy"))
+    px = np.stack([fx * P[:, 0] / P[:, 2] + cx, fy * P[:, 1] / P[:, 2] + cy], axis=1)
+    i = int(np.argmin(np.linalg.norm(px - uv, axis=1)))
+    off = float(np.linalg.norm(px[i] - uv))
+    if off > max_px:
+        raise ValueError(f"the grasp point ({uv[0]:.0f}, {uv[1]:.0f}) px is {off:.0f} px from the thread "
+                         f"(at most {max_px:.0f} px)")
+    return float(np.linalg.norm(np.diff(P[: i + 1], axis=0), axis=1).sum())
 
 
 class _Edited:

@@ -66,7 +66,9 @@ def _check_id(id: str, label: str) -> None:
 
 @dataclass(frozen=True, kw_only=True)
 class Point:
-    """A marked point: ``uv`` (pixels) and/or ``xyz_cam`` (m); ``marker`` one of :data:`MARKERS`."""
+    """A marked point: ``uv`` (pixels) and/or ``xyz_cam`` (m); ``marker`` one of :data:`MARKERS`;
+    ``edit``: the plan-edit field a surgeon sets by dragging it (``{edit: [u, v]}``, see
+    ``Supervisor.edit_plan``), None when it cannot be dragged."""
 
     id: str
     label: str
@@ -74,6 +76,7 @@ class Point:
     xyz_cam: Any = None
     color: tuple[int, int, int] = (255, 255, 255)
     marker: str = "dot"
+    edit: str | None = None
 
     def __post_init__(self) -> None:
         _check_id(self.id, self.label)
@@ -87,7 +90,7 @@ class Point:
 
     def to_json(self) -> dict:
         return {"type": "point", "id": self.id, "label": self.label, "color": list(self.color),
-                "uv": _lst(self.uv, 3), "xyz_cam": _lst(self.xyz_cam), "marker": self.marker}
+                "uv": _lst(self.uv, 3), "xyz_cam": _lst(self.xyz_cam), "marker": self.marker, "edit": self.edit}
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -139,5 +139,12 @@ def test_a_thread_grasp_plan_edited_to_20_mm_from_the_tip_grasps_there():
         # the grasp point is 20 mm along the reconstructed thread, and 20 mm from the true tip (E3)
         assert np.linalg.norm(edited.X_g - first.X_g) > 0.003
         assert w.grasp_point_error(edited.X_g, distance=0.020) < 0.003
+        # dragged on the image back onto the first grasp point: 25 mm from the tip again
+        uv = sup.rig.camera.project(first.X_g[None])[0]
+        kind, plan = edit(sup, {"grasp_px": uv.tolist()})
+        assert kind == "plan", plan
+        assert sup.plan.grasp.grasp_distance == pytest.approx(0.025, abs=0.001)
+        with pytest.raises(ValueError, match="px from the thread"):
+            sup.edit_plan(sup.plan.digest, {"grasp_px": (uv + [0.0, 40.0]).tolist()}, "surgeon")
     finally:
         sup.close()
