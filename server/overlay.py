@@ -54,7 +54,8 @@ def plan_overlay(view: Any, camera: Any = None, mask_url: Callable[[str], str] |
         if t == "point":
             px = _pixels(p, camera)
             if px:
-                out["primitives"].append({**base, "uv": px[0], "marker": p.get("marker", "dot")})
+                out["primitives"].append({**base, "uv": px[0], "marker": p.get("marker", "dot"),
+                                          "edit": p.get("edit")})
                 out["points"][p["id"]] = px[0]
         elif t in ("polyline", "arrow"):
             px = _pixels(p, camera)
