@@ -160,7 +160,7 @@ class SimArm:
             inert_o.append([0, 0, 0, 1])
             parents.append(i)                       # link i's parent is link i−1 (0 = base)
             types.append(pb.JOINT_PRISMATIC if chain.joint_types[i] == PRISMATIC else pb.JOINT_REVOLUTE)
-            axes.append([0, 0, 1])
+            axes.append(self._joint_axis(chain.joint_types[i]))
         for e in extra_links:
             masses.append(0.005)
             cols.append(self._compound(e["shapes"]))
@@ -171,7 +171,7 @@ class SimArm:
             inert_o.append([0, 0, 0, 1])
             parents.append(e["parent"] + 1)
             types.append(pb.JOINT_REVOLUTE)
-            axes.append([0, 0, 1])
+            axes.append(self._joint_axis("R"))
         p = self.T_world_base[:3, 3].tolist()
         q = Rotation.from_matrix(self.T_world_base[:3, :3]).as_quat().tolist()
         uid = pb.createMultiBody(baseMass=0, baseCollisionShapeIndex=-1, baseVisualShapeIndex=-1, basePosition=p,
@@ -183,6 +183,10 @@ class SimArm:
         for j in range(pb.getNumJoints(uid, physicsClientId=c)):
             pb.changeDynamics(uid, j, linearDamping=0, angularDamping=0, lateralFriction=0.4, physicsClientId=c)
         return uid
+
+    def _joint_axis(self, joint_type: str) -> list[float]:
+        """A joint's axis in its link frame: +z (DH); a mirrored arm turns its revolute joints about −z."""
+        return [0.0, 0.0, 1.0]
 
     def _compound(self, shapes: list[tuple]) -> int:
         """Collision shape from [(kind, dims, T_link_shape)]; −1 for none."""

@@ -31,7 +31,7 @@ from core.sim.textures import background_texture, checkerboard_overlay, tissue_t
 
 #: segmentation ids of the labels (0 = nothing)
 LABEL_IDS: Mapping[str, int] = MappingProxyType({"none": 0, "background": 1, "flap": 2, "tool": 3, "ecm": 4,
-                                                "thread": 5})
+                                                "thread": 5, "needle": 6, "tissue": 7})
 
 
 def _frozen(a) -> np.ndarray:

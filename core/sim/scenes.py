@@ -15,7 +15,9 @@ A :class:`SceneSpec` says everything needed to rebuild a scene bit for bit:
   target of its HSV visible-background filter (:func:`core.metrics.visibility.hsv_green`);
 * the seeds of the procedural textures, colours, the lighting, the endoscope (left-camera) pose;
 * ``calibration`` — the calibration error model of the rig (:class:`CalibrationSpec`; None: the
-  PSM's default hand-eye error and an exact stereo model, as the retraction scenes have).
+  PSM's default hand-eye error and an exact stereo model, as the retraction scenes have);
+* ``suture`` — the suturing rig (paper 001): two Raven arms, a CTX needle and a tissue phantom
+  (:class:`SutureSpec`; built by :mod:`core.sim.suture_world`).
 
 Files live in ``scenes/<name>.json``; :func:`load_scene` reads one, :func:`list_scenes` lists
 them, :func:`sample_flap_scene` draws a domain-randomised scene for training the flap U-Net
@@ -45,11 +47,15 @@ import numpy as np
 SCENES_DIR = Path(__file__).resolve().parents[2] / "scenes"
 PLACEMENTS = ("left", "right", "bottom", "top", "oblique")
 #: gesture kinds a scene may name, and the object each needs (retraction: a flap, or none at all)
-TASKS = {"retraction": None, "thread-grasp": "thread", "suturing": None}
+TASKS = {"retraction": None, "thread-grasp": "thread", "suturing": "suture"}
 #: robot names a rig may have (the simulated rig builds :data:`BUILT_ROBOTS` today; psm1 and the
 #: ECM always, psm2 when the scene names it and places it)
 ROBOT_NAMES = ("psm1", "psm2", "ecm", "raven_left", "raven_right")
 BUILT_ROBOTS = ("psm1", "psm2", "ecm")
+#: the robots of a suturing rig (core.sim.suture_world)
+RAVEN_ROBOTS = ("raven_left", "raven_right")
+#: tissue phantoms of the suturing rig (paper 001 §IV-A.3: TSM-10 soft, ITM-30 hard)
+SUTURE_TISSUES = ("hard", "soft")
 #: squares per side of the checkerboard background (odd: the pattern is the same under any flip
 #: of the texture's axes, so its ground truth does not depend on the renderer's texture convention)
 CHECKER_SQUARES = 21
@@ -305,6 +311,137 @@ class CalibrationSpec:
 
 
 @dataclass(frozen=True, kw_only=True)
+class CableErrorSpec:
+    """The Raven arms' cable-driven error (:class:`core.robots.cable_error.CableErrorParams`, same
+    names and units: rad, m, N, N·m, per joint in ``core.robots.raven.JOINT_NAMES`` order); None
+    fields keep that module's defaults (≈ 26 mm, 20° for a kinematic-only controller).
+    ``enabled`` = False builds arms whose joints are exactly what they read (benchmarks only)."""
+
+    enabled: bool = True
+    encoder_offset: tuple[float, ...] | None = None
+    compliance: tuple[float, ...] | None = None
+    backlash: tuple[float, ...] | None = None
+    tool_mass: float | None = None
+    tool_torque: float | None = None
+    base_translation: float | None = None
+    base_rotation: float | None = None
+    spread: float | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("encoder_offset", "compliance", "backlash"):
+            v = getattr(self, name)
+            if v is not None and (len(v) != 6 or not np.all(np.isfinite(np.asarray(v, dtype=float)))):
+                raise ValueError(f"suture.cable_error.{name} needs 6 finite values (one per joint), got {v!r}")
+        for name in ("compliance", "backlash", "tool_mass", "tool_torque", "base_translation", "base_rotation",
+                     "spread"):
+            v = getattr(self, name)
+            if v is not None and np.any(np.asarray(v, dtype=float) < 0):
+                raise ValueError(f"suture.cable_error.{name} must be non-negative, got {v!r}")
+
+    def params(self):
+        """The :class:`~core.robots.cable_error.CableErrorParams` these fields give."""
+        from core.robots.cable_error import DEFAULT_PARAMS
+
+        over = {f.name: (np.asarray(getattr(self, f.name), dtype=float) if isinstance(getattr(self, f.name), tuple)
+                         else getattr(self, f.name))
+                for f in fields(self) if f.name != "enabled" and getattr(self, f.name) is not None}
+        return replace(DEFAULT_PARAMS, **over)
+
+
+@dataclass(frozen=True, kw_only=True)
+class SutureSpec:
+    """The suturing rig of paper 001 (m, rad, N): a tissue phantom with a wound, two Raven arms
+    and a CTX needle (see :mod:`core.sim.suture_world` for the bodies and their rules).
+
+    Phantom geometry (the planner's :class:`core.planning.needle_path.TissueGeometry`): tissue
+    angle ``gamma`` (the crest's interior angle, ≤ π), ``l_io`` = |I_d O_d|, wound width ``w_w``,
+    ``h_ti``, ``l_ins``; the wound is ``wound_length`` long, the two stitches (I_d, O_d pairs) lie
+    ``stitch_spacing`` apart along it. ``tissue`` "hard" or "soft" sets the default stiffness
+    (N/m) of how far the phantom gives under the needle before it is punctured at
+    ``puncture_force`` (paper 001 §IV-A.3: skin 0.01–0.03 N/mm soft, 0.12–0.21 N/mm hard).
+    Placement: the phantom's centre ``phantom_xy`` (world, m) and heading ``phantom_yaw``, each
+    trial moved by up to ``placement_shift`` and turned by up to ``placement_turn`` (drawn from
+    the World's seed); the arms' remote centres ``rcm_distance`` from the workspace centre,
+    ``approach_tilt`` from the vertical, on either side. The inserting arm (``inserting``) starts
+    with the needle in its open jaws (placed there by an assistant: paper 001's step I).
+    """
+
+    tissue: str = "hard"
+    gamma: float = float(np.radians(160.0))
+    l_io: float = 0.012
+    w_w: float = 0.004
+    h_ti: float = 0.002
+    l_ins: float = 0.004
+    wound_length: float = 0.030
+    stitch_spacing: float = 0.012
+    stiffness: float | None = None
+    puncture_force: float = 0.06
+    needle_arc_length: float = 0.048           # CTX: 48 mm half circle
+    needle_shape: float = 0.5                  # a_n
+    needle_wire: float = 0.0009                # wire diameter
+    phantom_xy: tuple[float, float] = (0.0, 0.0)
+    phantom_yaw: float = 0.0
+    placement_shift: float = 0.003
+    placement_turn: float = float(np.radians(5.0))
+    rcm_distance: float = 0.36
+    approach_tilt: float = float(np.radians(40.0))
+    inserting: str = "raven_left"
+    grasp_jitter: float = float(np.radians(15.0))  # the needle's grasp position along its arc, ± (rad)
+    cable_error: CableErrorSpec = CableErrorSpec()
+
+    def __post_init__(self) -> None:
+        if self.tissue not in SUTURE_TISSUES:
+            raise ValueError(f"suture.tissue must be one of {SUTURE_TISSUES}, got {self.tissue!r}")
+        if not np.radians(120.0) <= self.gamma <= np.pi + 1e-12:
+            raise ValueError(f"suture.gamma (tissue angle) must lie within 120°–180° (given in rad), got "
+                             f"{self.gamma!r}")
+        if not 0.001 <= self.w_w <= 0.015:
+            raise ValueError(f"suture.w_w (wound width) must be 1–15 mm (given in m), got {self.w_w!r}")
+        if not self.w_w + 0.002 <= self.l_io <= 0.03:
+            raise ValueError(f"suture.l_io must exceed the wound width by ≥ 2 mm and be ≤ 30 mm, got l_io="
+                             f"{self.l_io!r} m, w_w={self.w_w!r} m")
+        for name in ("h_ti", "l_ins", "puncture_force", "needle_wire", "rcm_distance"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"suture.{name} must be positive, got {getattr(self, name)!r}")
+        if not 0.01 <= self.wound_length <= 0.04:
+            raise ValueError(f"suture.wound_length must be 10–40 mm (given in m), got {self.wound_length!r}")
+        if not 0.004 <= self.stitch_spacing <= self.wound_length - 0.004:
+            raise ValueError(f"suture.stitch_spacing must be 4 mm … wound_length − 4 mm, got {self.stitch_spacing!r}")
+        if self.stiffness is not None and not self.stiffness > 0:
+            raise ValueError(f"suture.stiffness must be positive (N/m), got {self.stiffness!r}")
+        if not 0.02 <= self.needle_arc_length <= 0.08 or not 0.25 <= self.needle_shape <= 0.75:
+            raise ValueError(f"suture.needle_arc_length must be 20–80 mm and needle_shape 0.25–0.75, got "
+                             f"{self.needle_arc_length!r}, {self.needle_shape!r}")
+        if self.inserting not in RAVEN_ROBOTS:
+            raise ValueError(f"suture.inserting must be one of {RAVEN_ROBOTS}, got {self.inserting!r}")
+        if not 0.23 < self.rcm_distance < 0.5:
+            raise ValueError(f"suture.rcm_distance must lie within the insertion range 0.23–0.5 m, got "
+                             f"{self.rcm_distance!r}")
+        if not 0 <= self.approach_tilt <= np.radians(70):
+            raise ValueError(f"suture.approach_tilt must be 0–70° (given in rad), got {self.approach_tilt!r}")
+        if self.placement_shift < 0 or self.placement_turn < 0 or self.grasp_jitter < 0:
+            raise ValueError("suture.placement_shift, placement_turn and grasp_jitter must be non-negative")
+
+    @property
+    def k_tissue(self) -> float:
+        """Stiffness (N/m) of the phantom under the needle: ``stiffness``, or the paper's skin
+        stiffness midpoints — hard (ITM-30) 165 N/m, soft (TSM-10) 20 N/m."""
+        if self.stiffness is not None:
+            return float(self.stiffness)
+        return 165.0 if self.tissue == "hard" else 20.0
+
+    @property
+    def extracting(self) -> str:
+        return RAVEN_ROBOTS[1] if self.inserting == RAVEN_ROBOTS[0] else RAVEN_ROBOTS[0]
+
+    def tissue_geometry(self):
+        """The planner's :class:`~core.planning.needle_path.TissueGeometry` of this phantom."""
+        from core.planning.needle_path import TissueGeometry
+
+        return TissueGeometry(gamma=self.gamma, l_io=self.l_io, w_w=self.w_w, h_ti=self.h_ti, l_ins=self.l_ins)
+
+
+@dataclass(frozen=True, kw_only=True)
 class SceneSpec:
     """One scene (rig + objects). ``seed`` drives the procedural textures (and nothing else)."""
 
@@ -317,6 +454,7 @@ class SceneSpec:
     thread: ThreadSpec | None = None
     tissue: TissueSpec | None = None
     calibration: CalibrationSpec | None = None
+    suture: SutureSpec | None = None
     flap_rgb: tuple[int, int, int] = (222, 160, 140)
     background_rgb: tuple[int, int, int] = (170, 60, 55)
     background_size: float = 0.20    # side of the square background (m)
@@ -338,6 +476,15 @@ class SceneSpec:
         need = TASKS[self.task]
         if need is not None and getattr(self, need) is None:
             raise ValueError(f"a {self.task!r} scene needs a {need!r} section")
+        if (self.suture is not None) != (self.task == "suturing"):
+            raise ValueError("a 'suture' section belongs to a 'suturing' scene, and only there")
+        if self.suture is not None:
+            if set(self.robots) != set(RAVEN_ROBOTS):
+                raise ValueError(f"a 'suturing' scene's robots are {list(RAVEN_ROBOTS)}, got {list(self.robots)!r}")
+            if self.flap is not None or self.thread is not None or self.tissue is not None or self.psm2 is not None:
+                raise ValueError("a 'suturing' scene has no 'flap', 'thread', 'tissue' or 'psm2' section (its "
+                                 "phantom and arms are in its 'suture' section)")
+            return
         if self.flap is not None and self.thread is not None:
             raise ValueError("a scene has one of the objects 'flap' and 'thread', not both")
         if self.task == "retraction" and self.thread is not None:
@@ -356,8 +503,10 @@ class SceneSpec:
 
     @property
     def kind(self) -> str:
-        """"flap" or "thread": which object world the scene builds (a flap-free retraction scene:
-        "flap", the flap world without its flap)."""
+        """"flap", "thread" or "suture": which object world the scene builds (a flap-free
+        retraction scene: "flap", the flap world without its flap)."""
+        if self.suture is not None:
+            return "suture"
         return "thread" if self.thread is not None else "flap"
 
     @property
@@ -379,9 +528,18 @@ class SceneSpec:
         if not isinstance(d, dict):
             raise ValueError("a scene must be a JSON object")
         d = dict(d)
-        if "flap" not in d and "thread" not in d and d.get("task", "retraction") != "retraction":
+        task = d.get("task", "retraction")
+        if task == "suturing" and d.get("suture") is None:
+            raise ValueError("scene has neither a 'flap' nor a 'thread' section, nor the 'suture' section a "
+                             "'suturing' scene needs")
+        if "flap" not in d and "thread" not in d and task not in ("retraction", "suturing"):
             raise ValueError("scene has neither a 'flap' nor a 'thread' section")
-        for key, typ in (("flap", FlapSpec), ("thread", ThreadSpec), ("tissue", TissueSpec),
+        if isinstance(d.get("suture"), dict):
+            sut = dict(d["suture"])
+            if sut.get("cable_error") is not None:
+                sut["cable_error"] = _build(CableErrorSpec, sut["cable_error"], "suture.cable_error")
+            d["suture"] = sut
+        for key, typ in (("flap", FlapSpec), ("thread", ThreadSpec), ("tissue", TissueSpec), ("suture", SutureSpec),
                          ("calibration", CalibrationSpec), ("lighting", LightingSpec), ("camera", CameraSpec),
                          ("psm", PSMPlacement), ("psm2", PSMPlacement)):
             if d.get(key) is not None:
@@ -605,7 +763,8 @@ def sample_retraction_scene(rng: np.random.Generator, name: str = "random-retrac
                      camera=camera, psm=psms[0], psm2=psms[1], checkerboard=bool(checkerboard))
 
 
-__all__ = ["SceneSpec", "FlapSpec", "ThreadSpec", "TissueSpec", "CalibrationSpec", "LightingSpec", "CameraSpec",
+__all__ = ["SceneSpec", "SutureSpec", "CableErrorSpec", "RAVEN_ROBOTS", "SUTURE_TISSUES",
+           "FlapSpec", "ThreadSpec", "TissueSpec", "CalibrationSpec", "LightingSpec", "CameraSpec",
            "PSMPlacement", "load_scene", "list_scenes", "save_scene", "sample_flap_scene", "sample_retraction_scene",
            "SCENES_DIR", "PLACEMENTS", "CHECKER_SQUARES",
            "TASKS", "ROBOT_NAMES", "BUILT_ROBOTS", "TISSUE_KINDS", "THREAD_SHAPES", "replace"]

@@ -177,12 +177,79 @@ def _hull_points(seg) -> np.ndarray:
     return np.unique(np.concatenate([top, bot]), axis=0)
 
 
-class World:
-    """One simulated scene (see module docstring)."""
+class SimRig:
+    """What every simulated rig shares: its client's thread ownership (see the threading rule in
+    the module docstring), a same-thread renderer, closing. A subclass sets ``spec``, ``time``,
+    ``_c`` and provides ``step``, ``snapshot`` and ``visuals``."""
 
     control_period = 0.005           # s (≤ 10 ms, issue 2)
     physics_dt = 0.001               # s, fixed
     substeps = 5
+    _c: int | None = None
+    _owner: int | None = None
+    _renderer: StereoRenderer | None = None
+
+    @property
+    def task(self) -> str:
+        """The gesture kind this scene is built for (``SceneSpec.task``)."""
+        return self.spec.task
+
+    def _owned_by_caller(self) -> bool:
+        return self._owner is None or self._owner == threading.get_ident()
+
+    def _claim(self) -> None:
+        me = threading.get_ident()
+        if self._owner is None:
+            self._owner = me
+        elif self._owner != me:
+            raise RuntimeError("this World is stepped by another thread; hand world.snapshot() to other threads")
+
+    def bind_to_current_thread(self) -> None:
+        """Hand the World to the calling thread (the previous owner must no longer touch it)."""
+        self._owner = threading.get_ident()
+
+    def render(self) -> StereoFrame:
+        """Same-thread convenience: render the current state with a renderer owned by this World."""
+        if self._renderer is None:
+            self._renderer = StereoRenderer(self.spec, visuals=self.visuals())
+        return self._renderer.render(self.snapshot())
+
+    @property
+    def render_backend(self) -> str | None:
+        """"egl" or "tiny" once :meth:`render` has run (None before)."""
+        return None if self._renderer is None else self._renderer.backend
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+        if self._c is not None:
+            with contextlib.suppress(pb.error):
+                pb.disconnect(physicsClientId=self._c)
+            self._c = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def build_rig(name_or_spec: str | SceneSpec, seed: int = 0) -> SimRig:
+    """The simulated rig of a scene: a :class:`World` (flap, thread) or, for a ``suturing``
+    scene, a :class:`core.sim.suture_world.SutureWorld`."""
+    spec = load_scene(name_or_spec) if isinstance(name_or_spec, str) else name_or_spec
+    if not isinstance(spec, SceneSpec):
+        raise ValueError("build_rig needs a scene name or a SceneSpec")
+    if spec.suture is not None:
+        from core.sim.suture_world import SutureWorld
+
+        return SutureWorld(spec, seed)
+    return World(spec, seed)
+
+
+class World(SimRig):
+    """One simulated scene (see module docstring)."""
 
     def __init__(self, spec: SceneSpec, seed: int = 0):
         if not isinstance(spec, SceneSpec):
@@ -196,6 +263,8 @@ class World:
         self._renderer: StereoRenderer | None = None
         self._visuals: list[BodyVisual] | None = None
         spec = self.spec
+        if spec.suture is not None:
+            raise ValueError(f"scene {spec.name!r} is a suturing rig: build it with World.from_scene or build_rig")
         missing = [r for r in spec.robots if r not in BUILT_ROBOTS]
         if missing or {"psm1", "ecm"} - set(spec.robots):
             raise ValueError(f"scene {spec.name!r} names robots {list(spec.robots)}; the simulated rig builds "
@@ -324,15 +393,10 @@ class World:
         q = transform_points(T_true, self.true_grasp_point(distance).reshape(1, 3))[0]
         return float(np.linalg.norm(p - q))
 
-    @property
-    def task(self) -> str:
-        """The gesture kind this scene is built for (``SceneSpec.task``)."""
-        return self.spec.task
-
     @classmethod
-    def from_scene(cls, name_or_spec: str | SceneSpec, seed: int = 0) -> "World":
-        spec = load_scene(name_or_spec) if isinstance(name_or_spec, str) else name_or_spec
-        return cls(spec, seed)
+    def from_scene(cls, name_or_spec: str | SceneSpec, seed: int = 0) -> SimRig:
+        """The scene's rig (:func:`build_rig`): a World, or the suturing rig for a suturing scene."""
+        return build_rig(name_or_spec, seed)
 
     # ---------------------------------------------------------------------------- flap
     def _build_flap(self) -> None:
@@ -371,21 +435,6 @@ class World:
                                          positionGains=[0.3] * (n - 1), velocityGains=[1.0] * (n - 1),
                                          physicsClientId=c)
 
-    # --------------------------------------------------------------------------- threads
-    def _owned_by_caller(self) -> bool:
-        return self._owner is None or self._owner == threading.get_ident()
-
-    def _claim(self) -> None:
-        me = threading.get_ident()
-        if self._owner is None:
-            self._owner = me
-        elif self._owner != me:
-            raise RuntimeError("this World is stepped by another thread; hand world.snapshot() to other threads")
-
-    def bind_to_current_thread(self) -> None:
-        """Hand the World to the calling thread (the previous owner must no longer touch it)."""
-        self._owner = threading.get_ident()
-
     # ------------------------------------------------------------------------- stepping
     def step(self, n: int = 1) -> None:
         """Advance ``n`` control periods (each: arm setpoints, then ``substeps`` physics steps)."""
@@ -403,9 +452,6 @@ class World:
                 pb.stepSimulation(physicsClientId=self._c)
             self._steps += 1
             self.time = self._steps * self.control_period
-
-    def run_for(self, seconds: float) -> None:
-        self.step(int(round(seconds / self.control_period)))
 
     # --------------------------------------------------------------------------- truth
     def T_world_cam(self) -> np.ndarray:
@@ -456,28 +502,3 @@ class World:
             self._visuals = all_visuals(self.spec)
         return list(self._visuals)
 
-    def render(self) -> StereoFrame:
-        """Same-thread convenience: render the current state with a renderer owned by this World."""
-        if self._renderer is None:
-            self._renderer = StereoRenderer(self.spec, visuals=self.visuals())
-        return self._renderer.render(self.snapshot())
-
-    @property
-    def render_backend(self) -> str | None:
-        """"egl" or "tiny" once :meth:`render` has run (None before)."""
-        return None if self._renderer is None else self._renderer.backend
-
-    def close(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
-        if self._c is not None:
-            with contextlib.suppress(pb.error):
-                pb.disconnect(physicsClientId=self._c)
-            self._c = None
-
-    def __enter__(self) -> "World":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
