@@ -153,14 +153,15 @@ class PhantomGeometry:
     def slab_half_extents(self) -> tuple[float, float, float]:
         return (self.s_max / 2, SLAB_THICKNESS / 2, (self.z_hi - self.z_lo) / 2)
 
-    def inside(self, P_T: np.ndarray) -> np.ndarray:
-        """Which points (k×3, frame T) lie inside the phantom (below both flank surfaces, within its
-        extent). The wound is a cut in the skin, not a gap: its points count as tissue."""
+    def inside(self, P_T: np.ndarray, margin: float = 0.0) -> np.ndarray:
+        """Which points (k×3, frame T) lie inside the phantom grown by ``margin`` (m): below both
+        flank surfaces, within its extent. The wound is a cut in the skin, not a gap: its points
+        count as tissue."""
         P = np.atleast_2d(P_T)
-        below = (P @ self.normal("in") < 0) & (P @ self.normal("out") < 0)
-        depth_ok = P[:, 1] > -self.depth
-        along = (P[:, 2] >= self.z_lo) & (P[:, 2] <= self.z_hi)
-        across = np.abs(P[:, 0]) <= self.s_max * np.cos(self.beta)
+        below = (P @ self.normal("in") < margin) & (P @ self.normal("out") < margin)
+        depth_ok = P[:, 1] > -self.depth - margin
+        along = (P[:, 2] >= self.z_lo - margin) & (P[:, 2] <= self.z_hi + margin)
+        across = np.abs(P[:, 0]) <= self.s_max * np.cos(self.beta) + margin
         return below & depth_ok & along & across
 
     def T_T_S(self) -> np.ndarray:

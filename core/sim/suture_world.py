@@ -43,7 +43,8 @@ Collision rules (the needle passes through the tissue):
   * needle wire (the arc, a chain of boxes) — phantom: collide only while the needle is free
     (held by nobody and not embedded), so a dropped needle lands on the phantom; while it is held
     or embedded the wire passes through;
-  * embedded ends when no point of the needle lies inside the phantom (:meth:`PhantomGeometry.inside`);
+  * embedded ends when no point of the needle lies inside the phantom or within ``EXIT_MARGIN``
+    (1.5 mm) of it (:meth:`PhantomGeometry.inside`);
     an embedded needle that no arm holds is held by the tissue (a fixed constraint to the phantom,
     its friction) — it stays where it was released; a free one falls onto the phantom or tray;
   * needle — tray: always; phantom — tray: never (the phantom hangs on its spring).
@@ -90,8 +91,10 @@ CAPTURE_ANGLE = np.radians(25.0)
 GRIP_FORCE = 5.0                       # N (and N·m) the grasp constraint may exert
 SLIP_DISTANCE = 0.001
 SLIP_ANGLE = np.radians(5.0)
+GRIP_ERP = 0.9                         # error reduction of the grasp constraint (Bullet's 0.2 lets it lag)
+EXIT_MARGIN = 0.0015                   # m: the needle has left the tissue when no point is within this of it
 NEEDLE_MASS = 0.001                    # kg (a CTX needle is ≈ 0.1 g; ×10 for the solver)
-TISSUE_MASS = 0.05                     # kg, the phantom's moving part
+TISSUE_MASS = 0.02                     # kg, the phantom's moving part
 TISSUE_DAMPING_RATIO = 0.7
 HOME_HEIGHT = 0.030                    # m, grasper homes above the crest
 HOME_ACROSS = 0.018                    # m, beside the wound
@@ -121,6 +124,7 @@ class NeedleEvent:
     kind: str
     robot: str | None
     detail: str = ""
+    depression: float | None = None     # puncture: how far the phantom had given (m)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -189,6 +193,27 @@ class SutureTruth:
         """How far the phantom is pushed in along its normal now (m, positive = pushed in)."""
         return -self._w.tissue_offset()
 
+    def servo_E(self, name: str, T_cam_E_des: np.ndarray, *, iterations: int = 12, periods: int = 25,
+                tol: tuple[float, float] = (2e-4, np.radians(0.2))) -> tuple[float, float]:
+        """Drive arm ``name``'s true end-effector to ``T_cam_E_des`` with the vision-based law of
+        eq. 11–13 fed by the *true* pose (a perfect camera and registration) — for benchmarks'
+        ground-truth comparisons and for tests that must place a tool exactly; never the gesture's
+        controller. Each iteration sends one ``vision_servo_step`` and steps ``periods`` control
+        periods; stops once within ``tol`` (m, rad). Returns the final (position, angle) error."""
+        from core.robots.raven import vision_servo_step
+
+        r = self._w.robots[name]
+        T_B_des = inv_T(self.T_cam_base(name)) @ np.asarray(T_cam_E_des, dtype=float)
+        for _ in range(int(iterations)):
+            T_B_hat = inv_T(self.T_cam_base(name)) @ self.T_cam_E(name)
+            e = np.linalg.norm(T_B_des[:3, 3] - T_B_hat[:3, 3]), _angle(T_B_des[:3, :3] @ T_B_hat[:3, :3].T)
+            if e[0] <= tol[0] and e[1] <= tol[1]:
+                break
+            r.servo_jp(vision_servo_step(r.arm, r.measured_jp(), T_B_des, T_B_hat))
+            self._w.step(int(periods))
+        T_B_hat = inv_T(self.T_cam_base(name)) @ self.T_cam_E(name)
+        return float(np.linalg.norm(T_B_des[:3, 3] - T_B_hat[:3, 3])), _angle(T_B_des[:3, :3] @ T_B_hat[:3, :3].T)
+
 
 def trial_suture_spec(spec: SceneSpec, seed: int) -> SceneSpec:
     """The scene as laid out for one trial: the phantom moved by ≤ ``placement_shift`` and turned
@@ -230,14 +255,15 @@ def arm_placements(spec: SceneSpec) -> dict[str, np.ndarray]:
 
 def home_pose_world(spec: SceneSpec, name: str, T_world_cam: np.ndarray) -> np.ndarray:
     """Desired grasper frame Gr of an arm's home (world): above the flank on its side, the marker
-    face toward the camera, the needle's centre toward the wound."""
+    face toward the camera, x_Gr down (the needle's centre above the slot, so the slot is the
+    needle's lowest point and the needle clears the tissue)."""
     s = spec.suture
     T_wT = phantom_pose(s, s.phantom_xy, s.phantom_yaw)
     sign = 1.0 if name == "raven_left" else -1.0
     p = T_wT @ np.array([sign * HOME_ACROSS, HOME_HEIGHT, HOME_ALONG, 1.0])
     z = T_world_cam[:3, 3] - p[:3]
     z /= np.linalg.norm(z)
-    x = sign * T_wT[:3, 0]
+    x = -T_wT[:3, 1] + 0.3 * sign * T_wT[:3, 0]
     x = x - (x @ z) * z
     x /= np.linalg.norm(x)
     return make_T(np.column_stack([x, np.cross(z, x), z]), p[:3])
@@ -304,6 +330,10 @@ class SutureWorld(SimRig):
         self._embedded = False
         self._build_needle()
         self.truth = SutureTruth(self)
+        P = transform_points(inv_T(self.T_world_phantom()) @ self.T_world_needle(), self._needle_NC)
+        if self.phantom.inside(P).any():         # an arm's error put it into the tissue: it is in there
+            self._embedded = True
+            self._update_collisions()
 
     # ---------------------------------------------------------------------------- build
     def _build_tray_and_phantom(self) -> None:
@@ -362,10 +392,11 @@ class SutureWorld(SimRig):
         pb.changeDynamics(self.needle_uid, -1, localInertiaDiagonal=[I / 2, I / 2, I], lateralFriction=0.5,
                           linearDamping=0.1, angularDamping=0.1, physicsClientId=c)
         pb.changeDynamics(self.needle_uid, 0, localInertiaDiagonal=[1e-10] * 3, physicsClientId=c)
+        pb.changeDynamics(self.needle_uid, -1, activationState=pb.ACTIVATION_STATE_DISABLE_SLEEPING, physicsClientId=c)
         # the assistant holds it in the inserting arm's open jaws until a grasper takes it
         self._assistant: int | None = pb.createConstraint(self.needle_uid, -1, -1, -1, pb.JOINT_FIXED, [0, 0, 0],
                                                           [0, 0, 0], p, childFrameOrientation=q, physicsClientId=c)
-        pb.changeConstraint(self._assistant, maxForce=GRIP_FORCE, physicsClientId=c)
+        pb.changeConstraint(self._assistant, maxForce=GRIP_FORCE, erp=GRIP_ERP, physicsClientId=c)
         self._update_collisions()
 
     def _needle_start(self) -> np.ndarray:
@@ -454,7 +485,7 @@ class SutureWorld(SimRig):
             p, q = _pq(T)
             self._tissue_hold = pb.createConstraint(self.phantom_uid, 0, self.needle_uid, -1, pb.JOINT_FIXED, [0, 0, 0],
                                                     p, [0, 0, 0], parentFrameOrientation=q, physicsClientId=c)
-            pb.changeConstraint(self._tissue_hold, maxForce=GRIP_FORCE, physicsClientId=c)
+            pb.changeConstraint(self._tissue_hold, maxForce=GRIP_FORCE, erp=GRIP_ERP, physicsClientId=c)
             self.needle_events.append(NeedleEvent(t=self.time, kind="tissue_hold", robot=None))
         if not self._embedded and self._tissue_hold is not None:
             pb.removeConstraint(self._tissue_hold, physicsClientId=c)
@@ -493,7 +524,7 @@ class SutureWorld(SimRig):
                     p, q = _pq(T_E_NC)
                     cid = pb.createConstraint(arm.uid, E_LINK, self.needle_uid, -1, pb.JOINT_FIXED, [0, 0, 0], p,
                                               [0, 0, 0], parentFrameOrientation=q, physicsClientId=c)
-                    pb.changeConstraint(cid, maxForce=GRIP_FORCE, physicsClientId=c)
+                    pb.changeConstraint(cid, maxForce=GRIP_FORCE, erp=GRIP_ERP, physicsClientId=c)
                     self._grasps[name] = (cid, T_E_NC)
                     self.needle_events.append(NeedleEvent(t=self.time, kind="grasp", robot=name))
                     self._after_change()
@@ -503,27 +534,32 @@ class SutureWorld(SimRig):
                 self._was_open[name] = True
             elif theta < CLOSE_BELOW:
                 self._was_open[name] = False
+
+    def _check_slip(self) -> None:
         for name, (_, T_E_NC) in list(self._grasps.items()):
             D = inv_T(self._robots[name].T_world_link(E_LINK) @ T_E_NC) @ self.T_world_needle()
             dist, ang = float(np.linalg.norm(D[:3, 3])), _angle(D[:3, :3])
             if dist > SLIP_DISTANCE or ang > SLIP_ANGLE:
                 self._drop(name, "slip", f"pulled {dist * 1e3:.1f} mm, {np.degrees(ang):.1f}° off the grasp")
 
-    def _update_tissue(self) -> None:
-        c = self._c
-        if not self._embedded:
-            contact = pb.getContactPoints(self.needle_uid, self.phantom_uid, 0, 0, physicsClientId=c)
-            if contact and -self._k * self.tissue_offset() >= self.spec.suture.puncture_force:
-                self._embedded = True
-                self.needle_events.append(NeedleEvent(t=self.time, kind="puncture", robot=None,
-                                                      detail=f"after {-self.tissue_offset() * 1e3:.2f} mm"))
-                self._after_change()
-        else:
-            P = transform_points(inv_T(self.T_world_phantom()) @ self.T_world_needle(), self._needle_NC)
-            if not self.phantom.inside(P).any():
-                self._embedded = False
-                self.needle_events.append(NeedleEvent(t=self.time, kind="exit", robot=None))
-                self._after_change()
+    def _check_puncture(self) -> None:
+        """After a physics step: the tip pierces once it has pushed the phantom in so far that its
+        spring carries the puncture force (k·x ≥ F_p: the tissue gives x = F_p/k first)."""
+        if not pb.getContactPoints(self.needle_uid, self.phantom_uid, 0, 0, physicsClientId=self._c):
+            return
+        x = -self.tissue_offset()
+        if self._k * x >= self.spec.suture.puncture_force:
+            self._embedded = True
+            self.needle_events.append(NeedleEvent(t=self.time, kind="puncture", robot=None,
+                                                  detail=f"after the tissue gave {x * 1e3:.2f} mm", depression=x))
+            self._after_change()
+
+    def _check_exit(self) -> None:
+        P = transform_points(inv_T(self.T_world_phantom()) @ self.T_world_needle(), self._needle_NC)
+        if not self.phantom.inside(P, margin=EXIT_MARGIN).any():
+            self._embedded = False
+            self.needle_events.append(NeedleEvent(t=self.time, kind="exit", robot=None))
+            self._after_change()
 
     def _spring(self) -> None:
         x, v = pb.getJointState(self.phantom_uid, 0, physicsClientId=self._c)[:2]
@@ -532,16 +568,21 @@ class SutureWorld(SimRig):
 
     # ---------------------------------------------------------------------------- stepping
     def step(self, n: int = 1) -> None:
-        """Advance ``n`` control periods (arms, grasp rule, tissue, then ``substeps`` physics steps)."""
+        """Advance ``n`` control periods: arms, grasp rule, then ``substeps`` physics steps (the
+        phantom's spring and the puncture check after each), then the exit and slip checks."""
         self._claim()
         for _ in range(int(n)):
             for arm in self._robots.values():
                 arm.update(self.control_period)
             self._update_grasps()
-            self._update_tissue()
             for _ in range(self.substeps):
                 self._spring()
                 pb.stepSimulation(physicsClientId=self._c)
+                if not self._embedded:
+                    self._check_puncture()
+            if self._embedded:
+                self._check_exit()
+            self._check_slip()
             self._steps += 1
             self.time = self._steps * self.control_period
 
