@@ -98,6 +98,22 @@ class CableDrivenRaven:
         self._q_cmd = q_cmd
         return q_cmd.copy()
 
+    def command_for(self, q_actual: np.ndarray) -> np.ndarray:
+        """The (clamped) command that puts the arm at rest at ``q_actual``, backlash centred: the
+        inverse of :meth:`actual_jp` (u + c·τ(u) = q_actual solved by fixed-point iteration,
+        u = command + offset; it contracts since c·∂τ/∂q ≪ 1)."""
+        q_actual = np.asarray(q_actual, dtype=float)
+        u = q_actual.copy()
+        for _ in range(20):
+            u = q_actual - self.params.compliance * self.load(u)
+        return self.arm.clamp(u - self.offset)
+
+    def reset(self, q_cmd: np.ndarray) -> np.ndarray:
+        """Put the arm at rest at command ``q_cmd`` (clamped; the backlash slack centred there)."""
+        self._q_cmd = self.arm.clamp(q_cmd)
+        self._q_play = self._q_cmd.copy()
+        return self._q_cmd.copy()
+
     def measured_jp(self) -> np.ndarray:
         """Joint values as the motor encoders and transmission model see them (= the command)."""
         return self._q_cmd.copy()

@@ -71,17 +71,23 @@ class SimRaven(SimArm):
     ``T_world_cam`` is the true camera pose; ``T_cam_base_nominal`` the registration the arm
     believes (``T_cam_base_estimate``); ``rng`` draws the cable error (encoder offsets and the
     base-registration error δT); ``params`` None builds an arm without cable error (its joints
-    are what they read, its base is the nominal one: benchmarks only).
+    are what they read, its base is the nominal one: benchmarks only). ``q0``: the start's motor
+    joints, or a function ``T_world_base_true → true joints`` (the arm placed by hand where it
+    really is; its motors then read what the cables need for that, ≠ those joints).
     """
 
     def __init__(self, *, name: str, side: str, client: int, T_world_cam: np.ndarray, T_cam_base_nominal: np.ndarray,
-                 q0: np.ndarray, jaw0: float, rng: np.random.Generator, params: CableErrorParams | None,
-                 world=None, pot_seed: int = 0):
+                 q0: np.ndarray | Callable[[np.ndarray], np.ndarray], jaw0: float, rng: np.random.Generator,
+                 params: CableErrorParams | None, world=None, pot_seed: int = 0):
         self.arm = RavenArm(side=side)
-        q0 = self.arm.clamp(q0)
+        home = q0 if callable(q0) else None
+        q0 = self.arm.clamp((self.arm.lower + self.arm.upper) / 2 if home is not None else q0)
         self.cable = None if params is None else CableDrivenRaven(self.arm, T_cam_base_nominal, rng, params, q0=q0)
         self.T_cam_base_estimate = np.array(T_cam_base_nominal, dtype=float)
         self._T_cam_base_true = self.T_cam_base_estimate.copy() if self.cable is None else self.cable.T_C_B_true.copy()
+        if home is not None:          # placed by hand: the true joints are home(T_world_base), the motors follow
+            q_true = home(np.asarray(T_world_cam, dtype=float) @ self._T_cam_base_true)
+            q0 = self.arm.clamp(q_true) if self.cable is None else self.cable.reset(self.cable.command_for(q_true))
         self._q_target = q0.copy()
         fingers = [{"parent": E_LINK, "shapes": []}, {"parent": E_LINK, "shapes": []}]
         super().__init__(name=name, kinematics=RavenKinematics(self.arm, q_ref=lambda: self._q_sp),

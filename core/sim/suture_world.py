@@ -8,9 +8,11 @@
 * **Arms**: ``raven_left`` and ``raven_right`` (:class:`~core.sim.raven_arms.SimRaven`, CRTK, cable
   error between command and motion), remote centres ``rcm_distance`` from the workspace on
   either side of the wound (``raven_left`` on the entry side, which is the image's left), each
-  arm's base drawn off its nominal registration by the cable model's δT. Homes: the closed-form
-  IK (through the *believed* kinematics) of a grasper pose above each flank, markers toward the
-  camera — where the arm really is differs by the cable error.
+  arm's base drawn off its nominal registration by the cable model's δT. Homes: an assistant
+  has placed each grasper above its flank, clear of the tissue, markers toward the camera,
+  inside the stereo overlap (the true joints are the closed-form IK of that pose in the true
+  base); the encoders read the motor positions the cables need for it, so the kinematic
+  estimate of the home is off by the cable error (≈ 26 mm, 20°).
 * **Needle** (CTX: 48 mm half circle, d_c = 30.6 mm, 0.9 mm wire; tip marked yellow): a rigid
   body in its centre frame NC (tip on +x_NC), a light ring. At the start it lies in the
   inserting arm's open jaws, in the slot of its grasper at a seeded position along the arc (an
@@ -96,9 +98,11 @@ EXIT_MARGIN = 0.0015                   # m: the needle has left the tissue when 
 NEEDLE_MASS = 0.001                    # kg (a CTX needle is ≈ 0.1 g; ×10 for the solver)
 TISSUE_MASS = 0.02                     # kg, the phantom's moving part
 TISSUE_DAMPING_RATIO = 0.7
-HOME_HEIGHT = 0.030                    # m, grasper homes above the crest
-HOME_ACROSS = 0.018                    # m, beside the wound
-HOME_ALONG = 0.002                     # m, along the wound, away from the marked edge
+HOME_HEIGHT = 0.036                    # m, grasper homes above the crest
+HOME_ACROSS = 0.014                    # m, beside the wound
+HOME_ALONG = 0.010                     # m, along the wound, away from the marked edge
+HOME_JITTER = 0.003                    # m, each trial's homes are moved by up to this
+HOME_STEREO_SHIFT = 0.010              # m toward the right camera: into the middle of the stereo overlap
 JAW_HOME = np.radians(40.0)
 GRASP_PSI = np.radians(-130.0)         # nominal grasp position along the needle (tip at 0)
 
@@ -253,7 +257,8 @@ def arm_placements(spec: SceneSpec) -> dict[str, np.ndarray]:
     return {"raven_left": T_left, "raven_right": M @ T_left @ S}
 
 
-def home_pose_world(spec: SceneSpec, name: str, T_world_cam: np.ndarray) -> np.ndarray:
+def home_pose_world(spec: SceneSpec, name: str, T_world_cam: np.ndarray, jitter: np.ndarray | None = None
+                    ) -> np.ndarray:
     """Desired grasper frame Gr of an arm's home (world): above the flank on its side, the marker
     face toward the camera, x_Gr down (the needle's centre above the slot, so the slot is the
     needle's lowest point and the needle clears the tissue)."""
@@ -261,6 +266,7 @@ def home_pose_world(spec: SceneSpec, name: str, T_world_cam: np.ndarray) -> np.n
     T_wT = phantom_pose(s, s.phantom_xy, s.phantom_yaw)
     sign = 1.0 if name == "raven_left" else -1.0
     p = T_wT @ np.array([sign * HOME_ACROSS, HOME_HEIGHT, HOME_ALONG, 1.0])
+    p[:3] += HOME_STEREO_SHIFT * T_world_cam[:3, 0] + (0.0 if jitter is None else jitter)
     z = T_world_cam[:3, 3] - p[:3]
     z /= np.linalg.norm(z)
     x = -T_wT[:3, 1] + 0.3 * sign * T_wT[:3, 0]
@@ -316,14 +322,17 @@ class SutureWorld(SimRig):
         params = s.cable_error.params() if s.cable_error.enabled else None
         self._robots: dict[str, SimRaven] = {}
         T_wc = self._T_world_cam
+        home_rng = np.random.default_rng([self.seed & 0x7FFFFFFF, 0x40E])
         for k, (name, T_wb) in enumerate(arm_placements(spec).items()):     # around the scene's phantom pose
             side = "left" if name == "raven_left" else "right"
             arm = RavenArm(side=side)
-            q0 = home_joints(arm, T_wb, home_pose_world(spec, name, T_wc))
+            T_home = home_pose_world(spec, name, T_wc, jitter=home_rng.uniform(-HOME_JITTER, HOME_JITTER, 3))
             rng = np.random.default_rng([self.seed & 0x7FFFFFFF, 0xCAB, k])
             self._robots[name] = SimRaven(name=name, side=side, client=c, T_world_cam=T_wc,
-                                          T_cam_base_nominal=inv_T(T_wc) @ T_wb, q0=q0, jaw0=JAW_HOME, rng=rng,
-                                          params=params, world=self, pot_seed=(self.seed << 4) + k)
+                                          T_cam_base_nominal=inv_T(T_wc) @ T_wb,
+                                          q0=lambda T_wb_true, arm=arm, T_home=T_home: home_joints(arm, T_wb_true, T_home),
+                                          jaw0=JAW_HOME, rng=rng, params=params, world=self,
+                                          pot_seed=(self.seed << 4) + k)
         self._was_open = {n: True for n in self._robots}
         self._grasps: dict[str, tuple[int, np.ndarray]] = {}     # robot → (constraint, T_E_NC)
         self._tissue_hold: int | None = None
