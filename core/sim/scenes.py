@@ -362,7 +362,8 @@ class SutureSpec:
     Placement: the phantom's centre ``phantom_xy`` (world, m) and heading ``phantom_yaw``, each
     trial moved by up to ``placement_shift`` and turned by up to ``placement_turn`` (drawn from
     the World's seed); the arms' remote centres ``rcm_distance`` from the workspace centre,
-    ``approach_tilt`` from the vertical, on either side. The inserting arm (``inserting``) starts
+    ``approach_tilt`` from the vertical, on either side and beyond the wound's far end
+    (``approach_azimuth`` from the wound's axis; the camera looks from its near end). The inserting arm (``inserting``) starts
     with the needle in its open jaws (placed there by an assistant: paper 001's step I).
     """
 
@@ -384,7 +385,8 @@ class SutureSpec:
     placement_shift: float = 0.003
     placement_turn: float = float(np.radians(5.0))
     rcm_distance: float = 0.36
-    approach_tilt: float = float(np.radians(40.0))
+    approach_tilt: float = float(np.radians(50.0))
+    approach_azimuth: float = float(np.radians(50.0))
     inserting: str = "raven_left"
     grasp_jitter: float = float(np.radians(15.0))  # the needle's grasp position along its arc, ± (rad)
     cable_error: CableErrorSpec = CableErrorSpec()
@@ -417,6 +419,8 @@ class SutureSpec:
         if not 0.23 < self.rcm_distance < 0.5:
             raise ValueError(f"suture.rcm_distance must lie within the insertion range 0.23–0.5 m, got "
                              f"{self.rcm_distance!r}")
+        if not 0 <= self.approach_azimuth <= np.pi:
+            raise ValueError(f"suture.approach_azimuth must be 0–180° (given in rad), got {self.approach_azimuth!r}")
         if not 0 <= self.approach_tilt <= np.radians(70):
             raise ValueError(f"suture.approach_tilt must be 0–70° (given in rad), got {self.approach_tilt!r}")
         if self.placement_shift < 0 or self.placement_turn < 0 or self.grasp_jitter < 0:

@@ -11,11 +11,12 @@
 * The marker grasper (§II-D, Fig. 5) on a Raven needle driver: :data:`GRASPER` is
   :class:`core.perception.needle_pose.GrasperGeometry` (Gr, markers, slot), fixed to the
   end-effector frame E by :func:`T_E_Gr`: the fingers reach along x_E and close along y_E; the
-  needle lies in the jaws' mid-plane y_E = 0 (the x_E–z_E plane), held in the slot ``grasp_x``
-  along the fingers with its centre ahead of them on the x_E axis; Gr's z (the marker face, the
-  needle-plane normal) is −y_E, so the markers sit on the outer face of one finger (the one that
-  opens toward −y_E: finger 1 on the left arm, finger 2 on the mirrored right arm). Each finger
-  carries one half of the 3D-printed grasper (split at the needle plane).
+  needle crosses the jaws along z_E in the slot ``grasp_x`` along the fingers, its plane normal to
+  the fingers (a needle driver's grasp), its centre off to the −y_E side; the marker face (Gr's z)
+  is the grasper's front, facing along x_E. The grasper body is split by the jaws' mid-plane
+  y_E = 0 (x_Gr = slot_x) into two halves, one per finger: green 0 and blue 0 ride on the finger
+  that opens toward −y_E (finger 1 on the left arm, finger 2 on the mirrored right arm), green 1
+  and blue 1 on the other — so the markers give the grasper frame Gr when the jaws are closed.
 * :func:`suture_visuals` — every visual (tray, phantom parts, needle, both arms' shaft, wrist,
   fingers, grasper halves and markers), keys "body/part" moved to ``WorldState.link_poses``.
 
@@ -52,6 +53,9 @@ GRASP_X = 0.008
 TIP_RADIUS = 0.0007
 #: m, radius of the red dots
 DOT_RADIUS = 0.0008
+#: m, surface distances of the two edge dots on each flank from the crest (12 mm apart: each flank's
+#: edge line, through its two dots, is what the tracker's γ rests on)
+EDGE_DOTS = (0.005, 0.017)
 #: m, thickness of the phantom's flank slabs below their surface
 SLAB_THICKNESS = 0.010
 #: m, marks (wound, dots, markers) sit this far above their surface so that they are drawn on top
@@ -66,9 +70,11 @@ def _rgba(rgb) -> tuple[float, float, float, float]:
 
 
 def T_E_Gr(geometry: GrasperGeometry = GRASPER, grasp_x: float = GRASP_X) -> np.ndarray:
-    """The grasper frame Gr in the end-effector frame E (closed jaws): columns −x_E, −z_E, −y_E;
-    the slot point (slot_x, 0, −d_z) of Gr lands at (grasp_x, 0, 0) on the fingers' axis."""
-    R = np.array([[-1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, -1.0, 0.0]])
+    """The grasper frame Gr in the end-effector frame E (closed jaws): x_Gr = y_E, y_Gr = z_E,
+    z_Gr = x_E, so the needle plane (∥ the marker face) is normal to the fingers and the needle
+    crosses the jaws along z_E, as in a needle driver; the slot point (slot_x, 0, −d_z) of Gr lands
+    at (grasp_x, 0, 0) on the fingers' axis, which splits the grasper body in two equal halves."""
+    R = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
     t = np.array([grasp_x, 0.0, 0.0]) - R @ np.array([geometry.slot_x, 0.0, -geometry.d_z])
     return make_T(R, t)
 
@@ -120,8 +126,9 @@ class PhantomGeometry:
             return np.outer(np.atleast_1d(d), u) + np.outer(np.atleast_1d(z), [0.0, 0.0, 1.0])
 
         s_w = _wound_half_width(zs, s_edge, half)
-        edge = np.vstack([on(u_out, 0.014, z_edge), on(u_out, 0.007, z_edge), on(u_in, 0.0, z_edge),
-                          on(u_in, 0.007, z_edge), on(u_in, 0.014, z_edge)])
+        a, b2 = EDGE_DOTS
+        edge = np.vstack([on(u_out, b2, z_edge), on(u_out, a, z_edge), on(u_in, 0.0, z_edge),
+                          on(u_in, a, z_edge), on(u_in, b2, z_edge)])
         return PhantomGeometry(gamma=float(s.gamma), beta=float(beta), u_in=u_in, u_out=u_out, s_edge=float(s_edge),
                                b=float(b), s_max=float(s_max), z_lo=z_edge - 0.003, z_hi=half + 0.009,
                                wound_half_length=half, z_edge=z_edge, z_stitch=zs,
@@ -276,7 +283,8 @@ def phantom_visuals(g: PhantomGeometry) -> list[BodyVisual]:
         V = np.vstack([np.outer(s_w, u) + np.outer(zz, [0, 0, 1]), np.outer(zz, [0, 0, 1]) - 0.0002 * u]) + lift
         F = [(i, i + 1, 61 + i + 1) for i in range(60)] + [(i, 61 + i + 1, 61 + i) for i in range(60)]
         out.append(_mesh("phantom", f"wound_{side}", "tissue", WOUND_RGB, V, _facing(V, F, n), n))
-    dots = [("out", 0.014, g.z_edge), ("out", 0.007, g.z_edge), ("in", 0.007, g.z_edge), ("in", 0.014, g.z_edge)]
+    a, b2 = EDGE_DOTS
+    dots = [("out", b2, g.z_edge), ("out", a, g.z_edge), ("in", a, g.z_edge), ("in", b2, g.z_edge)]
     dots += [(side, g.s_edge + g.b, z) for z in g.z_stitch for side in ("in", "out")]
     for k, (side, d, z) in enumerate(dots):
         u, n = (g.u_in, g.normal("in")) if side == "in" else (g.u_out, g.normal("out"))
@@ -322,18 +330,18 @@ def arm_visuals(name: str) -> list[BodyVisual]:
                       length=0.30, T_link_shape=_frozen(make_T(p=(0, 0, -0.155)))),
            BodyVisual(name=name, link="wrist", kind="cylinder", label="tool", rgba=_rgba(BODY_RGB), radius=0.0025,
                       length=0.013, T_link_shape=_frozen(make_T(rot_y90, (0.0065, 0, 0))))]
-    # the grasper halves, split at the needle plane (Gr z = −d_z); body corners in Gr
+    # the grasper halves, split at the jaws' mid-plane (Gr x = slot_x); body corners in Gr
     lo, hi = g.body_min.copy(), g.body_max.copy()
-    halves = {"m": (np.array([lo[0], lo[1], -g.d_z]), hi), "o": (lo, np.array([hi[0], hi[1], -g.d_z]))}
-    stub_len = float((T_EG @ np.r_[hi[0], 0, 0, 1])[0])
+    halves = {"m": (lo, np.array([g.slot_x, hi[1], hi[2]])), "o": (np.array([g.slot_x, lo[1], lo[2]]), hi)}
+    back = float((T_EG @ np.r_[0.0, 0.0, lo[2], 1.0])[0])          # the body's back face along x_E
     for which, (a, b) in halves.items():
         c = (a + b) / 2
         out.append(BodyVisual(name=name, link=f"grasper_{which}", kind="box", label="tool", rgba=_rgba(BODY_RGB),
                               half_extents=tuple((b - a) / 2), T_link_shape=_frozen(T_EG @ make_T(p=c))))
         y = -0.0012 if which == "m" else 0.0012
         out.append(BodyVisual(name=name, link=f"finger_{which}", kind="box", label="tool", rgba=METAL,
-                              half_extents=(stub_len / 2, 0.0011, 0.0018),
-                              T_link_shape=_frozen(make_T(p=(stub_len / 2, y, 0.0)))))
+                              half_extents=(back / 2, 0.0011, 0.0018),
+                              T_link_shape=_frozen(make_T(p=(back / 2, y, 0.0)))))
     side = g.marker_side
     for k, (c, rgb) in enumerate(zip(np.vstack([g.green, g.blue]), (GREEN_RGB, GREEN_RGB, BLUE_RGB, BLUE_RGB))):
         T = T_EG @ make_T(p=c + [0.0, 0.0, MARK_LIFT])
@@ -343,10 +351,10 @@ def arm_visuals(name: str) -> list[BodyVisual]:
 
 
 #: which visual parts ride on which arm link: "shaft" on DH frame 4 (pybullet link 3), "wrist" on
-#: frame 5 (link 4); the marker-side parts on the finger that opens toward −y_E, the others on
+#: frame 5 (link 4); the −y_E half ("m") on the finger that opens toward −y_E, the other half on
 #: the other finger
-ARM_PARTS_MARKER_SIDE = ("grasper_m", "finger_m", "marker0", "marker1", "marker2", "marker3")
-ARM_PARTS_OTHER_SIDE = ("grasper_o", "finger_o")
+ARM_PARTS_MARKER_SIDE = ("grasper_m", "finger_m", "marker0", "marker2")      # green 0, blue 0
+ARM_PARTS_OTHER_SIDE = ("grasper_o", "finger_o", "marker1", "marker3")       # green 1, blue 1
 
 
 def tray_visual() -> BodyVisual:

@@ -98,13 +98,13 @@ EXIT_MARGIN = 0.0015                   # m: the needle has left the tissue when 
 NEEDLE_MASS = 0.001                    # kg (a CTX needle is ≈ 0.1 g; ×10 for the solver)
 TISSUE_MASS = 0.02                     # kg, the phantom's moving part
 TISSUE_DAMPING_RATIO = 0.7
-HOME_HEIGHT = 0.036                    # m, grasper homes above the crest
+HOME_HEIGHT = 0.030                    # m, grasper homes above the crest
 HOME_ACROSS = 0.014                    # m, beside the wound
 HOME_ALONG = 0.010                     # m, along the wound, away from the marked edge
 HOME_JITTER = 0.003                    # m, each trial's homes are moved by up to this
 HOME_STEREO_SHIFT = 0.010              # m toward the right camera: into the middle of the stereo overlap
 JAW_HOME = np.radians(40.0)
-GRASP_PSI = np.radians(-130.0)         # nominal grasp position along the needle (tip at 0)
+GRASP_PSI = np.radians(-110.0)         # nominal grasp position along the needle (tip at 0)
 
 
 def _T(p, q) -> np.ndarray:
@@ -170,9 +170,9 @@ class SutureTruth:
         return self._cam(self._w.robots[name].T_world_link(E_LINK))
 
     def T_cam_grasper(self, name: str) -> np.ndarray:
-        """True grasper frame Gr (core.perception.needle_pose) of the marker-carrying finger."""
-        r = self._w.robots[name]
-        return self._cam(r.T_world_link(self._w.marker_finger(name)) @ T_E_Gr())
+        """True grasper frame Gr (core.perception.needle_pose) on the end-effector: where the
+        markers are when the jaws are closed (open jaws carry them apart with the fingers)."""
+        return self._cam(self._w.robots[name].T_world_link(E_LINK) @ T_E_Gr())
 
     def T_cam_needle(self) -> np.ndarray:
         """The needle-centre frame NC in the camera (tip on +x_NC, the body toward −ψ)."""
@@ -202,12 +202,19 @@ class SutureTruth:
         """Drive arm ``name``'s true end-effector to ``T_cam_E_des`` with the vision-based law of
         eq. 11–13 fed by the *true* pose (a perfect camera and registration) — for benchmarks'
         ground-truth comparisons and for tests that must place a tool exactly; never the gesture's
-        controller. Each iteration sends one ``vision_servo_step`` and steps ``periods`` control
-        periods; stops once within ``tol`` (m, rad). Returns the final (position, angle) error."""
+        controller. A coarse joint move (true IK through the inverse cable model), then iterations
+        of one ``vision_servo_step`` and ``periods`` control periods each, until within ``tol``
+        (m, rad). Returns the final (position, angle) error."""
         from core.robots.raven import vision_servo_step
 
         r = self._w.robots[name]
         T_B_des = inv_T(self.T_cam_base(name)) @ np.asarray(T_cam_E_des, dtype=float)
+        try:           # the coarse move: the true joints of the pose, through the inverse cable model
+            q = r.arm.ik(T_B_des, q_ref=self.q_true(name))
+            h = r.move_jp(q if r.cable is None else r.cable.command_for(q))
+            h.wait(5.0)
+        except ValueError:
+            pass       # unreachable exactly: the iterations below get as near as the limits allow
         for _ in range(int(iterations)):
             T_B_hat = inv_T(self.T_cam_base(name)) @ self.T_cam_E(name)
             e = np.linalg.norm(T_B_des[:3, 3] - T_B_hat[:3, 3]), _angle(T_B_des[:3, :3] @ T_B_hat[:3, :3].T)
@@ -233,16 +240,18 @@ def trial_suture_spec(spec: SceneSpec, seed: int) -> SceneSpec:
 def arm_placements(spec: SceneSpec) -> dict[str, np.ndarray]:
     """Nominal ``T_world_base`` of each arm (the design placement around the scene's phantom pose):
     the left arm's tool axis at mid-workspace (θ₁ = 0, θ₂ = 90°) points from its remote centre,
-    ``rcm_distance`` away on the entry side and ``approach_tilt`` from the vertical, at the
-    workspace centre (``HOME_HEIGHT`` above the crest), its shoulder axis as close to up as
-    possible; the right arm is its mirror image through the phantom's Y–Z plane."""
+    ``rcm_distance`` away, ``approach_tilt`` from the vertical, on the entry side and beyond the
+    wound's far end (``approach_azimuth`` from the wound's axis), at the workspace centre
+    (``HOME_HEIGHT`` above the crest), its shoulder axis as close to up as possible; the right arm
+    is its mirror image through the phantom's Y–Z plane. The camera looks from the near end."""
     s = spec.suture
     T_wT = phantom_pose(s, s.phantom_xy, s.phantom_yaw)
     arm = RavenArm(side="left")
     q_mid = np.array([0.0, np.pi / 2, s.rcm_distance, 0.0, 0.0, 0.0])
     z3 = arm.frames(q_mid)[2][:3, 2]
     target = T_wT[:3, 3] + T_wT[:3, 1] * HOME_HEIGHT
-    to_rcm = np.cos(s.approach_tilt) * T_wT[:3, 1] + np.sin(s.approach_tilt) * T_wT[:3, 0]
+    across = np.sin(s.approach_azimuth) * T_wT[:3, 0] + np.cos(s.approach_azimuth) * T_wT[:3, 2]
+    to_rcm = np.cos(s.approach_tilt) * T_wT[:3, 1] + np.sin(s.approach_tilt) * across
     d = -to_rcm
 
     def frame(a3, up):
