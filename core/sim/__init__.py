@@ -23,6 +23,12 @@
   :mod:`core.sim.thread_world_frames` (frames with ground truth for the thread U-Net),
   :mod:`core.sim.thread_images` (the image generator the U-Net was trained on).
 
+* Suturing (paper 001): :mod:`core.sim.raven_arms` (``SimRaven``: a Raven II arm, the cable error
+  between command and motion), :mod:`core.sim.suture_bodies` (phantom geometry, marker grasper,
+  visuals), :mod:`core.sim.suture_world` (``SutureWorld``: two arms, the CTX needle's grasp rule,
+  the spring-mounted phantom, ``rig.truth``); :func:`core.sim.world.build_rig` builds the rig of
+  any scene.
+
 Threading rule, in one line: one pybullet client per object, used by one thread; what crosses
 threads is ``world.snapshot()`` (frozen data), rendered by a ``StereoRenderer`` of that thread.
 """

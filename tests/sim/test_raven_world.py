@@ -104,7 +104,9 @@ def test_scene_files_and_bad_suture_sections_are_refused():
 
 def test_rig_shape_snapshot_render_and_thread_rule():
     with World.from_scene("suture-hard", seed=1) as w:
-        assert isinstance(w, SutureWorld) and isinstance(build_rig("suture-soft", 1), SutureWorld)
+        assert isinstance(w, SutureWorld)
+        with build_rig("suture-soft", 1) as other:
+            assert isinstance(other, SutureWorld) and other.spec.suture.tissue == "soft"
         assert set(w.robots) == {"raven_left", "raven_right"} and w.spec.suture.inserting == "raven_left"
         st = w.snapshot()
         assert {v.key for v in w.visuals()} == set(st.link_poses)
@@ -241,7 +243,7 @@ def test_measure_grasper_on_the_render_recovers_the_grasper_frame():
                         tips.append(np.linalg.norm(m.p_C_NT - w.truth.needle_tip_cam()))
             finally:
                 r.close()
-    assert max(pos) <= 1e-3 and max(ang) <= 3.0 and np.mean(ang) <= 2.0, (pos, ang)
+    assert max(pos) <= 1e-3 and max(ang) <= 2.0, (pos, ang)
     assert tips and max(tips) <= 1e-3                          # the yellow tip, where both cameras see it
 
 
