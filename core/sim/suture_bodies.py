@@ -12,11 +12,11 @@
   :class:`core.perception.needle_pose.GrasperGeometry` (Gr, markers, slot), fixed to the
   end-effector frame E by :func:`T_E_Gr`: the fingers reach along x_E and close along y_E; the
   needle crosses the jaws along z_E in the slot ``grasp_x`` along the fingers, its plane normal to
-  the fingers (a needle driver's grasp), its centre off to the −y_E side; the marker face (Gr's z)
-  is the grasper's front, facing along x_E. The grasper body is split by the jaws' mid-plane
-  y_E = 0 (x_Gr = slot_x) into two halves, one per finger: green 0 and blue 0 ride on the finger
-  that opens toward −y_E (finger 1 on the left arm, finger 2 on the mirrored right arm), green 1
-  and blue 1 on the other — so the markers give the grasper frame Gr when the jaws are closed.
+  the fingers (a needle driver's grasp), its centre off to one side (+y_E on the left arm, −y_E on
+  the right); the marker face (Gr's z) is the grasper's front, facing along x_E. The grasper body
+  is split by the jaws' mid-plane y_E = 0 (x_Gr = slot_x) into two halves, one per finger: green 0
+  and blue 0 ride on one finger (pybullet finger link 7 on both arms), green 1 and blue 1 on the
+  other — so the markers give the grasper frame Gr when the jaws are closed.
 * :func:`suture_visuals` — every visual (tray, phantom parts, needle, both arms' shaft, wrist,
   fingers, grasper halves and markers), keys "body/part" moved to ``WorldState.link_poses``.
 
@@ -69,14 +69,25 @@ def _rgba(rgb) -> tuple[float, float, float, float]:
     return tuple(c / 255.0 for c in rgb) + (1.0,)
 
 
-def T_E_Gr(geometry: GrasperGeometry = GRASPER, grasp_x: float = GRASP_X) -> np.ndarray:
-    """The grasper frame Gr in the end-effector frame E (closed jaws): x_Gr = y_E, y_Gr = z_E,
-    z_Gr = x_E, so the needle plane (∥ the marker face) is normal to the fingers and the needle
-    crosses the jaws along z_E, as in a needle driver; the slot point (slot_x, 0, −d_z) of Gr lands
-    at (grasp_x, 0, 0) on the fingers' axis, which splits the grasper body in two equal halves."""
-    R = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+def T_E_Gr(side: str = "left", geometry: GrasperGeometry = GRASPER, grasp_x: float = GRASP_X) -> np.ndarray:
+    """The grasper frame Gr in arm ``side``'s end-effector frame E (closed jaws). The needle plane
+    (∥ the marker face, z_Gr = x_E) is normal to the fingers and the needle crosses the jaws along
+    ±z_E, as in a needle driver; the slot point (slot_x, 0, −d_z) of Gr lands at (grasp_x, 0, 0) on
+    the fingers' axis, which splits the grasper body into two equal halves. The two arms carry
+    different graspers (as the paper's, with and without endstop): the left arm's holds the needle's
+    centre on its +y_E side (x_Gr = −y_E, y_Gr = −z_E), the right arm's on its −y_E side
+    (x_Gr = y_E, y_Gr = z_E) — mounted so, both tool rolls stay inside ±180° while the left arm
+    drives the needle through the stitch and the right arm extracts it, jaws toward the camera."""
+    if side not in ("left", "right"):
+        raise ValueError(f"side must be 'left' or 'right', got {side!r}")
+    m = 1.0 if side == "right" else -1.0
+    R = np.array([[0.0, 0.0, 1.0], [m, 0.0, 0.0], [0.0, m, 0.0]])
     t = np.array([grasp_x, 0.0, 0.0]) - R @ np.array([geometry.slot_x, 0.0, -geometry.d_z])
     return make_T(R, t)
+
+
+#: the side (sign of y_E) of each arm's grasper half that carries green 0 and blue 0 (x_Gr < slot_x)
+MARKER_HALF_Y = {"left": 1.0, "right": -1.0}
 
 
 def T_Gr_NC_slot(psi_g: float, flip: bool = False, geometry: GrasperGeometry = GRASPER) -> np.ndarray:
@@ -319,11 +330,11 @@ def needle_visuals(s: SutureSpec) -> list[BodyVisual]:
             _mesh("needle", "tip", "needle", YELLOW_RGB, Vs, Fs, normals=Ns, T=tip)]
 
 
-def arm_visuals(name: str) -> list[BodyVisual]:
+def arm_visuals(name: str, side: str) -> list[BodyVisual]:
     """A Raven arm's large needle driver with the marker grasper: shaft (on DH frame 4, ending at
     the wrist), wrist clevis (frame 5, along x₅ to the grasp axis), two finger stubs, the two
     grasper halves and the four markers (on the fingers, in E coordinates at closed jaws)."""
-    T_EG = T_E_Gr()
+    T_EG = T_E_Gr(side)
     g = GRASPER
     rot_y90 = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])
     out = [BodyVisual(name=name, link="shaft", kind="cylinder", label="tool", rgba=METAL, radius=SHAFT_RADIUS,
@@ -338,7 +349,7 @@ def arm_visuals(name: str) -> list[BodyVisual]:
         c = (a + b) / 2
         out.append(BodyVisual(name=name, link=f"grasper_{which}", kind="box", label="tool", rgba=_rgba(BODY_RGB),
                               half_extents=tuple((b - a) / 2), T_link_shape=_frozen(T_EG @ make_T(p=c))))
-        y = -0.0012 if which == "m" else 0.0012
+        y = 0.0012 * MARKER_HALF_Y[side] * (1.0 if which == "m" else -1.0)
         out.append(BodyVisual(name=name, link=f"finger_{which}", kind="box", label="tool", rgba=METAL,
                               half_extents=(back / 2, 0.0011, 0.0018),
                               T_link_shape=_frozen(make_T(p=(back / 2, y, 0.0)))))
@@ -351,8 +362,8 @@ def arm_visuals(name: str) -> list[BodyVisual]:
 
 
 #: which visual parts ride on which arm link: "shaft" on DH frame 4 (pybullet link 3), "wrist" on
-#: frame 5 (link 4); the −y_E half ("m") on the finger that opens toward −y_E, the other half on
-#: the other finger
+#: frame 5 (link 4); the half with green 0 and blue 0 ("m", on the MARKER_HALF_Y side) on the
+#: finger that opens toward that side, the other half on the other finger
 ARM_PARTS_MARKER_SIDE = ("grasper_m", "finger_m", "marker0", "marker2")      # green 0, blue 0
 ARM_PARTS_OTHER_SIDE = ("grasper_o", "finger_o", "marker1", "marker3")       # green 1, blue 1
 
@@ -366,10 +377,10 @@ def suture_visuals(s: SutureSpec, robots=("raven_left", "raven_right")) -> list[
     """Every visual of a suturing rig (tray, phantom, needle, both arms)."""
     out = [tray_visual()] + phantom_visuals(PhantomGeometry.from_spec(s)) + needle_visuals(s)
     for r in robots:
-        out += arm_visuals(r)
+        out += arm_visuals(r, "left" if r == "raven_left" else "right")
     return out
 
 
-def slot_point_E(geometry: GrasperGeometry = GRASPER) -> np.ndarray:
+def slot_point_E(side: str = "left", geometry: GrasperGeometry = GRASPER) -> np.ndarray:
     """The slot's point (where the needle is held) in E."""
-    return transform_points(T_E_Gr(geometry), np.array([[geometry.slot_x, 0.0, -geometry.d_z]]))[0]
+    return transform_points(T_E_Gr(side, geometry), np.array([[geometry.slot_x, 0.0, -geometry.d_z]]))[0]

@@ -172,7 +172,8 @@ class SutureTruth:
     def T_cam_grasper(self, name: str) -> np.ndarray:
         """True grasper frame Gr (core.perception.needle_pose) on the end-effector: where the
         markers are when the jaws are closed (open jaws carry them apart with the fingers)."""
-        return self._cam(self._w.robots[name].T_world_link(E_LINK) @ T_E_Gr())
+        r = self._w.robots[name]
+        return self._cam(r.T_world_link(E_LINK) @ T_E_Gr(r.arm.side))
 
     def T_cam_needle(self) -> np.ndarray:
         """The needle-centre frame NC in the camera (tip on +x_NC, the body toward −ψ)."""
@@ -287,7 +288,7 @@ def home_pose_world(spec: SceneSpec, name: str, T_world_cam: np.ndarray, jitter:
 def home_joints(arm: RavenArm, T_world_base: np.ndarray, T_world_Gr: np.ndarray) -> np.ndarray:
     """IK of a grasper pose (turned about its marker normal in 10° steps until reachable, the
     least turned first), keeping 0.1 rad from the joint limits where possible."""
-    T_E_Gr_inv = inv_T(T_E_Gr())
+    T_E_Gr_inv = inv_T(T_E_Gr(arm.side))
     for k in sorted(range(-18, 18), key=abs):
         Rz = make_T(Rotation.from_euler("z", np.radians(10 * k)).as_matrix())
         T_B_E = inv_T(T_world_base) @ T_world_Gr @ Rz @ T_E_Gr_inv
@@ -428,7 +429,7 @@ class SutureWorld(SimRig):
                      rng.normal(size=3) / np.sqrt(3) * rng.uniform(0, 0.0003))
         arm = self._robots[s.inserting]
         T_w_E = arm.T_world_base @ arm.arm.fk(arm.true_jp())
-        return T_w_E @ T_E_Gr() @ T_Gr_NC_slot(psi) @ off
+        return T_w_E @ T_E_Gr(arm.arm.side) @ T_Gr_NC_slot(psi) @ off
 
     # ---------------------------------------------------------------------------- robots
     @property
@@ -444,8 +445,9 @@ class SutureWorld(SimRig):
         return "left" if u < v else "right"
 
     def marker_finger(self, name: str) -> int:
-        """pybullet link of the finger carrying the markers (the one opening toward −y_E)."""
-        return FINGER_LINKS[0] if self._robots[name].arm.side == "left" else FINGER_LINKS[1]
+        """pybullet link of the finger carrying green 0 and blue 0 (the one opening toward the side
+        :data:`~core.sim.suture_bodies.MARKER_HALF_Y` names: finger 2 on both arms)."""
+        return FINGER_LINKS[1]
 
     # ---------------------------------------------------------------------------- truth helpers
     def T_world_cam(self) -> np.ndarray:
@@ -521,8 +523,8 @@ class SutureWorld(SimRig):
         arm = self._robots[name]
         T_E_NC = inv_T(arm.T_world_link(E_LINK)) @ self.T_world_needle()
         P = transform_points(T_E_NC, self._needle_NC)
-        d = float(np.min(np.linalg.norm(P - slot_point_E(), axis=1)))
-        cos = abs(float(T_E_NC[:3, 2] @ T_E_Gr()[:3, 2]))
+        d = float(np.min(np.linalg.norm(P - slot_point_E(arm.arm.side), axis=1)))
+        cos = abs(float(T_E_NC[:3, 2] @ T_E_Gr(arm.arm.side)[:3, 2]))
         if d > CAPTURE_DISTANCE:
             return False, f"needle {d * 1e3:.1f} mm from the slot"
         if cos < np.cos(CAPTURE_ANGLE):

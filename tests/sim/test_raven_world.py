@@ -170,7 +170,7 @@ def test_hand_off_left_to_right_and_a_pull_apart_slips():
         L, R = w.robots["raven_left"], w.robots["raven_right"]
         L.jaw_close().wait(1.0)
         T_C_NC = w.truth.T_cam_needle()
-        cands = [T_C_NC @ inv_T(T_Gr_NC_slot(psi)) @ inv_T(T_E_Gr()) for psi in np.radians(np.arange(-80, 1, 10))]
+        cands = [T_C_NC @ inv_T(T_Gr_NC_slot(psi)) @ inv_T(T_E_Gr("right")) for psi in np.radians(np.arange(-80, 1, 10))]
         T = max(cands, key=lambda T: _reachable(w, "raven_right", T))
         assert w.truth.servo_E("raven_right", T)[0] < 3e-4
         R.jaw_close().wait(1.0)
@@ -267,3 +267,36 @@ def test_cable_error_can_be_switched_off_for_benchmarks():
         r = w.robots["raven_left"]
         T = r.T_cam_base_estimate @ r.measured_cp()
         assert np.linalg.norm(T[:3, 3] - w.truth.T_cam_E("raven_left")[:3, 3]) < 1e-4
+
+
+def _motor_margin(w: SutureWorld, name: str, T_cam_E: np.ndarray) -> float:
+    """As :func:`_reachable`, without a reference (the IK's mid-range roll)."""
+    r = w.robots[name]
+    try:
+        q = r.arm.ik(inv_T(w.truth.T_cam_base(name)) @ T_cam_E)
+    except ValueError:
+        return -1.0
+    u = (q - r.cable.offset - r.cable.params.compliance * r.cable.load(q))[[0, 1, 3, 4, 5]]
+    return float(min(np.min(u - r.arm.lower[[0, 1, 3, 4, 5]]), np.min(r.arm.upper[[0, 1, 3, 4, 5]] - u)))
+
+
+def test_planned_stitch_and_extraction_are_within_the_arms_reach():
+    """The rig's geometry lets the gesture run: with its start grasp the inserting arm can turn the
+    needle about the planned centre from entry to hand-off, and the extracting arm can take it there
+    (near the tip) and turn it on until the rear end is out — all inside the motors' joint limits."""
+    from core.planning.needle_path import CTX, XI_DEEP, XI_POINT, plan_fixed
+
+    to_nc = np.diag([1.0, -1.0, -1.0, 1.0])      # planner's NC (z = z_S) → the perception's (body toward −ψ)
+    with World.from_scene("suture-hard", seed=1) as w:
+        L = w.robots["raven_left"]
+        L.jaw_close().wait(1.0)
+        T_E_NC = inv_T(w.truth.T_cam_E("raven_left")) @ w.truth.T_cam_needle()
+        T_C_S = w.truth.tissue().T_C_S[0]
+        for xi in (XI_DEEP, XI_POINT):
+            p = plan_fixed(w.spec.suture.tissue_geometry(), CTX, xi).path
+            stitch = np.linspace(p.phi_entry, p.phi_handoff, 12)
+            assert min(_motor_margin(w, "raven_left", T_C_S @ p.T_S_NC(phi) @ to_nc @ inv_T(T_E_NC))
+                       for phi in stitch) > 0.1
+            out = np.linspace(p.phi_handoff, p.phi_exit - np.pi, 10)
+            grasp = inv_T(T_Gr_NC_slot(np.radians(-45))) @ inv_T(T_E_Gr("right"))
+            assert min(_motor_margin(w, "raven_right", T_C_S @ p.T_S_NC(phi) @ to_nc @ grasp) for phi in out) > 0.1
