@@ -128,3 +128,12 @@ def test_least_squares_step_solves_the_linear_model():
         least_squares_step(J, np.zeros(5))
     with pytest.raises(ValueError, match="Generator"):
         CableDrivenRaven(arm, T_C_B, 42)
+
+
+def test_ik_roll_near_the_reference_stays_within_its_limits():
+    """A roll of −2.9 rad asked from a reference at +3.0 rad: the nearest-to-reference roll
+    (3.38 rad) lies past +π, so the IK gives −2.9 rad instead of refusing a reachable pose."""
+    arm = RavenArm()
+    q = np.array([0.1, 1.5, 0.35, -2.9, 0.3, 0.2])
+    q_ik = arm.ik(arm.fk(q), q_ref=np.array([0.1, 1.5, 0.35, 3.0, 0.3, 0.2]))
+    np.testing.assert_allclose(q_ik, q, atol=1e-9)
