@@ -300,3 +300,17 @@ def test_planned_stitch_and_extraction_are_within_the_arms_reach():
             out = np.linspace(p.phi_handoff, p.phi_exit - np.pi, 10)
             grasp = inv_T(T_Gr_NC_slot(np.radians(-45))) @ inv_T(T_E_Gr("right"))
             assert min(_motor_margin(w, "raven_right", T_C_S @ p.T_S_NC(phi) @ to_nc @ grasp) for phi in out) > 0.1
+
+
+def test_a_jammed_joint_shows_in_the_encoders_and_faults_the_arm():
+    with World.from_scene("suture-soft", seed=0) as w:
+        L = w.robots["raven_left"]
+        L.inject_fault("tracking_error", joint=1)
+        L.servo_jp(L.measured_jp())
+        w.step(30)
+        assert str(L.operating_state) == "FAULT" and "joint 2 tracking error" in L.fault_reason
+        with pytest.raises(RuntimeError, match="FAULT"):
+            L.servo_jp(L.measured_jp())
+        L.enable()
+        w.step(20)
+        assert str(L.operating_state) == "ENABLED" and np.abs(L.measured_jp() - L.setpoint_jp()).max() < 1e-4
