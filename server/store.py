@@ -49,6 +49,7 @@ from sqlalchemy import (
     DateTime,
     Float,
     ForeignKey,
+    Index,
     Integer,
     String,
     Text,
@@ -99,6 +100,16 @@ class EventRow(Base):
     wall_time: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True))
     step_id: Mapped[str | None] = mapped_column(String(64), nullable=True)
     data: Mapped[dict] = mapped_column(JSON, default=dict)
+
+
+#: indexes the review reads need (a session's events in order, by kind; a filtered, dated page of
+#: sessions). Created with the tables on a new store and added by :func:`_migrate` to an older one.
+REVIEW_INDEXES = (
+    Index("ix_events_session_seq", EventRow.session_id, EventRow.seq),
+    Index("ix_events_session_kind_seq", EventRow.session_id, EventRow.kind, EventRow.seq),
+    Index("ix_sessions_created_at", SessionRow.created_at),
+    Index("ix_sessions_task_scene_created", SessionRow.task, SessionRow.scene, SessionRow.created_at),
+)
 
 
 class FrameRow(Base):
@@ -221,6 +232,14 @@ def _append_only(c: Connection) -> None:
                           "FOR EACH STATEMENT EXECUTE FUNCTION assent_events_append_only()")
 
 
+def _migrate(c: Connection) -> None:
+    """Bring an existing store up to this version's schema, idempotently: ``create_all`` creates
+    missing tables (with their indexes) but leaves the indexes of existing tables alone, so the
+    review indexes (:data:`REVIEW_INDEXES`) are created here when missing."""
+    for ix in REVIEW_INDEXES:
+        ix.create(c, checkfirst=True)
+
+
 def _console_id() -> dict:
     """Which console process runs a session (several consoles may share one PostgreSQL store)."""
     return {"host": socket.gethostname(), "pid": os.getpid()}
@@ -327,6 +346,7 @@ class SessionStore:
                 if engine.dialect.name == "postgresql":  # consoles sharing a store: one at a time
                     c.exec_driver_sql("SELECT pg_advisory_xact_lock(hashtext('assent-store-schema'))")
                 Base.metadata.create_all(c)
+                _migrate(c)
                 _append_only(c)
         except StoreError:
             raise
@@ -581,12 +601,32 @@ class SessionStore:
                 row.recording_path = rec_rel
 
     # ----------------------------------------------------------------- reads
-    def list_sessions(self, *, offset: int = 0, limit: int = 100) -> tuple[list[dict], int]:
+    def list_sessions(self, *, offset: int = 0, limit: int = 100,
+                      where: SessionFilter | None = None) -> tuple[list[dict], int]:
+        """A page of sessions, newest first, and how many match ``where`` in all."""
         with Session(self.engine) as s:
-            count = s.scalar(select(func.count()).select_from(SessionRow)) or 0
-            rows = s.scalars(select(SessionRow).order_by(SessionRow.created_at.desc())
+            count = s.scalar(_filtered(select(func.count()).select_from(SessionRow), where)) or 0
+            rows = s.scalars(_filtered(select(SessionRow), where)
+                             .order_by(SessionRow.created_at.desc(), SessionRow.id)
                              .offset(offset).limit(limit)).all()
             return [self._session_dict(r) for r in rows], int(count)
+
+    def analytics_input(self, where: SessionFilter | None = None) -> tuple[list[dict], list[dict]]:
+        """What the analytics aggregate: the matching sessions (``id, task, scene, status, outcome,
+        metrics``) and their acknowledgements (``session_id, latency_s, source``)."""
+        with Session(self.engine) as s:
+            cols = (SessionRow.id, SessionRow.task, SessionRow.scene, SessionRow.status, SessionRow.outcome,
+                    SessionRow.metrics)
+            sessions = [dict(id=r[0], task=r[1], scene=r[2], status=r[3], outcome=r[4], metrics=r[5] or {})
+                        for r in s.execute(_filtered(select(*cols), where).order_by(SessionRow.created_at))]
+            q = (select(EventRow.session_id, EventRow.data).join(SessionRow, SessionRow.id == EventRow.session_id)
+                 .where(EventRow.kind == "ack"))
+            acks = []
+            for sid, data in s.execute(_filtered(q, where)):
+                data = data or {}
+                acks.append(dict(session_id=sid, latency_s=data.get("latency_s", data.get("latency")),
+                                 source=data.get("source")))
+            return sessions, acks
 
     def get_session(self, session_id: str) -> dict | None:
         with Session(self.engine) as s:
@@ -630,6 +670,37 @@ class SessionStore:
                     ended_at=r.ended_at.isoformat() if r.ended_at else None,
                     status=r.status, outcome=r.outcome, metrics=r.metrics or {},
                     recording_path=r.recording_path)
+
+
+@dataclass(frozen=True, kw_only=True)
+class SessionFilter:
+    """Which sessions a listing or the analytics cover: the gesture (``task``), the scene, the
+    outcome (``running`` for sessions that have not ended), created at or after ``created_from``
+    and before ``created_before`` (UTC). ``None`` matches everything."""
+
+    task: str | None = None
+    scene: str | None = None
+    outcome: str | None = None
+    created_from: dt.datetime | None = None
+    created_before: dt.datetime | None = None
+
+
+def _filtered(q, where: SessionFilter | None):
+    if where is None:
+        return q
+    if where.task is not None:
+        q = q.where(SessionRow.task == where.task)
+    if where.scene is not None:
+        q = q.where(SessionRow.scene == where.scene)
+    if where.outcome == "running":
+        q = q.where(SessionRow.status == "running")
+    elif where.outcome is not None:
+        q = q.where(SessionRow.outcome == where.outcome)
+    if where.created_from is not None:
+        q = q.where(SessionRow.created_at >= where.created_from)
+    if where.created_before is not None:
+        q = q.where(SessionRow.created_at < where.created_before)
+    return q
 
 
 def sessions_summary(store: SessionStore, session_id: str) -> dict | None:

@@ -26,6 +26,7 @@ from starlette.requests import HTTPConnection
 
 from ..auth import principal_of
 from ..console import UV_LIMIT, Busy, Console, InputNotTaken, Refused, TaskMismatch, UnknownScene, check_uv
+from ..review import FilterError, analytics, parse_filter, to_csv
 from ..schemas import INT32_MAX, AckBody, Listing, Problem, SessionCreate, Source, SourceBody
 from ..settings import REPO_ROOT
 from ..store import sessions_summary
@@ -148,11 +149,69 @@ def create_session(body: SessionCreate, console: Console = Depends(get_console))
     return redact_paths(s, _roots(console))
 
 
-@router.get("/sessions", response_model=Listing, summary="List sessions, newest first")
-def list_sessions(offset: int = Query(0, ge=0, le=INT32_MAX), limit: int = Query(100, ge=1, le=1000),
+_FILTER_DOC = {
+    "task": "only sessions of this gesture (e.g. retraction, thread-grasp)",
+    "gesture": "another name of task",
+    "scene": "only sessions of this scene",
+    "outcome": "only sessions with this outcome (done, failed, aborted, emergency_stop, interrupted, …; "
+               "running for sessions that have not ended)",
+    "from": "created at or after (ISO 8601 date or date-time, UTC unless an offset is given)",
+    "to": "created before (a date alone: up to the end of that day)",
+}
+
+
+def _filter_of(request: Request, also: tuple[str, ...] = ()):
+    """The request's session filter (server.review); unknown names or bad values → 422 naming them."""
+    try:
+        return parse_filter(request.query_params.multi_items(), also=also)
+    except FilterError as e:
+        raise HTTPException(422, str(e)) from e
+
+
+@router.get("/sessions", response_model=Listing, summary="List sessions, newest first (filtered, paged)",
+            responses={422: {"model": Problem, "description": "an unknown filter, a bad value or bad paging "
+                                                              "(the reason names it)"}})
+def list_sessions(request: Request, offset: int = Query(0, ge=0, le=INT32_MAX),
+                  limit: int = Query(100, ge=1, le=1000),
+                  task: str | None = Query(None, max_length=128, description=_FILTER_DOC["task"]),
+                  gesture: str | None = Query(None, max_length=128, description=_FILTER_DOC["gesture"]),
+                  scene: str | None = Query(None, max_length=128, description=_FILTER_DOC["scene"]),
+                  outcome: str | None = Query(None, max_length=64, description=_FILTER_DOC["outcome"]),
+                  from_: str | None = Query(None, alias="from", max_length=40, description=_FILTER_DOC["from"]),
+                  to: str | None = Query(None, max_length=40, description=_FILTER_DOC["to"]),
                   console: Console = Depends(get_console)):
-    data, count = console.store.list_sessions(offset=offset, limit=limit)
+    """``count`` is the number of sessions matching the filters (all pages); ``data`` one page of
+    them (``offset``, ``limit``)."""
+    where = _filter_of(request, also=("offset", "limit"))
+    data, count = console.store.list_sessions(offset=offset, limit=limit, where=where)
     return {"data": redact_paths(data, _roots(console)), "count": count}
+
+
+@router.get("/analytics", summary="Figures per gesture and scene across sessions (JSON or CSV)",
+            responses={200: {"content": {"text/csv": {}}, "description": "rows (JSON listing, or CSV with "
+                                                                          "format=csv) and their columns"},
+                       422: {"model": Problem, "description": "an unknown filter or a bad value (named)"}})
+def get_analytics(request: Request,
+                  format: str = Query("json", pattern="^(json|csv)$", description="json (default) or csv"),
+                  task: str | None = Query(None, max_length=128, description=_FILTER_DOC["task"]),
+                  gesture: str | None = Query(None, max_length=128, description=_FILTER_DOC["gesture"]),
+                  scene: str | None = Query(None, max_length=128, description=_FILTER_DOC["scene"]),
+                  outcome: str | None = Query(None, max_length=64, description=_FILTER_DOC["outcome"]),
+                  from_: str | None = Query(None, alias="from", max_length=40, description=_FILTER_DOC["from"]),
+                  to: str | None = Query(None, max_length=40, description=_FILTER_DOC["to"]),
+                  console: Console = Depends(get_console)):
+    """One row per gesture and scene (``scope: scene``) and one per gesture over all its scenes
+    (``scope: gesture``): sessions, success rate, acknowledgement latency (median, p90, s), and the
+    gesture's own figures (visible-background gain; grasp success, trials, E3; errors against ground
+    truth such as suture parameter errors) as ``<figure>_mean``, ``_median``, ``_n``. ``columns``
+    gives each column's unit. ``format=csv`` exports the same rows (see ``server.review``)."""
+    where = _filter_of(request, also=("format",))
+    sessions, acks = console.store.analytics_input(where)
+    result = redact_paths(analytics(sessions, acks), _roots(console))
+    if format == "csv":
+        return Response(to_csv(result), media_type="text/csv; charset=utf-8",
+                        headers={"Content-Disposition": 'attachment; filename="assent-analytics.csv"'})
+    return result
 
 
 @router.get("/sessions/{session_id}", responses=NOT_FOUND, summary="One session for review")
