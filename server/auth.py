@@ -243,7 +243,9 @@ SECURITY_HEADERS = [
 #: the console's own pages: scripts only from this origin
 PAGE_CSP = (b"default-src 'self'; script-src 'self'; style-src 'self' 'unsafe-inline'; img-src 'self' data: blob:; "
             b"connect-src 'self'; frame-src 'self'; frame-ancestors 'self'; base-uri 'none'; form-action 'self'")
-CSP_PATHS = frozenset({"/", "/login"})
+CSP_PATHS = frozenset({"/", "/login", "/review"})
+#: pages that decide themselves what a visitor who has not signed in sees (the login page)
+PAGES = frozenset({"/", "/review"})
 
 
 class SecurityMiddleware:
@@ -286,7 +288,7 @@ class SecurityMiddleware:
             if length is not None and (not length.isdigit() or int(length) > self.max_body_bytes):
                 return await self._deny(scope, receive, send, 413,
                                         f"request body larger than {self.max_body_bytes} bytes refused")
-        public = path in PUBLIC_PATHS or path == "/"  # "/" decides itself: console or login page
+        public = path in PUBLIC_PATHS or path in PAGES  # a page decides itself: the page or the login page
         if principal is None and not public:
             return await self._deny(scope, receive, send, 401,
                                     "authentication required: sign in at /login, or send Authorization: Bearer TOKEN")

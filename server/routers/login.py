@@ -1,4 +1,5 @@
-"""Signing in: ``/`` (the console, or the login page), ``/?token=…``, ``/login``, ``/logout``, ``/api/v1/whoami``.
+"""Signing in: ``/`` (the console, or the login page), ``/review`` (likewise), ``/?token=…``, ``/login``,
+``/logout``, ``/api/v1/whoami``.
 
 ``/?token=TOKEN`` (the URL ``assent serve`` prints) exchanges the token for a session cookie and
 redirects to ``/`` (303), so the token leaves the address bar; a wrong token redirects to
@@ -46,6 +47,14 @@ def index(request: Request):
     if principal_of(request) is None:
         return _login_page(401)
     return FileResponse(WEB_DIR / "index.html", headers={"Cache-Control": "no-store"})
+
+
+@router.get("/review", include_in_schema=False)
+def review_page(request: Request):
+    """The review page (sessions, analytics, timeline and replay): the login page until signed in."""
+    if principal_of(request) is None:
+        return _login_page(401)
+    return FileResponse(WEB_DIR / "review.html", headers={"Cache-Control": "no-store"})
 
 
 @router.get("/login", include_in_schema=False)
