@@ -59,8 +59,8 @@ def test_everything_but_healthz_and_login_is_401_without_a_token(app, anon):
             continue
         r = anon.request(method, url, json={} if method == "POST" else None)
         tried += 1
-        if url == "/":
-            assert r.status_code == 401 and "Sign in" in r.text, "the console page must be the login page"
+        if url in ("/", "/review"):  # the console and the review page: the login page until signed in
+            assert r.status_code == 401 and "Sign in" in r.text, f"{url} must be the login page"
         else:
             assert r.status_code == 401, (method, url, r.status_code)
             assert r.headers["www-authenticate"].startswith("Bearer")
