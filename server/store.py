@@ -635,13 +635,14 @@ class SessionStore:
 
     def events(self, session_id: str, *, kinds: list[str] | None = None, after_seq: int = 0,
                limit: int = 10000) -> list[dict]:
-        with Session(self.engine) as s:
-            q = select(EventRow).where(EventRow.session_id == session_id, EventRow.seq > after_seq)
+        with Session(self.engine) as s:  # plain rows, not ORM objects: a long timeline reads faster
+            q = (select(EventRow.seq, EventRow.kind, EventRow.t, EventRow.wall_time, EventRow.step_id, EventRow.data)
+                 .where(EventRow.session_id == session_id, EventRow.seq > after_seq))
             if kinds:
                 q = q.where(EventRow.kind.in_(kinds))
-            rows = s.scalars(q.order_by(EventRow.seq).limit(limit)).all()
-            return [dict(seq=r.seq, kind=r.kind, t=r.t, wall_time=r.wall_time.isoformat(),
-                         step_id=r.step_id, data=r.data) for r in rows]
+            rows = s.execute(q.order_by(EventRow.seq).limit(limit)).all()
+            return [dict(seq=r[0], kind=r[1], t=r[2], wall_time=r[3].isoformat(), step_id=r[4], data=r[5])
+                    for r in rows]
 
     def frames(self, session_id: str) -> list[dict]:
         with Session(self.engine) as s:

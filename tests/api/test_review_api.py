@@ -252,3 +252,22 @@ def test_filters_and_analytics_on_postgresql(pg_url, tmp_path):  # noqa: F811
         assert row["visible_gain_whole_pp_mean"] == pytest.approx(25.0)
     finally:
         store.close()
+
+
+def test_bench_store_has_the_sessions_and_events_it_says(tmp_path):
+    """``assent bench review`` measures the store it claims: N sessions + one, the big one with
+    exactly the asked number of events, read back whole and summarised (steps, acknowledgements)."""
+    from server.bench_review import fill
+    from server.store import sessions_summary
+
+    store = SessionStore(tmp_path)
+    try:
+        big, small = fill(store, sessions=30, big_events=777, seed=3)
+        assert store.list_sessions(limit=1)[1] == 31
+        evs = store.events(big, limit=100000)
+        assert len(evs) == 777 and [e["seq"] for e in evs] == list(range(1, 778))
+        s = sessions_summary(store, big)
+        assert [st["state"] for st in s["steps"]] == ["done"] * len(s["steps"]) and len(s["acknowledgements"]) == len(s["steps"])
+        assert len(store.events(small)) < 40
+    finally:
+        store.close()
