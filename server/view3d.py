@@ -12,7 +12,8 @@ updater thread at ~20 Hz (never the control thread); a plan's nodes are created 
 and hidden when there is no plan. Images go to the client as JPEG. The share
 button (it needs the internet) is hidden. Each session is recorded with
 ``server.get_scene_serializer()`` and stored with the session for replay
-(``/viser/?playbackPath=…``).
+(``/viser/?playbackPath=…``); a ``replay_started`` event gives the recording's time 0 on the
+session's clock (the review page's timeline ↔ replay clock).
 """
 
 from __future__ import annotations
@@ -142,6 +143,14 @@ class View3D:
             thread = threading.Thread(target=self._run, args=(sup, serializer, stop), name="view3d", daemon=True)
             self._stop, self._thread = stop, thread
             thread.start()
+        # the recording's time 0 on the session's clock: the review page maps its timeline onto the replay
+        store = getattr(live, "store", None)
+        if store is not None and hasattr(sup, "now"):
+            try:
+                store.submit_event(live.session_id, kind="replay_started", t=float(sup.now()),
+                                   data={"recording": "viser", "note": "the viser recording's time 0"})
+            except Exception:
+                log.exception("could not record the replay's start")
 
         def finish(_live) -> bytes | None:  # end hook (control thread): stop this updater, return the recording
             stop.set()
@@ -291,26 +300,30 @@ class View3D:
             with contextlib.suppress(Exception):
                 h.remove()
         self._plan_handles = []
+        handles: list = []  # published whole, once every node exists (readers never see a part)
         nodes = plan_nodes(view) if view else []
-        for n in nodes:
-            name = f"/plan/{n['id']}"
-            if n["kind"] == "sphere":
-                h = scene.add_icosphere(name, radius=0.0015, color=n["color"], position=n["position"])
-                label_at = n["position"] + np.array([0.0, 0.0, -0.003])
-            elif n["kind"] == "segments":
-                h = scene.add_line_segments(name, points=n["points"], colors=n["color"], thickness=0.0006)
-                label_at = None
-            elif n["kind"] == "arrow":
-                h = scene.add_arrows(name, points=n["points"], colors=n["color"], shaft_radius=0.0007,
-                                     head_radius=0.0018, head_length=0.004)
-                label_at = None
-            else:
-                wxyz, pos = _wxyz_pos(n["T"])
-                h = scene.add_frame(name, axes_length=n["size"], axes_radius=n["size"] / 20, wxyz=wxyz, position=pos)
-                label_at = pos
-            self._plan_handles.append(h)
-            if label_at is not None and n["label"]:
-                self._plan_handles.append(scene.add_label(f"/plan/{n['id']}_label", n["label"], position=label_at))
+        try:
+            for n in nodes:
+                name = f"/plan/{n['id']}"
+                if n["kind"] == "sphere":
+                    h = scene.add_icosphere(name, radius=0.0015, color=n["color"], position=n["position"])
+                    label_at = n["position"] + np.array([0.0, 0.0, -0.003])
+                elif n["kind"] == "segments":
+                    h = scene.add_line_segments(name, points=n["points"], colors=n["color"], thickness=0.0006)
+                    label_at = None
+                elif n["kind"] == "arrow":
+                    h = scene.add_arrows(name, points=n["points"], colors=n["color"], shaft_radius=0.0007,
+                                         head_radius=0.0018, head_length=0.004)
+                    label_at = None
+                else:
+                    wxyz, pos = _wxyz_pos(n["T"])
+                    h = scene.add_frame(name, axes_length=n["size"], axes_radius=n["size"] / 20, wxyz=wxyz, position=pos)
+                    label_at = pos
+                handles.append(h)
+                if label_at is not None and n["label"]:
+                    handles.append(scene.add_label(f"/plan/{n['id']}_label", n["label"], position=label_at))
+        finally:  # a node that failed to be added leaves the others removable
+            self._plan_handles = handles
         self._plan_root.visible = bool(nodes)
 
     def _place_plan(self, frame: Any, state: Any) -> None:

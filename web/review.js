@@ -18,7 +18,7 @@ const MARK = { ack: ["#34d399", "acknowledged"], ack_refused: ["#fbbf24", "ack r
 const INCIDENTS = new Set(["ack_refused", "input_refused", "halt", "fault", "error", "estop", "abort", "heartbeat_lost",
   "connection_lost", "interlock", "session_interrupted"]);
 
-const S = { offset: 0, count: 0, filters: {}, sid: null, sess: null, events: [], traces: [], t0: 0, t1: 1,
+const S = { offset: 0, count: 0, filters: {}, sid: null, sess: null, events: [], traces: [], t0: 0, t1: 1, tReplay: 0,
   cursor: 0, viser: null, replaySet: null, playing: null };
 
 function esc(x) {
@@ -320,6 +320,9 @@ async function openSession(sid) {
   const ts = S.events.map((e) => e.t);
   S.t0 = ts.length ? Math.min(...ts) : 0; S.t1 = ts.length ? Math.max(...ts) : 1;
   if (S.t1 <= S.t0) S.t1 = S.t0 + 1;
+  // the viser recording's time 0 on the session's clock (older sessions: their first event)
+  const rs = S.events.find((e) => e.kind === "replay_started");
+  S.tReplay = rs ? rs.t : S.t0;
   S.steps = stepIntervals();
   $("detail").hidden = false;
   $("title").textContent = `${sess.id} · ${sess.task} · ${sess.scene} · seed ${sess.seed}`;
@@ -335,7 +338,7 @@ async function openSession(sid) {
   S.viser = null; S.replaySet = null;
   if (sess.replay_url) {
     frame.hidden = false; $("no-replay").hidden = true;
-    $("replay-hint").textContent = "viser recording; its clock is the timeline's minus the session's start";
+    $("replay-hint").textContent = `viser recording; its clock = the timeline's − ${(S.tReplay - S.t0).toFixed(2)} s (when it started)`;
     frame.src = sess.replay_url + "&hideViserLogo";
   } else {
     frame.hidden = true; frame.removeAttribute("src"); $("no-replay").hidden = false; $("replay-hint").textContent = "";
@@ -372,7 +375,7 @@ function setReplay(tRel) {
 function setCursor(t, from) {
   S.cursor = Math.min(Math.max(t, S.t0), S.t1);
   if (from !== "range") $("cursor").value = S.cursor;
-  if (from !== "replay") setReplay(S.cursor - S.t0);
+  if (from !== "replay") setReplay(Math.max(S.cursor - S.tReplay, 0));
   $("clock").textContent = (S.cursor - S.t0).toFixed(2);
   if ($("tl-cursor")) renderTimelineCursor();
   const tr = traceAt(S.cursor), T = tr && (tr.data.T_world_tool || Object.entries(tr.data).find(([k]) => k.startsWith("T_world_"))?.[1]);
@@ -391,10 +394,10 @@ setInterval(() => {  // the replay's clock → the cursor (when viser plays on i
   const c = replayClock();
   $("replay-clock").textContent = c === null ? "—" : c.toFixed(2);
   if (c === null) return;
-  if (S.replaySet === null) { setReplay(S.cursor - S.t0); return; }  // just loaded: show the cursor's time
-  if (S.playing === null && Math.abs(c - S.replaySet) > 0.06 && Math.abs(c - (S.cursor - S.t0)) > 0.06) {
+  if (S.replaySet === null) { setReplay(Math.max(S.cursor - S.tReplay, 0)); return; }  // just loaded: show the cursor's time
+  if (S.playing === null && Math.abs(c - S.replaySet) > 0.06 && Math.abs(c - (S.cursor - S.tReplay)) > 0.06) {
     S.replaySet = c;
-    setCursor(S.t0 + c, "replay");
+    setCursor(S.tReplay + c, "replay");
   }
 }, 100);
 function togglePlay() {
@@ -425,5 +428,5 @@ async function main() {
   const sid = new URLSearchParams(location.search).get("session");
   if (sid) openSession(sid).catch((e) => { $("filter-error").textContent = e.message; });
 }
-window.assentReview = () => ({ cursor: S.cursor - S.t0, replay: replayClock(), session: S.sid });
+window.assentReview = () => ({ cursor: S.cursor - S.t0, replay: replayClock(), replayStart: S.tReplay - S.t0, session: S.sid });
 main();

@@ -93,3 +93,21 @@ def test_a_click_in_the_3d_view_is_the_gestures_click_and_the_plan_nodes_sit_in_
     first = list(view._plan_handles)
     time.sleep(0.2)
     assert view._plan_handles == first                    # not re-created while the plan stays
+
+
+def test_the_recordings_time_zero_is_an_event_on_the_sessions_clock(viewed):
+    """The review page maps its timeline onto the replay with ``replay_started``: attached before the
+    first tick, so at or after session_started and before every later event of the session."""
+    live, view = viewed
+    store = live.store
+    wait_for(lambda: view._clicks_on)  # the program runs: it asks for the click
+    live.supervisor.submit_input("click", tuple(live.supervisor.rig.target_uv), "test")
+    wait_for(lambda: any(e["kind"] == "plan" for e in store.events(live.session_id)))
+    evs = store.events(live.session_id)
+    kinds = [e["kind"] for e in evs]
+    assert kinds.count("replay_started") == 1
+    r = evs[kinds.index("replay_started")]
+    started = evs[kinds.index("session_started")]["t"]
+    assert started <= r["t"] < started + 5.0
+    assert all(e["t"] >= r["t"] for e in evs if e["kind"] not in ("session_started", "replay_started"))
+    assert len(evs) > 2

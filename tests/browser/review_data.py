@@ -3,7 +3,7 @@ the real :class:`server.store.SessionStore` (events as the supervisor emits them
 image files, end of session with its metrics) and a real viser recording of the tool moving along
 the recorded trace (viser's own scene serializer, as ``server.view3d`` records a live session).
 
-The retraction session ``REVIEWED`` runs 0–6 s: approach (acknowledged after 1.25 s, by key),
+The retraction session ``reviewed`` runs 0–6.2 s (its recording starts at 0.3 s): approach (acknowledged after 1.25 s, by key),
 retract (hold to run, a halt at 4 s), a refused acknowledgement, a fault; the tool moves along x
 by 10 mm per second from x = 0 at t = 1 s to x = 50 mm at t = 6 s.
 """
@@ -30,8 +30,13 @@ def _T(x_m: float) -> list:
     return T.tolist()
 
 
+#: the session time (s) at which the viser recording starts (its time 0), as ``replay_started`` records
+REPLAY_START = 0.3
+
+
 def _recording(trace_t: list[float]) -> bytes:
-    """A viser recording: a tool box at the traced poses, one sleep per trace period."""
+    """A viser recording started at :data:`REPLAY_START`: a tool box at the traced poses, one sleep
+    per trace period."""
     import viser
 
     server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
@@ -41,7 +46,7 @@ def _recording(trace_t: list[float]) -> bytes:
         server.scene.add_grid("/grid", width=0.2, height=0.2, cell_size=0.01)
         tool = server.scene.add_box("/world/psm1/tool", dimensions=(0.004, 0.004, 0.02), color=(220, 220, 220),
                                     position=(0.0, 0.01, 0.05))
-        last = 0.0
+        last = REPLAY_START
         for t in trace_t:
             ser.insert_sleep(t - last)
             last = t
@@ -72,6 +77,7 @@ def fill(data_dir: Path) -> dict:
             sid, kind=kind, t=t, step_id=step, data=d, images=images)
         rng = np.random.default_rng(1)
         ev("session_started", 0.0, task="retraction", scene="flap-left", seed=7)
+        ev("replay_started", REPLAY_START, recording="viser")
         ev("detection", 0.2, images={"left": rng.integers(0, 255, (48, 64, 3), dtype=np.uint8)}, found=True)
         ev("metrics", 0.3, visible_before_whole=0.42, visible_before_roi=0.30)
         view = {"primitives": [], "figures": [{"label": "grasp depth", "value": 4.2, "unit": "mm", "digits": 1},

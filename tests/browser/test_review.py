@@ -133,7 +133,7 @@ def test_filter_open_and_the_replay_follows_the_timeline(page, server):
         clock = _t(pg, "[data-testid=clock]")
         assert abs(clock - t_rel) < 0.05, (clock, t_rel)
         replay = _replay_clock(pg)
-        assert replay is not None and abs(replay - clock) < 0.02, (replay, clock)     # viser's clock set
+        assert replay is not None and abs(replay - (clock - review_data.REPLAY_START)) < 0.02, (replay, clock)
         assert _t(pg, "[data-testid=replay-clock]") == pytest.approx(replay, abs=0.01)
         x = _tool_x(pg)
         assert abs(x - review_data.tool_x_mm(clock)) <= 0.5 + 1e-6, (x, clock)          # the traced pose then
@@ -145,7 +145,7 @@ def test_filter_open_and_the_replay_follows_the_timeline(page, server):
     pg.wait_for_timeout(1500)
     clock, replay = _t(pg, "[data-testid=clock]"), _replay_clock(pg)
     assert clock > 1.4 + 0.5, clock
-    assert abs(clock - replay) < 0.3, (clock, replay)
+    assert abs(clock - review_data.REPLAY_START - replay) < 0.3, (clock, replay)
     assert not pg.errors, pg.errors
 
 
