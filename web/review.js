@@ -14,7 +14,7 @@ const MARK = { ack: ["#34d399", "acknowledged"], ack_refused: ["#fbbf24", "ack r
   error: ["#ef4444", "error"], estop: ["#ef4444", "emergency stop"], abort: ["#f87171", "abort"],
   heartbeat_lost: ["#f87171", "heartbeat lost"], connection_lost: ["#f87171", "connection lost"],
   interlock: ["#fb923c", "interlock"], input: ["#38bdf8", "input"], plan: ["#38bdf8", "plan"],
-  detection: ["#7f93a8", "detection"], trial: ["#38bdf8", "trial"], session_interrupted: ["#ef4444", "interrupted"] };
+  detection: ["#7f93a8", "detection"], pedal: ["#64748b", "pedal"], replay_started: ["#e2e8f0", "replay starts"], trial: ["#38bdf8", "trial"], session_interrupted: ["#ef4444", "interrupted"] };
 const INCIDENTS = new Set(["ack_refused", "input_refused", "halt", "fault", "error", "estop", "abort", "heartbeat_lost",
   "connection_lost", "interlock", "session_interrupted"]);
 
@@ -312,6 +312,13 @@ function renderTables() {
   $("keyframes").innerHTML = s.frames.map((f) => `<figure data-t="${f.t}"><img alt="${esc(f.name)}" src="/api/v1/sessions/${esc(S.sid)}/frames/${f.id}"><figcaption>${esc(f.name)} · ${rel(f.t)} s</figcaption></figure>`).join("");
   for (const el of document.querySelectorAll("#keyframes figure, #incidents tr[data-t]")) el.addEventListener("click", () => setCursor(+el.dataset.t, "frame"));
 }
+function versionText(v) {
+  // software and model versions: assent's own, and each model file's sha256 (first 12 hex digits)
+  const sw = v.software, out = [];
+  if (sw) out.push(typeof sw === "object" ? `assent ${sw.assent || "?"}` : `software ${sw}`);
+  for (const [name, m] of Object.entries(v.models || {})) if (m && m.sha256) out.push(`${name} sha256 ${String(m.sha256).slice(0, 12)}…`);
+  return out.join(" · ") || "versions —";
+}
 async function openSession(sid) {
   const [sess, evs] = await Promise.all([getJSON(`/api/v1/sessions/${encodeURIComponent(sid)}`),
     getJSON(`/api/v1/sessions/${encodeURIComponent(sid)}/events?limit=100000`)]);
@@ -328,7 +335,7 @@ async function openSession(sid) {
   $("title").textContent = `${sess.id} · ${sess.task} · ${sess.scene} · seed ${sess.seed}`;
   $("summary").innerHTML = `<b>${esc(sess.task)}</b> on <b>${esc(sess.scene)}</b> (seed ${esc(sess.seed)}) ·
     ${esc((sess.created_at || "").replace("T", " ").slice(0, 19))} UTC · outcome <b class="oc ${esc(sess.outcome || sess.status)}">${esc(sess.outcome || sess.status)}</b> ·
-    ${S.events.length} events · ${sess.acknowledgements.length} acknowledgements · ${sess.refused_acknowledgements.length} refused · software ${esc((sess.versions || {}).software || "—")}`;
+    ${S.events.length} events · ${sess.acknowledgements.length} acknowledgements · ${sess.refused_acknowledgements.length} refused · ${esc(versionText(sess.versions || {}))}`;
   const cur = $("cursor");
   cur.min = S.t0; cur.max = S.t1; cur.step = Math.max((S.t1 - S.t0) / 2000, 0.001);
   S.cursor = S.t0;
