@@ -14,9 +14,11 @@ const MARK = { ack: ["#34d399", "acknowledged"], ack_refused: ["#fbbf24", "ack r
   error: ["#ef4444", "error"], estop: ["#ef4444", "emergency stop"], abort: ["#f87171", "abort"],
   heartbeat_lost: ["#f87171", "heartbeat lost"], connection_lost: ["#f87171", "connection lost"],
   interlock: ["#fb923c", "interlock"], input: ["#38bdf8", "input"], plan: ["#38bdf8", "plan"],
-  detection: ["#7f93a8", "detection"], pedal: ["#64748b", "pedal"], replay_started: ["#e2e8f0", "replay starts"], trial: ["#38bdf8", "trial"], session_interrupted: ["#ef4444", "interrupted"] };
+  detection: ["#7f93a8", "detection"], pedal: ["#64748b", "pedal"], replay_started: ["#e2e8f0", "replay starts"], trial: ["#38bdf8", "trial"], session_interrupted: ["#ef4444", "interrupted"],
+  plan_withdrawn: ["#fb923c", "plan withdrawn (scene moved)"], plan_edited: ["#38bdf8", "plan edited"],
+  edit_refused: ["#fbbf24", "edit refused"] };
 const INCIDENTS = new Set(["ack_refused", "input_refused", "halt", "fault", "error", "estop", "abort", "heartbeat_lost",
-  "connection_lost", "interlock", "session_interrupted"]);
+  "connection_lost", "interlock", "session_interrupted", "plan_withdrawn", "edit_refused"]);
 
 const S = { offset: 0, count: 0, filters: {}, sid: null, sess: null, events: [], traces: [], t0: 0, t1: 1, tReplay: 0,
   cursor: 0, viser: null, replaySet: null, playing: null };
