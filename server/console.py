@@ -260,7 +260,8 @@ class Console:
         camera = cam_model.to_dict() if hasattr(cam_model, "to_dict") else None
         plan = snap.get("plan")
         digest = plan.get("digest") if isinstance(plan, dict) else None
-        overlay = self._overlay(sup, digest, cam_model) if plan else None
+        # a plan's overlay belongs to the session it was made for: none once the session has ended
+        overlay = self._overlay(sup, digest, cam_model) if plan and live.running else None
         return {"session": {"id": live.session_id, "scene": live.scene, "seed": live.seed,
                             "task": live.task, "running": live.running, "outcome": live.outcome},
                 "snapshot": snap, "overlay": overlay, "camera": camera,

@@ -236,6 +236,10 @@ class Hub:
         self.heartbeat_gaps: collections.deque[float] = collections.deque(maxlen=600)
         #: clients disconnected for not reading (count)
         self.kicked = 0
+        #: why nobody holds control, while nobody does: ``{"reason", "t", "console"}`` (wall time, s)
+        self.vacated: dict | None = None
+        #: the last camera frame sent (JPEG): a page that connects gets it at once
+        self._last_jpeg: bytes | None = None
 
     # ------------------------------------------------------------ lifecycle
     async def start(self) -> None:
@@ -292,8 +296,13 @@ class Hub:
     def control_info(self, cid: str | None) -> dict:
         gaps = list(self.heartbeat_gaps)
         return {"holder": self.controller, "you": cid is not None and cid == self.controller,
+                "holder_who": self._who(self.controller), "vacated": self.vacated if self.controller is None else None,
                 "clients": len(self.clients),
                 "heartbeat_gap_ms_max": round(1e3 * max(gaps), 1) if gaps else None}
+
+    def _who(self, cid: str | None) -> str | None:
+        c = self.clients.get(cid) if cid is not None else None
+        return c.principal.describe() if c is not None and c.principal is not None else None
 
     def lease_refusal(self, principal: Principal | None) -> str | None:
         """Why a REST action of ``principal`` must be refused while a page holds control, or None."""
@@ -356,6 +365,7 @@ class Hub:
                 jpeg = await asyncio.to_thread(self.console.live_jpeg, self._last_frame_id)
                 if jpeg is not None:
                     self._last_frame_id, data = jpeg
+                    self._last_jpeg = data
                     for c in list(self.clients.values()):
                         if not crowd or c.id == self.controller or self._tick % CROWD_FRAME_EVERY == 0:
                             self._offer(c, data, "frame")
@@ -392,6 +402,8 @@ class Hub:
         c.sender = asyncio.create_task(c.send_loop())
         self._offer(c, json.dumps({"type": "welcome", "client_id": c.id, "role": principal.role,
                                    "control": self.control_info(c.id)}))
+        if self._last_jpeg is not None and self.console.live is not None:
+            self._offer(c, self._last_jpeg, "frame")  # the current image at once, also after a session ended
         kicked = asyncio.ensure_future(c.kicked.wait())
         recv: asyncio.Future = asyncio.ensure_future(ws.receive())
         try:
@@ -425,10 +437,12 @@ class Hub:
             if self.controller != cid:
                 return
             self.controller = self.controller_login = None
+            self.vacated = {"reason": f"the controlling page's connection was lost (console {cid})",
+                            "t": time.time(), "console": cid}
             sup = self.console.supervisor()
             if sup is not None:
                 sup.connection_lost(f"websocket:{cid}")
-        self.notify({"type": "control", "holder": None, "reason": reason})
+        self.notify({"type": "control", "holder": None, "reason": self.vacated["reason"], "from": cid})
 
     async def _receive(self, c: Client, m: dict) -> dict | None:
         """Validate one websocket message and apply it; every refusal is a ``refused`` reply."""
@@ -529,15 +543,23 @@ class Hub:
             c = self.clients.get(cid)
             self.controller = cid
             self.controller_login = c.principal.login if c is not None and c.principal is not None else None
+            self.vacated = None
             self._last_heartbeat = None
-            self.notify({"type": "control", "holder": cid})
+            taken = old is not None and old != cid
+            self.notify({"type": "control", "holder": cid, "from": old if taken else None,
+                         "reason": f"console {cid} ({self._who(cid) or 'a console'}) took control from console {old}"
+                         if taken else f"console {cid} took control"})
             return {"type": "control", "holder": cid, "you": True}
         if kind == "release_control":
             if self.controller == cid:
                 if sup is not None:
                     sup.pedal(False, source)
                 self.controller = self.controller_login = None
-                self.notify({"type": "control", "holder": None})
+                why = f"console {cid} released control"
+                if msg.get("reason"):
+                    why += f" ({msg['reason']})"
+                self.vacated = {"reason": why, "t": time.time(), "console": cid}
+                self.notify({"type": "control", "holder": None, "reason": why, "from": cid})
             return None
         if kind == "input":  # a click on the live image for a gesture that asks for one
             reply = self.console.input_message(msg, source, self.notify)

@@ -63,7 +63,9 @@ def _is_loopback(host: str) -> bool:
     return host in ("127.0.0.1", "localhost", "::1") or host.startswith("127.")
 
 
-def run(args: argparse.Namespace) -> int:
+def run(args: argparse.Namespace, configure=None) -> int:
+    """Serve until interrupted. ``configure(settings)`` (optional) adjusts the settings before the
+    app is built — ``assent bench page`` slows the retraction down this way."""
     import uvicorn
 
     from .app import create_app
@@ -98,6 +100,8 @@ def run(args: argparse.Namespace) -> int:
                 print(f"assent serve: flap model {str(args.model)!r} does not exist", file=sys.stderr)
                 return 2
             settings.model_path = args.model
+        if configure is not None:
+            configure(settings)
         app = create_app(settings)
     except (StoreError, TokenError) as e:
         print(f"assent serve: {e}", file=sys.stderr)

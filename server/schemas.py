@@ -85,6 +85,8 @@ class TakeControl(WsMessage):
 
 class ReleaseControl(WsMessage):
     type: Literal["release_control"]
+    #: why the page lets go (shown to the others), e.g. "the page was hidden during a moving step"
+    reason: Source | None = None
 
 
 class Heartbeat(WsMessage):

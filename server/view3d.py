@@ -8,7 +8,7 @@ disparity has no match) and the hit is projected into the left image.
 viser (pinned 1.1.1) listens on 127.0.0.1 only, on an internal port; the console serves its
 client and proxies its websocket (``server.routers.viser_proxy``). Scene nodes are created once
 per session from ``rig.visuals()`` and then only moved, from ``supervisor.world_state()``, by an
-updater thread at ~20 Hz (never the control thread); a plan's nodes are created once per plan
+updater thread at ~30 Hz (never the control thread); a plan's nodes are created once per plan
 and hidden when there is no plan. Images go to the client as JPEG. The share
 button (it needs the internet) is hidden. Each session is recorded with
 ``server.get_scene_serializer()`` and stored with the session for replay
@@ -97,7 +97,7 @@ def _wxyz_pos(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 class View3D:
     """One ViserServer for the console; :meth:`attach` shows (and records) a live session."""
 
-    def __init__(self, *, rate_hz: float = 20.0, image_width: int = 320):
+    def __init__(self, *, rate_hz: float = 30.0, image_width: int = 320):
         import viser
 
         self.server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
@@ -106,6 +106,7 @@ class View3D:
         with contextlib.suppress(AttributeError):
             self.server.gui.main_panel.minimize()  # the console's own panels carry the controls
         self.server.scene.set_up_direction("+z")
+        self._light()
         self.rate_hz, self.image_width = rate_hz, image_width
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
@@ -115,6 +116,12 @@ class View3D:
         self._clicks_on = False
         self._lock = threading.Lock()
         self.updates = 0
+
+    def _light(self) -> None:
+        """viser's default lights without their shadows: each shadow-casting light renders a
+        shadow map every frame, which on software WebGL cost ~100 ms of the page's main thread per
+        frame even for a small view (``assent bench page``)."""
+        self.server.scene.configure_default_lights(enabled=True, cast_shadow=False)
 
     @property
     def port(self) -> int:
@@ -129,6 +136,7 @@ class View3D:
         with self._lock:
             self._set_clicks(False)
             self.server.scene.reset()
+            self._light()
             self._nodes = {}
             self._plan_handles = []
             self._live = live

@@ -1,121 +1,197 @@
 // Assent console page: plain JS, no framework, nothing fetched from outside this origin.
-// Live state comes over the websocket /api/v1/live (JSON state ~10 Hz + JPEG frames);
-// keys (keydown AND keyup, also inside the same-origin viser iframe) become pedal/ack/estop.
+// Live state comes over the websocket /api/v1/live, owned by a Web Worker (live-worker.js: its
+// heartbeats do not wait for this thread, which also runs the 3D view); keys (keydown AND keyup,
+// also inside the same-origin viser iframe) become pedal/ack/estop (bindings: keys.js).
 "use strict";
 
 const $ = (id) => document.getElementById(id);
-const KEYS_DEFAULT = { hold0: "Space", hold1: "KeyB", stop: "Escape" };
-const keys = Object.assign({}, KEYS_DEFAULT, JSON.parse(localStorage.getItem("assent.keys") || "{}"));
-const S = { ws: null, clientId: null, control: { you: false, holder: null }, state: null, held: new Set(),
-  frame: null, masks: {}, lastSession: null, binding: null, pressedStep: null, scenes: {} };
+const S = { clientId: null, role: null, control: { you: false, holder: null }, state: null, held: new Set(),
+  frame: null, masks: {}, lastSession: null, binding: null, scenes: {}, note: null, conn: false,
+  diag: { keyup: [], haltShown: [], frames: [], framesIn: 0 } };
 
-// ---------------------------------------------------------------- websocket
-function connect() {
-  const ws = new WebSocket(`${location.protocol === "https:" ? "wss" : "ws"}://${location.host}/api/v1/live`);
-  ws.binaryType = "blob";
-  S.ws = ws;
-  ws.onopen = () => { setConn(true); };
-  ws.onclose = () => { setConn(false); S.control = { you: false, holder: null }; renderControl(); setTimeout(connect, 1000); };
-  ws.onmessage = (ev) => {
-    if (typeof ev.data !== "string") { showFrame(ev.data); return; }
-    const m = JSON.parse(ev.data);
-    if (m.type === "welcome") { S.clientId = m.client_id; S.control = m.control; renderControl(); }
-    else if (m.type === "state") { S.state = m; S.control = m.control; render(); }
-    else if (m.type === "refused") { flash(m.reason, true); }
-    else if (m.type === "control") { if (m.you !== undefined) S.control.you = m.you; }
-    else if (m.type === "event" && m.kind === "ack_refused") { flash(`acknowledgement refused: ${m.data.reason}`, true); }
-    else if (m.type === "input_result") { if (m.result === "refused") flash(`click refused: ${m.reason}`, true); else flash("plan ready", false); }
-    else if (m.type === "session_ended") { loadSessions(); }
-  };
+// ---------------------------------------------------------------- the live channel (a worker)
+const live = new Worker("/static/live-worker.js");
+live.onmessage = (ev) => {
+  const m = ev.data;
+  if (m.kind === "frame") showFrame(m.data);
+  else if (m.kind === "text") onMessage(JSON.parse(m.data));
+  else if (m.kind === "open") setConn(true);
+  else if (m.kind === "close") { setConn(false); S.control = { you: false, holder: null }; renderControl(); fetch("/api/v1/whoami").catch(() => {}); }
+  else if (m.kind === "released") { S.held.clear(); viewHold(false); note(`the hold was released: ${m.why}`, "bad"); }
+  else if (m.kind === "stats") S.diag.worker = m.stats;
+};
+live.postMessage({ cmd: "connect", url: `${location.protocol === "https:" ? "wss" : "ws"}://${location.host}/api/v1/live` });
+// the worker sends heartbeats only while this thread shows it is alive (and the page is visible)
+setInterval(() => live.postMessage({ cmd: "alive", visible: !document.hidden, stats: true }), 100);
+// every message names the session the page shows (the server refuses one for another session)
+function send(msg) {
+  const sid = S.state && S.state.session && S.state.session.id;
+  live.postMessage({ cmd: "send", msg: sid && msg.session_id === undefined ? Object.assign({ session_id: sid }, msg) : msg });
 }
-function send(msg) { if (S.ws && S.ws.readyState === 1) S.ws.send(JSON.stringify(msg)); }
-function setConn(on) { const c = $("conn"); c.textContent = on ? "connected" : "offline"; c.className = "pill " + (on ? "on" : "off"); }
-// heartbeats every 100 ms while holding control; the largest gap between two sends is kept for diagnosis
-S.hb = { last: null, maxGapMs: 0 };
-setInterval(() => {
-  if (!S.control.you) { S.hb.last = null; return; }
-  const now = performance.now();
-  if (S.hb.last !== null) S.hb.maxGapMs = Math.max(S.hb.maxGapMs, now - S.hb.last);
-  S.hb.last = now;
-  send({ type: "heartbeat" });
-}, 100);
-window.assentDiagnostics = () => ({ heartbeatMaxGapMs: S.hb.maxGapMs });
+function onMessage(m) {
+  if (m.type === "welcome") { S.clientId = m.client_id; S.role = m.role; S.control = m.control; renderControl(); }
+  else if (m.type === "state") { S.state = m; S.control = m.control; render(); }
+  else if (m.type === "refused") note(m.reason, "bad");
+  else if (m.type === "control") onControl(m);
+  else if (m.type === "event") onEvent(m);
+  else if (m.type === "input_result") { if (m.result === "refused") note(`click refused: ${m.reason}`, "bad"); else note("plan ready", "ok"); }
+  else if (m.type === "session_ended") loadSessions();
+  else if (m.type === "audit" && !m.ok) setBanner("fault", "Audit log cannot be written — motion is refused", m.reason || "");
+}
+function onControl(m) {
+  if (m.you !== undefined) { S.control.you = m.you; S.control.holder = m.holder; renderControl(); return; }
+  const wasMine = S.control.you;
+  S.control.holder = m.holder; S.control.you = m.holder !== null && m.holder === S.clientId;
+  if (wasMine && !S.control.you && m.holder) note(`control was taken from this page: ${m.reason}`, "bad");
+  renderControl();
+}
+// a halt reaches the page as an event at once (the state follows within 100 ms): show it now
+function onEvent(m) {
+  if (m.kind === "ack_refused") note(`acknowledgement refused: ${m.data.reason}`, "bad");
+  if ((m.kind === "halt" || m.kind === "estop") && S.state && S.state.snapshot) {
+    const snap = S.state.snapshot;
+    S.state.snapshot = Object.assign({}, snap, { moving: false, halt: m.kind === "halt"
+      ? { cause: m.data.cause, reason: m.data.reason, source: m.data.source, t: m.t }
+      : { cause: "estop", reason: `emergency stop by ${m.data.source}`, source: m.data.source, t: m.t } });
+    render();
+  }
+}
+function setConn(on) { S.conn = on; const c = $("conn"); c.textContent = on ? "connected" : "offline"; c.className = "pill " + (on ? "on" : "off"); }
+window.assentDiagnostics = () => ({ heartbeatMaxGapMs: S.diag.worker ? S.diag.worker.maxGapMs : null, worker: S.diag.worker,
+  keyup: S.diag.keyup.slice(), haltShown: S.diag.haltShown.slice(), framesIn: S.diag.framesIn,
+  viewFrames: viewPace() ? viewPace().frames : null });
 
 // ---------------------------------------------------------------- commands
+const snapshot = () => S.state && S.state.snapshot;
+const running = () => { const st = S.state; return !!(st && st.session && st.session.running && st.snapshot && !st.snapshot.finished); };
 function currentStep() {
-  const snap = S.state && S.state.snapshot; if (!snap || !snap.steps) return null;
+  const snap = snapshot(); if (!snap || !snap.steps) return null;
   return snap.steps.find((s) => s.id === snap.current_step) || null;
 }
 function pedal(pressed, source) {
+  if (!pressed) { send({ type: "pedal", pressed: false, source }); return; }  // a release is always sent
+  if (!running()) { note("no session is running — start one", "info"); return; }
+  if (!S.control.you) { note("this page is watching: take control first", "bad"); return; }
   const st = currentStep();
-  const msg = { type: "pedal", pressed, source };
-  if (pressed && st && st.state === "awaiting_ack") { msg.step_id = st.id; msg.digest = st.digest; }
-  if (!S.control.you) { if (pressed) flash("take control first: this page is watching", true); return; }
-  if (pressed) send({ type: "heartbeat" });  // a press proves the page is alive: the heartbeat it carries is fresh
+  const msg = { type: "pedal", pressed: true, source };
+  if (st && st.state === "awaiting_ack") { msg.step_id = st.id; msg.digest = st.digest; }
+  send({ type: "heartbeat" });  // a press proves the page is alive: the heartbeat it carries is fresh
   send(msg);
 }
 function estop(source) { send({ type: "estop", source }); }
+function abort() {
+  if (!running()) return;
+  if (!S.control.you) {
+    if (S.control.holder) { note("another console holds control: take control to abort (Esc stops from any page)", "bad"); return; }
+    send({ type: "take_control" });  // nobody holds it (an orphaned session): take it, then abort
+  }
+  send({ type: "abort", source: "button" });
+}
+function takeControl() {
+  if (document.hidden) return;  // a hidden page cannot take control
+  if (S.control.you) { send({ type: "release_control" }); return; }
+  const holder = S.control.holder;
+  if (!holder) { send({ type: "take_control" }); return; }
+  ask(`Console ${holder}${S.control.holder_who ? ` (${S.control.holder_who})` : ""} holds control. Take it? ` +
+      "That page is told, and its hold (if any) is released.", "Take control", () => send({ type: "take_control" }));
+}
 
-function holdKeys() { return [keys.hold0, keys.hold1].filter(Boolean); }
+// ---------------------------------------------------------------- keys (minimal work: send first)
+function viewPace() { try { return $("viser").contentWindow.assentPace || null; } catch (e) { return null; } }
+// while a hold key is held the 3D view draws only if its frames are cheap (viser-pace.js)
+function viewHold(on) { const p = viewPace(); if (p) p.hold(on); }
 function onKeyDown(e) {
-  if (S.binding) { e.preventDefault(); keys[S.binding] = e.code; localStorage.setItem("assent.keys", JSON.stringify(keys)); S.binding = null; renderKeys(); return; }
-  if (e.target && (e.target.tagName === "INPUT" || e.target.tagName === "SELECT") && e.code !== keys.stop) return;
-  if (e.code === keys.stop) { e.preventDefault(); estop(`key:${e.code}`); return; }
-  if (holdKeys().includes(e.code)) {
+  if (Keys.isStop(e.code)) { e.preventDefault(); estop(`key:${e.code}`); S.binding = null; hideAsk(); renderKeys(); return; }
+  if (S.binding) { e.preventDefault(); const why = Keys.bind(S.binding, e.code); S.binding = null; renderKeys(); if (why) note(why, "bad"); return; }
+  if (e.target && (e.target.tagName === "INPUT" || e.target.tagName === "SELECT")) return;
+  if (Keys.isHold(e.code)) {
     e.preventDefault();
     if (e.repeat || S.held.has(e.code)) return;
     S.held.add(e.code);
-    if (S.held.size === 1) pedal(true, `key:${e.code}`);
+    if (S.held.size === 1) { pedal(true, `key:${e.code}`); viewHold(true); }
   }
 }
 function onKeyUp(e) {
-  if (holdKeys().includes(e.code)) {
-    e.preventDefault();
-    if (!S.held.delete(e.code)) return;
-    if (S.held.size === 0) pedal(false, `key:${e.code}`);
-  }
+  if (!Keys.isHold(e.code)) return;
+  e.preventDefault();
+  if (!S.held.delete(e.code)) return;
+  if (S.held.size === 0) { pedal(false, `key:${e.code}`); S.diag.keyup.push(Date.now()); viewHold(false); }
 }
-function releaseAll(why) { if (S.held.size) { S.held.clear(); pedal(false, why); } }
+function releaseAll(why) { if (S.held.size) { S.held.clear(); pedal(false, why); viewHold(false); } }
 function listen(win) {
   win.addEventListener("keydown", onKeyDown, true);
   win.addEventListener("keyup", onKeyUp, true);
-  win.addEventListener("blur", () => releaseAll("focus-lost"));
 }
 listen(window);
-// the viser iframe is same-origin (served by the console), so its key events are ours too
+// the viser iframe is same-origin (served by the console), so its key events are ours too; focus
+// moving between the page and the iframe blurs one window: a held key stays held then
 $("viser").addEventListener("load", () => { try { listen($("viser").contentWindow); } catch (err) { console.warn(err); } });
-// focus moving between the page and the iframe blurs one window; keep a held key held then
-window.addEventListener("blur", () => {});
+// a hidden page releases its hold, and gives up control of a step that executes (it cannot watch it)
+document.addEventListener("visibilitychange", () => {
+  live.postMessage({ cmd: "alive", visible: !document.hidden });
+  if (!document.hidden) return;
+  releaseAll("page-hidden");
+  const cur = currentStep();
+  if (S.control.you && cur && cur.state === "executing") send({ type: "release_control", reason: "the page was hidden during a moving step" });
+});
 
+// ---------------------------------------------------------------- buttons
 $("estop").addEventListener("click", () => estop("button"));
-$("take-control").addEventListener("click", () => send({ type: S.control.you ? "release_control" : "take_control" }));
+$("take-control").addEventListener("click", takeControl);
+$("abort").addEventListener("click", abort);
 $("ack").addEventListener("click", () => {
   const st = currentStep(); if (!st) return;
-  if (!S.control.you) { flash("take control first: this page is watching", true); return; }
+  if (!S.control.you) { note("this page is watching: take control first", "bad"); return; }
   send({ type: "ack", step_id: st.id, digest: st.digest, source: "button" });
 });
 const hold = $("hold");
-hold.addEventListener("pointerdown", (e) => { hold.setPointerCapture(e.pointerId); hold.classList.add("active"); pedal(true, "button"); });
-const holdUp = () => { if (hold.classList.contains("active")) { hold.classList.remove("active"); pedal(false, "button"); } };
+hold.addEventListener("pointerdown", (e) => { if (hold.disabled) return; hold.setPointerCapture(e.pointerId); hold.classList.add("active"); pedal(true, "button"); viewHold(true); });
+const holdUp = () => { if (hold.classList.contains("active")) { hold.classList.remove("active"); pedal(false, "button"); viewHold(false); } };
 hold.addEventListener("pointerup", holdUp); hold.addEventListener("pointercancel", holdUp); hold.addEventListener("lostpointercapture", holdUp);
+$("banner-actions").addEventListener("click", (e) => {
+  const act = e.target && e.target.dataset && e.target.dataset.act;
+  if (act === "take") takeControl(); else if (act === "abort") abort();
+});
+$("ask-no").addEventListener("click", hideAsk);
+$("ask-yes").addEventListener("click", () => { const fn = S.askYes; hideAsk(); if (fn) fn(); });
 
-$("start").addEventListener("click", async () => {
-  $("start-error").textContent = ""; $("start").disabled = true;
+$("start").addEventListener("click", () => {
+  const snap = snapshot(), cur = currentStep();
+  if (running() && cur && cur.state === "awaiting_ack") {
+    ask(`Session ${S.state.session.id} awaits acknowledgement of '${cur.name}'. Starting a new session ends it (aborted). Start anyway?`,
+        "Start anyway", startSession);
+    return;
+  }
+  if (running() && snap && !snap.moving && !(cur && cur.state === "executing")) {
+    ask(`Session ${S.state.session.id} is still running (${snap.phase}). Starting a new session ends it. Start anyway?`, "Start anyway", startSession);
+    return;
+  }
+  startSession();
+});
+async function startSession() {
+  $("start-error").textContent = ""; $("start-abort").hidden = true; $("start").disabled = true;
   const scene = $("scene").value, task = S.scenes[scene];
   setBanner("busy", "Starting", `building the scene, perceiving, planning (${task || "?"})…`);
   try {
     const r = await fetch("/api/v1/sessions", { method: "POST", headers: { "content-type": "application/json" },
       body: JSON.stringify({ task, scene, seed: Number($("seed").value) }) });
     const body = await r.json();
-    if (!r.ok) $("start-error").textContent = typeof body.detail === "string" ? body.detail : JSON.stringify(body.detail);
-    else if (!S.control.you) send({ type: "take_control" });
+    if (!r.ok) {
+      $("start-error").textContent = typeof body.detail === "string" ? body.detail : JSON.stringify(body.detail);
+      $("start-abort").hidden = !(r.status === 409 && /abort/.test($("start-error").textContent));
+    } else if (!S.control.you && !document.hidden) send({ type: "take_control" });
   } catch (err) { $("start-error").textContent = String(err); }
   $("start").disabled = false;
-});
+}
+$("start-abort").addEventListener("click", abort);
 
-document.querySelectorAll(".key").forEach((b) => b.addEventListener("click", () => {
+document.querySelectorAll(".key[data-bind]").forEach((b) => b.addEventListener("click", () => {
   S.binding = b.dataset.bind; renderKeys(); b.blur();
 }));
+$("stop-keys").addEventListener("click", (e) => {
+  const code = e.target && e.target.dataset && e.target.dataset.unbind;
+  if (code) { const why = Keys.unbindStop(code); if (why) note(why, "bad"); renderKeys(); }
+});
 
 // the page offers each scene with the task it is built for; Start runs that task
 async function loadScenes() {
@@ -129,72 +205,143 @@ async function loadSessions() {
   const r = await fetch("/api/v1/sessions?limit=5"); const body = await r.json();
   $("sessions").innerHTML = body.data.length ? body.data.map((s) => {
     const replay = s.recording_path ? ` · <a href="/viser/?playbackPath=/api/v1/sessions/${s.id}/recording" target="_blank">replay</a>` : "";
-    return `<li><span class="mono">${s.id}</span> ${s.scene} · seed ${s.seed} · <b>${s.outcome || s.status}</b><br>` +
+    return `<li><span class="mono">${esc(s.id)}</span> ${esc(s.scene)} · seed ${esc(s.seed)} · <b>${esc(s.outcome || s.status)}</b><br>` +
       `<a href="/api/v1/sessions/${s.id}" target="_blank">review</a> · <a href="/api/v1/sessions/${s.id}/events" target="_blank">events</a>${replay}</li>`;
   }).join("") : `<li class="muted">none yet</li>`;
   const last = body.data.find((s) => s.recording_path);
   if (last) { const a = $("replay-link"); a.hidden = false; a.href = `/viser/?playbackPath=/api/v1/sessions/${last.id}/recording`; }
 }
 setInterval(loadSessions, 5000);
+// signed out (401 from any request, e.g. the cookie expired): back to the login page
+{ const fetchBase = window.fetch.bind(window);
+  window.fetch = async (...args) => { const r = await fetchBase(...args); if (r.status === 401) location.replace("/login"); return r; }; }
+
+// ---------------------------------------------------------------- messages that stay
+// A note stays until the state it was about changes (the session, its phase or current step, or who
+// holds control), not until the next state message.
+function stateSig() {
+  const st = S.state, snap = st && st.snapshot, cur = currentStep();
+  return [st && st.session && st.session.id, snap && snap.phase, cur && cur.id, cur && cur.state,
+    S.control.you, S.control.holder, snap && snap.finished].join("|");
+}
+function note(text, level) { S.note = { text, level, sig: null }; showNote(); }
+function showNote() {
+  const m = $("message"), n = S.note;
+  if (n && n.sig === null) n.sig = stateSig();
+  else if (n && n.sig !== stateSig()) S.note = null;
+  m.textContent = S.note ? S.note.text : "—";
+  m.className = S.note ? "note " + S.note.level : "muted";
+}
+function ask(text, yes, onYes) { $("ask-text").textContent = text; $("ask-yes").textContent = yes; S.askYes = onYes; $("ask").hidden = false; }
+function hideAsk() { $("ask").hidden = true; S.askYes = null; }
 
 // ---------------------------------------------------------------- rendering
-function flash(text, bad) { const m = $("message"); m.textContent = text; m.style.color = bad ? "var(--bad)" : ""; }
-function setBanner(cls, title, detail) { const b = $("banner"); b.className = "banner " + cls; $("banner-title").textContent = title; $("banner-detail").textContent = detail || ""; }
-const keyName = (code) => code === "Space" ? "Space" : code.replace(/^Key/, "").replace(/^Digit/, "");
+function setBanner(cls, title, detail, actions) {
+  const b = $("banner"); b.className = "banner " + cls; $("banner-title").textContent = title; $("banner-detail").textContent = detail || "";
+  const key = (actions || []).join(",");
+  if ($("banner-actions").dataset.key !== key) {  // rebuilt only when they change: a click is never lost
+    $("banner-actions").dataset.key = key;
+    $("banner-actions").innerHTML = (actions || []).map((a) => a === "take" ? `<button class="btn primary" data-act="take">Take over</button>`
+      : `<button class="btn danger" data-act="abort">Abort session</button>`).join("");
+  }
+}
 function renderKeys() {
-  for (const k of ["hold0", "hold1", "stop"]) { const b = $("key-" + k); b.textContent = S.binding === k ? "press…" : keyName(keys[k] || ""); b.classList.toggle("listening", S.binding === k); }
-  $("estop-key").textContent = keyName(keys.stop);
+  for (const k of ["hold0", "hold1"]) { const b = $("key-" + k); b.textContent = S.binding === k ? "press…" : Keys.name(Keys[k]); b.classList.toggle("listening", S.binding === k); }
+  $("stop-keys").innerHTML = `<span class="key fixed" title="Esc always stops">Esc</span>` +
+    Keys.extraStops().map((c) => `<span class="key">${esc(Keys.name(c))}<button class="unbind" data-unbind="${esc(c)}" title="remove">×</button></span>`).join("");
+  const add = $("key-stop"); add.textContent = S.binding === "stop" ? "press…" : "+ add"; add.classList.toggle("listening", S.binding === "stop");
+  $("estop-key").textContent = "Esc";
+  $("hold-key-name").textContent = Keys.name(Keys.hold0);
 }
 function renderControl() {
-  const c = $("control-status"), you = S.control.you;
-  c.textContent = you ? "you hold control" : S.control.holder ? "watching (another console holds control)" : "watching";
-  c.className = "pill " + (you ? "ctrl" : "watch");
-  $("take-control").textContent = you ? "Release control" : "Take control";
+  const c = $("control-status"), you = S.control.you, holder = S.control.holder;
+  c.textContent = you ? "you hold control" : holder ? `watching — console ${holder} holds control` : "nobody holds control";
+  c.className = "pill " + (you ? "ctrl" : holder ? "watch" : "vacant");
+  const tc = $("take-control");
+  tc.textContent = you ? "Release control" : holder ? "Take control…" : "Take control";
+  tc.disabled = S.role === "reviewer";
+  if (S.role === "reviewer") tc.textContent = "Reviewer (watch only)";
+  document.body.classList.toggle("watching", !you);
+}
+const HOLD_CAUSE = {
+  released: "key released", heartbeat_lost: "heartbeat lost", connection_lost: "connection lost",
+  interlock: "interlock", estop: "emergency stop", aborted: "aborted", fault: "fault",
+};
+// why the tool halted, in words, and what to do next
+function haltWords(h, holdKey) {
+  if (!h) return { title: "Halted", detail: `hold ${holdKey} to run` };
+  const src = String(h.source || "").replace(/@\w+$/, "");
+  let title = HOLD_CAUSE[h.cause] || h.cause, why = "";
+  if (h.cause === "released") {
+    if (src === "page-hidden") { title = "the page was hidden"; why = "a hidden page cannot run a hold-to-run step"; }
+    else if (src === "page-unresponsive") { title = "this page stopped responding"; why = "it could not see the key's release"; }
+    else if (src.startsWith("control taken")) { title = "control was taken by another console"; }
+    else if (src === "focus-lost") { title = "the page lost focus"; }
+    else if (src === "button") { title = "button released"; }
+    else title = `key released (${Keys.name(src.replace(/^key:/, ""))})`;
+  } else if (h.cause === "heartbeat_lost") why = "the controlling page's heartbeats stopped reaching the console";
+  else if (h.cause === "connection_lost") why = "the controlling page's connection dropped";
+  else if (h.cause === "interlock") why = h.reason;
+  const next = S.control.you ? `hold ${holdKey} to resume, or Abort` : S.control.holder ? "another console holds control" : "take over to resume, or abort";
+  return { title: `Halted — ${title}`, detail: [why, next].filter(Boolean).join(" · ") };
 }
 function render() {
   renderControl();
   const st = S.state, snap = st.snapshot, sess = st.session;
-  if (!sess || !snap) { return; }
+  const a = st.audit;
+  if (!sess || !snap) { showNote(); return; }
   $("session-info").textContent = `session ${sess.id} · ${sess.task} · ${sess.scene} · seed ${sess.seed}` + (sess.running ? "" : ` · ended (${sess.outcome})`);
-  // steps
   const steps = snap.steps || [];
   $("steps").innerHTML = steps.length ? steps.map((s) =>
     `<li class="${s.state}" data-step="${esc(s.id)}"><span><span class="nm">${esc(s.name)}</span><span class="kd">${KIND[s.kind] || s.kind}</span></span><span class="state">${s.state.replace("_", " ")}</span></li>`).join("")
-    : `<li class="muted">${snap.message || "no plan yet"}</li>`;
-  const cur = currentStep();
-  $("ack").disabled = !(cur && cur.state === "awaiting_ack" && cur.kind === "acknowledge");
-  $("hold").disabled = !(cur && cur.kind === "hold_to_run" && !snap.finished);
+    : `<li class="muted">${esc(snap.message || "no plan yet")}</li>`;
+  const cur = currentStep(), you = S.control.you, live_ = running();
+  const watchTip = you ? "" : "this page is watching: take control first";
+  $("ack").disabled = !(you && cur && cur.state === "awaiting_ack" && cur.kind === "acknowledge");
+  $("hold").disabled = !(you && live_ && cur && cur.kind === "hold_to_run");
+  $("ack").title = $("hold").title = watchTip;
+  $("abort").disabled = !(live_ && (you || !S.control.holder));
+  $("abort").title = live_ && !you && S.control.holder ? "another console holds control; Esc stops from any page" : "";
   // tool
-  const ts = $("tool-state");
-  const moving = !!snap.moving;
+  const ts = $("tool-state"), moving = !!snap.moving;
   const runs = cur && cur.state === "executing" && cur.kind !== "hold_to_run";  // runs to completion
-  ts.textContent = snap.estopped ? "emergency stop" : moving ? "moving" : (cur && cur.state === "executing" ? (cur.kind === "hold_to_run" ? "halted — hold to run" : `moving (${cur.name})`) : "holding");
+  const hk = Keys.name(Keys.hold0);
+  const was = ts.textContent;
+  ts.textContent = snap.estopped ? "emergency stop" : moving ? "moving" : (cur && cur.state === "executing" ? (cur.kind === "hold_to_run" ? `halted${snap.halt ? " — " + (HOLD_CAUSE[snap.halt.cause] || snap.halt.cause) : ""}` : `moving (${cur.name})`) : "holding");
   ts.className = moving || runs ? "moving" : "halted";
+  if (was === "moving" && ts.textContent !== "moving") S.diag.haltShown.push(Date.now());
   const T = snap.tool && (snap.tool.T_cam_tool_estimate || null);
   $("tool-pos").textContent = T ? `cam [${[T[0][3], T[1][3], T[2][3]].map((v) => (1000 * v).toFixed(1)).join(", ")}] mm` : "—";
-  // banner
+  // banner: the most important thing first
   const faults = Object.entries(snap.faults || {});
-  if (snap.estopped) setBanner("stopped", "Emergency stop", snap.message);
-  else if (faults.length) setBanner("fault", `Fault: ${faults.map(([n]) => n).join(", ")} — the tool holds`, faults.map(([n, r]) => `${n}: ${r}`).join("; "));
-  else if (snap.finished) setBanner(snap.outcome === "done" ? "done" : "stopped", snap.outcome === "done" ? `${sess.task} complete` : `Ended: ${snap.outcome}`, snap.message);
-  else if (snap.input && snap.input.kind === "click") setBanner("await", "Click", `${snap.input.prompt} — on the live image or in the 3D view` + (snap.input.error ? ` (last click refused: ${snap.input.error})` : ""));
-  else if (cur && cur.state === "awaiting_ack") setBanner("await", cur.kind === "hold_to_run" ? `Hold ${keyName(keys.hold0)} to run: ${cur.name}` : `Acknowledge: ${cur.name}`, `${cur.description || ""} — press ${keyName(keys.hold0)} / ${keyName(keys.hold1)} or the button`);
-  else if (moving || runs) setBanner("moving", `Moving: ${cur ? cur.name : ""}`, cur && cur.kind === "hold_to_run" ? "release the key to stop" : `${cur.name} runs to completion — Escape stops`);
-  else if (cur && cur.state === "executing") setBanner("halted", "Halted", `hold ${keyName(keys.hold0)} to resume`);
+  const orphan = live_ && !S.control.holder;
+  const vac = S.control.vacated;
+  if (a && a.ok === false) setBanner("fault", "Audit log cannot be written — motion is refused", a.reason || "");
+  else if (snap.estopped) setBanner("stopped", `Emergency stop${snap.halt && snap.halt.source ? " by " + snap.halt.source : ""}`, "every robot holds; the session has ended — start a new session when it is safe");
+  else if (faults.length) setBanner("fault", `Fault: ${faults.map(([n]) => n).join(", ")} — the tool holds`, faults.map(([n, r]) => `${n}: ${r}`).join("; ") + " · the session has ended");
+  else if (snap.finished) {
+    const done = snap.outcome === "done";
+    setBanner(done ? "done" : snap.outcome === "failed" ? "stopped" : "ended", done ? `${sess.task} complete` : `Ended: ${snap.outcome}`, snap.message);
+  } else if (orphan) setBanner("await", "Nobody holds control", `${vac ? vac.reason : "no page holds control of this session"} — take over to continue, or abort it`, S.role === "reviewer" ? [] : ["take", "abort"]);
+  else if (snap.input && snap.input.kind === "click") setBanner("await", "Click", `${snap.input.prompt} — on the live image or in the 3D view` + (snap.input.error ? ` (last click refused: ${snap.input.error})` : "") + (you ? "" : " · take control to answer"));
+  else if (cur && cur.state === "awaiting_ack") setBanner("await", cur.kind === "hold_to_run" ? `Hold ${hk} to run: ${cur.name}` : `Acknowledge: ${cur.name}`,
+    `${cur.description || ""} — ` + (you ? `press ${hk} / ${Keys.name(Keys.hold1)} or the button` : "this page is watching: take control to acknowledge"));
+  else if (moving || runs) setBanner("moving", `Moving: ${cur ? cur.name : ""}`, cur && cur.kind === "hold_to_run" ? "release the key to stop · Esc: emergency stop" : `${cur.name} runs to completion — Esc stops`);
+  else if (cur && cur.state === "executing") { const w = haltWords(snap.halt, hk); setBanner("halted", w.title, w.detail); }
   else setBanner("busy", snap.phase || "working", snap.message);
   // the plan's figures and the measurements, with the units the gesture gives
-  const ov = st.overlay;
+  const ov = overlayNow();
   const rows = figureRows((ov && ov.figures) || []);
-  if (snap.plan && snap.plan.digest) rows.push(`<tr><td>plan digest</td><td class="mono">${esc(snap.plan.digest.slice(0, 12))}</td></tr>`);
-  $("figures").innerHTML = rows.join("") || `<tr><td class="muted">${esc(snap.message || "—")}</td></tr>`;
+  if (ov && snap.plan && snap.plan.digest) rows.push(`<tr><td>plan digest</td><td class="mono">${esc(snap.plan.digest.slice(0, 12))}</td></tr>`);
+  $("figures").innerHTML = rows.join("") || `<tr><td class="muted">${esc(snap.finished ? "the session has ended: see its measurements" : snap.message || "—")}</td></tr>`;
   const mrows = figureRows(snap.measurements || []);
   $("measurements").innerHTML = mrows.join("") || `<tr><td class="muted">—</td></tr>`;
   $("cam-hint").textContent = snap.input && snap.input.kind === "click" ? "click to answer: " + snap.input.prompt : "";
   $("cam").classList.toggle("clickable", !!(snap.input && snap.input.kind === "click"));
   const p = st.period;
   $("period").textContent = p && p.ticks ? `control ${p.target_ms.toFixed(1)} ms · measured mean ${p.mean_ms.toFixed(2)} ms, p99 ${p.p99_ms.toFixed(2)} ms` : "";
-  if (!snap.finished && snap.message) flash(snap.message, false);
   if (sess.id !== S.lastSession) { S.lastSession = sess.id; S.frame = null; S.masks = {}; }
+  showNote();
   renderLegend(ov);
   draw();
 }
@@ -205,6 +352,16 @@ function fmtFig(f) {
 }
 function figureRows(figs) { return figs.map((f) => `<tr><td>${esc(f.label)}</td><td>${esc(fmtFig(f))}</td></tr>`); }
 const rgb = (c, a) => c ? `rgba(${c[0]},${c[1]},${c[2]},${a !== undefined ? a : (c.length > 3 ? c[3] / 255 : 1)})` : "#fff";
+// The plan's overlay as it may be drawn now: none once the session has ended (the page shows the
+// current image and the result); its masks only while nothing has moved since the frame they were
+// computed on (no step of the plan has started executing).
+function overlayNow() {
+  const st = S.state, ov = st && st.overlay;
+  if (!ov || !running()) return null;
+  const started = (st.snapshot.steps || []).some((s) => s.state !== "planned" && s.state !== "awaiting_ack");
+  if (!started) return ov;
+  return Object.assign({}, ov, { primitives: (ov.primitives || []).filter((p) => p.type !== "mask") });
+}
 // the legend: each primitive's label in its colour, then the tool
 function renderLegend(ov) {
   const prims = (ov && ov.primitives) || [];
@@ -221,6 +378,7 @@ function maskImage(p) {
   return m.img;
 }
 function showFrame(blob) {
+  S.diag.framesIn += 1;
   const url = URL.createObjectURL(blob); const img = new Image();
   img.onload = () => { if (S.frame) URL.revokeObjectURL(S.frame.src); S.frame = img; draw(); };
   img.src = url;
@@ -233,9 +391,9 @@ function draw() {
   if (cv.width !== W) { cv.width = W; cv.height = H; }
   g.fillStyle = "#05080b"; g.fillRect(0, 0, W, H);
   if (S.frame) g.drawImage(S.frame, 0, 0, W, H);
-  else { g.fillStyle = "#7f93a8"; g.font = "16px system-ui"; g.textAlign = "center"; g.fillText("no image yet", W / 2, H / 2); g.textAlign = "start"; }
+  else { g.fillStyle = "#7f93a8"; g.font = "16px system-ui"; g.textAlign = "center"; g.fillText("no image yet", W / 2, H / 2); g.textAlign = "start"; return; }
   const st = S.state; if (!st || !st.snapshot) return;
-  const ov = st.overlay;
+  const ov = overlayNow();
   const lw = Math.max(1.5, W / 320);
   if (ov) drawPrimitives(g, ov, W, H, lw);
   const T = st.snapshot.tool && st.snapshot.tool.T_cam_tool_estimate, cam = st.camera;
@@ -286,37 +444,13 @@ function label(g, p, text, c) {
 $("cam").addEventListener("click", (e) => {
   const st = S.state, snap = st && st.snapshot;
   if (!snap || !snap.input || snap.input.kind !== "click") return;
-  if (!S.control.you) { flash("take control first: this page is watching", true); return; }
+  if (!S.control.you) { note("this page is watching: take control first", "bad"); return; }
   const cv = $("cam"), r = cv.getBoundingClientRect(), cam = st.camera;
   const W = cam ? cam.width : cv.width, H = cam ? cam.height : cv.height;
   const uv = [(e.clientX - r.left) * W / r.width, (e.clientY - r.top) * H / r.height];
   send({ type: "input", kind: "click", uv, session_id: st.session && st.session.id, source: "image" });
-  flash(`click sent at (${uv[0].toFixed(0)}, ${uv[1].toFixed(0)}) px`, false);
+  note(`click sent at (${uv[0].toFixed(0)}, ${uv[1].toFixed(0)}) px`, "info");
 });
 
-// ---------------------------------------------------------------- security: sign-in, session ids, audit banner
-// (self-contained: wraps send/render/fetch rather than editing them)
-// Signed out (401 from any request, e.g. the cookie expired): back to the login page.
-{ const fetchBase = window.fetch.bind(window);
-  window.fetch = async (...args) => { const r = await fetchBase(...args); if (r.status === 401) location.replace("/login"); return r; }; }
-// Every message names the session it acts on (the server refuses one for another session).
-{ const sendBase = send;
-  send = (msg) => { const sid = S.state && S.state.session && S.state.session.id;
-    sendBase(sid && msg.session_id === undefined ? Object.assign({ session_id: sid }, msg) : msg); }; }
-// The audit log cannot be written: nothing moves until it can; say so above everything else.
-{ const renderBase = render;
-  render = () => { renderBase(); const a = S.state && S.state.audit;
-    if (a && a.ok === false) setBanner("fault", "Audit log cannot be written — motion is refused", a.reason || ""); }; }
-// A reviewer watches: the control button says so.
-{ const renderControlBase = renderControl;
-  renderControl = () => { renderControlBase(); if (S.role === "reviewer") { $("take-control").disabled = true; $("take-control").textContent = "Reviewer (watch only)"; } }; }
-{ const connectBase = connect;
-  connect = () => { connectBase(); const ws = S.ws, onmsg = ws.onmessage;
-    ws.onmessage = (ev) => { if (typeof ev.data === "string") { const m = JSON.parse(ev.data);
-      if (m.type === "welcome") S.role = m.role;
-      if (m.type === "audit" && !m.ok) setBanner("fault", "Audit log cannot be written — motion is refused", m.reason || ""); }
-      onmsg(ev); };
-    const onclose = ws.onclose;  // a refused handshake (signed out): check before reconnecting
-    ws.onclose = (ev) => { fetch("/api/v1/whoami").catch(() => {}); onclose(ev); }; }; }
-
-renderKeys(); loadScenes(); loadSessions(); connect(); draw();
+renderKeys(); loadScenes(); loadSessions(); draw();
+if (Keys.dropped.length) note(`key bindings dropped (a stop key cannot be a hold key): ${Keys.dropped.join(", ")}`, "bad");

@@ -83,7 +83,7 @@ from core.tasks.view import PlanView
 from core.versions import software_versions
 
 __all__ = ["Supervisor", "SupervisorConfig", "SupervisorSnapshot", "Event", "AckRefused", "InputRefused",
-           "EVENT_KINDS", "run_inline"]
+           "EVENT_KINDS", "HALT_CAUSES", "run_inline"]
 
 #: the events the supervisor itself emits; a program's ``Record`` may use any other kind
 #: (``detection``, ``trial``, ``simi``, ``message``, ``error``, …)
@@ -97,6 +97,10 @@ MAX_EFFECTS_PER_RESUME = 1000
 #: the key of ``snapshot.faults`` (and a ``fault`` event's ``robot``) when the live render fails
 VIEW_FAULT = "endoscope view"
 _ERROR_SOURCE_PERCEPTION = "perception"
+#: what ``snapshot.halt["cause"]`` names: the pedal released (by its source: a key, the button, a
+#: page going away or hidden, control taken), the heartbeats stopped, the controlling connection
+#: dropped, an interlock, the emergency stop (``source`` says by whom), an abort, a robot fault
+HALT_CAUSES = ("released", "heartbeat_lost", "connection_lost", "interlock", "estop", "aborted", "fault")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -153,7 +157,9 @@ class SupervisorSnapshot:
     "T_cam_tool_estimate": 4×4 list (the tool in the camera frame as the robot believes it)}``;
     metrics: what the program measured; measurements: how to show them (``Figure.to_json()``);
     interlocks: name → reason of every interlock set; faults: robot name → fault reason;
-    outcome: None until decided, then 'done' | 'aborted' | 'emergency_stop' | 'failed' | 'nothing_detected'.
+    outcome: None until decided, then 'done' | 'aborted' | 'emergency_stop' | 'failed' | 'nothing_detected';
+    halt: why the tool last stopped, until it moves again — ``{cause, reason, source, t}`` with
+    ``cause`` one of :data:`HALT_CAUSES` — or None.
     """
 
     t: float
@@ -177,6 +183,7 @@ class SupervisorSnapshot:
     estopped: bool
     finished: bool
     outcome: str | None
+    halt: dict | None = None
 
 
 class _InlineExecutor(concurrent.futures.Executor):
@@ -280,6 +287,7 @@ class Supervisor:
         self._pedal_armed = False
         self._last_heartbeat: float | None = None
         self._moving = False
+        self._halt: dict | None = None
         # what the console sees
         self._phase = "perceiving"
         self._message = "starting"
@@ -733,6 +741,8 @@ class Supervisor:
                                              "traceback": traceback.format_exc()})
             status, reason = "failed", f"executor error: {err!r}"
         self._moving = bool(getattr(ex, "moving", False))
+        if self._moving:
+            self._halt = None                 # moving again: the last halt is history (its event stays)
         if status == "running":
             return None
         self._moving = False
@@ -932,18 +942,20 @@ class Supervisor:
                     if awaiting:
                         self._accept_ack(step, source, t)
                 else:
-                    self._release("pedal released", t, source, event=False)
+                    self._release("pedal released", t, source, event=False, cause="released")
             elif kind == "connection_lost":
                 self._emit("connection_lost", t, None, {"source": source})
-                self._release("connection lost", t, source)
+                self._release("connection lost", t, source, cause="connection_lost")
             elif kind == "estop":
                 self._estopped = True
+                self._set_halt("estop", f"emergency stop by {source}", source, t)
                 self._emit("estop", t, current.id if current else None, {"source": source})
                 self._interrupt_session(t, "emergency_stop", f"emergency stop by {source}",
                                         step_reason=f"emergency stop ({source})")
             elif kind == "abort":
                 self._emit("abort", t, current.id if current else None, {"source": source})
                 if not self._ended:
+                    self._set_halt("aborted", f"aborted by {source}", source, t)
                     self._interrupt_session(t, "aborted", f"aborted by {source}", step_reason=f"aborted by {source}")
             elif kind == "input":
                 w = self._wait
@@ -955,7 +967,10 @@ class Supervisor:
                                               "source": value.source})
                 self._input_received = value
 
-    def _release(self, reason: str, t: float, source: str, event: bool = True) -> None:
+    def _set_halt(self, cause: str, reason: str, source: str, t: float) -> None:
+        self._halt = {"cause": cause, "reason": reason, "source": source, "t": t}
+
+    def _release(self, reason: str, t: float, source: str, event: bool = True, *, cause: str) -> None:
         was_moving = self._moving
         self._pedal_held = False
         self._pedal_armed = False
@@ -964,7 +979,8 @@ class Supervisor:
             self._executors[step.id].halt(self._context(t))
             self._moving = False
             if event or was_moving:
-                self._emit("halt", t, step.id, {"reason": reason, "source": source})
+                self._set_halt(cause, reason, source, t)
+                self._emit("halt", t, step.id, {"reason": reason, "source": source, "cause": cause})
 
     def _check_heartbeat(self, t: float) -> None:
         timeout = self.config.heartbeat_timeout
@@ -973,7 +989,7 @@ class Supervisor:
         if self._last_heartbeat is None or t - self._last_heartbeat > timeout:
             age = None if self._last_heartbeat is None else t - self._last_heartbeat
             self._emit("heartbeat_lost", t, None, {"age_s": age, "timeout_s": timeout})
-            self._release("heartbeat missed", t, "supervisor")
+            self._release("heartbeat missed", t, "supervisor", cause="heartbeat_lost")
 
     def _check_faults(self, t: float) -> None:
         new = []
@@ -981,6 +997,7 @@ class Supervisor:
             if getattr(robot, "operating_state", "ENABLED") == "FAULT" and name not in self._faults:
                 reason = str(getattr(robot, "fault_reason", None) or "robot fault")
                 self._faults[name] = reason
+                self._set_halt("fault", f"robot {name} fault: {reason}", name, t)
                 self._emit("fault", t, None, {"robot": name, "reason": reason})
                 new.append((name, reason))
         if new:
@@ -993,6 +1010,7 @@ class Supervisor:
         if VIEW_FAULT in self._faults or self._finished:
             return
         self._faults[VIEW_FAULT] = reason
+        self._set_halt("fault", reason, VIEW_FAULT, t)
         self._emit("fault", t, None, {"robot": VIEW_FAULT, "reason": reason})
         self._interrupt_session(t, "failed", reason, step_reason=reason, fail_current=True)
 
@@ -1006,8 +1024,9 @@ class Supervisor:
             return
         if step.kind is StepKind.HOLD_TO_RUN:
             if self._pedal_armed or self._moving:
-                self._release(reason, t, "interlock")
+                self._release(reason, t, "interlock", cause="interlock")
         else:
+            self._set_halt("interlock", reason, "interlock", t)
             self._interrupt_session(t, "aborted", reason, step_reason=reason)
 
     def _context(self, t: float) -> ExecContext:
@@ -1070,7 +1089,8 @@ class Supervisor:
             plan=self._plan_dict, view=self._view_json, input=inp, message=self._message, tool=dict(self._tool),
             metrics=dict(self._metrics), measurements=tuple(self._measurements.values()),
             interlocks=dict(self._interlocks), faults=dict(self._faults), pedal_held=self._pedal_held,
-            moving=self._moving, estopped=self._estopped, finished=self._finished, outcome=self._outcome)
+            moving=self._moving, estopped=self._estopped, finished=self._finished, outcome=self._outcome,
+            halt=None if self._halt is None else dict(self._halt))
 
     def _tool_view(self) -> dict:
         robot = self._robots[self._main]

@@ -7,6 +7,10 @@ console's origin: one port serves everything and the console page can listen to 
 inside the viser iframe. ``/viser/?playbackPath=/api/v1/sessions/<id>/recording`` replays a
 stored session in the same client.
 
+The client page gets one script of the console's own first, ``/static/viser-pace.js``: it paces
+viser's WebGL frame loop (react-three-fiber draws on every animation frame, 60 Hz; with software
+WebGL that starved the page's key handling), see that file.
+
 The websocket and the client files are authenticated and Origin-checked like every other route
 (:class:`server.auth.SecurityMiddleware`); messages from the browser larger than
 :data:`MAX_FROM_BROWSER` bytes are not relayed (viser's own server has no limits of its own).
@@ -22,7 +26,7 @@ from pathlib import Path
 import viser
 import websockets
 from fastapi import APIRouter, HTTPException, WebSocket
-from fastapi.responses import FileResponse, RedirectResponse
+from fastapi.responses import FileResponse, RedirectResponse, Response
 from starlette.websockets import WebSocketDisconnect
 from websockets.asyncio.client import connect as ws_connect
 
@@ -33,6 +37,21 @@ router = APIRouter()
 #: largest message relayed from the browser to viser (camera and GUI updates are small)
 MAX_FROM_BROWSER = 1 << 20
 CLIENT_BUILD = Path(viser.__file__).resolve().parent / "client" / "build"
+#: inserted at the top of viser's ``<head>``: runs before viser's own script
+PACE_SCRIPT = b'<script src="/static/viser-pace.js"></script>'
+_index: bytes | None = None
+
+
+def client_index() -> bytes:
+    """viser's ``index.html`` with :data:`PACE_SCRIPT` first in its head (read once)."""
+    global _index
+    if _index is None:
+        html = (CLIENT_BUILD / "index.html").read_bytes()
+        head = html.find(b"<head>")
+        if head < 0:
+            raise RuntimeError("viser's client index.html has no <head>: the pinned viser changed")
+        _index = html[: head + 6] + PACE_SCRIPT + html[head + 6:]
+    return _index
 
 
 @router.get("/viser", include_in_schema=False)
@@ -46,6 +65,8 @@ def viser_client(path: str = "index.html"):
     target = (CLIENT_BUILD / (path or "index.html")).resolve()
     if CLIENT_BUILD.resolve() not in target.parents or not target.is_file():
         raise HTTPException(404, f"no such viser client file {path!r}")
+    if target == (CLIENT_BUILD / "index.html").resolve():
+        return Response(client_index(), media_type="text/html")
     return FileResponse(target)
 
 

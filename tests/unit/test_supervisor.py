@@ -172,8 +172,21 @@ def test_release_lost_connection_and_stale_heartbeat_halt_within_one_control_per
     assert not sup.snapshot().moving and step_of(sup, "retract")["state"] == "executing"
     if stop != "release":
         assert any(e.kind == "halt" for e in events)
+    # the snapshot names the cause of the halt (the page says it) until the tool moves again
+    cause = {"release": "released", "connection_lost": "connection_lost", "heartbeat": "heartbeat_lost"}[stop]
+    halt = sup.snapshot().halt
+    assert halt["cause"] == cause and halt["source"] == ("supervisor" if stop == "heartbeat" else "test")
+    assert next(e for e in events if e.kind == "halt").data["cause"] == cause
     ticks(sup, 30)                            # heartbeats back, pedal still down: a new press is needed
-    assert np.linalg.norm(tip(rig) - p) < STILL
+    assert np.linalg.norm(tip(rig) - p) < STILL and sup.snapshot().halt["cause"] == cause
+    sup.pedal(False, "test")
+    sup.pedal(True, "test")
+    ticks(sup, 3)
+    assert sup.snapshot().moving and sup.snapshot().halt is None
+    sup.emergency_stop("key:Escape@page-b")
+    sup.tick()
+    assert sup.snapshot().halt == {"cause": "estop", "reason": "emergency stop by key:Escape@page-b",
+                                   "source": "key:Escape@page-b", "t": sup.snapshot().halt["t"]}
 
 
 # ----------------------------------------------------------------------------- e-stop, abort
