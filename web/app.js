@@ -309,7 +309,7 @@ function render() {
   const was = ts.textContent;
   ts.textContent = snap.estopped ? "emergency stop" : moving ? "moving" : (cur && cur.state === "executing" ? (cur.kind === "hold_to_run" ? `halted${snap.halt ? " — " + (HOLD_CAUSE[snap.halt.cause] || snap.halt.cause) : ""}` : `moving (${cur.name})`) : "holding");
   ts.className = moving || runs ? "moving" : "halted";
-  if (was === "moving" && ts.textContent !== "moving") S.diag.haltShown.push(Date.now());
+  if (was === "moving" && ts.textContent !== "moving") { S.diag.haltShown.push(Date.now()); const vp = viewPace(); if (vp) vp.resume(); }
   const T = snap.tool && (snap.tool.T_cam_tool_estimate || null);
   $("tool-pos").textContent = T ? `cam [${[T[0][3], T[1][3], T[2][3]].map((v) => (1000 * v).toFixed(1)).join(", ")}] mm` : "—";
   // banner: the most important thing first

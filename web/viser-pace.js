@@ -18,9 +18,12 @@
   const raf = window.requestAnimationFrame.bind(window);
   const caf = window.cancelAnimationFrame.bind(window);
   const pace = window.assentPace = {
-    fps: 15, duty: 0.5, holdMaxCostMs: 40, resumeMs: 300, antialias: false,
+    fps: 15, duty: 0.5, holdMaxCostMs: 40, resumeMs: 1500, antialias: false,
     holding: false, frames: 0, costMs: 0, paused: 0,
+    // a hold key is down (true) or up (false: the view waits `resumeMs` — or until resume() — so
+    // that the page shows the halt first)
     hold(on) { this.holding = !!on; if (!on) resumeAt = performance.now() + this.resumeMs; },
+    resume() { if (!this.holding) resumeAt = Math.min(resumeAt, performance.now() + 50); },
   };
   let lastStart = -Infinity, lastEnd = -Infinity, lastTs = null, resumeAt = 0, nextId = 1;
   const pending = new Map();  // our id → {timer} or {frame}: what must be cancelled

@@ -72,14 +72,15 @@ class StereoCameraModel:
 class StereoFrame:
     """One rectified stereo capture.
 
-    ``left``/``right`` are H×W×3 uint8 RGB. ``depth`` (m, left camera, z-depth) and
+    ``left``/``right`` are H×W×3 uint8 RGB (``right`` is None in a display-only frame: the live
+    image while a step moves, :meth:`core.sim.render.StereoRenderer.render_left`). ``depth`` (m, left camera, z-depth) and
     ``segmentation`` (H×W int32 body/label ids) are simulator ground truth, for metrics and
     training only: perception must never read them. ``labels`` maps names (``"flap"``,
     ``"background"``, ``"tool"``, …) to the ids used in ``segmentation``.
     """
 
     left: np.ndarray
-    right: np.ndarray
+    right: np.ndarray | None
     camera: StereoCameraModel
     T_world_cam: np.ndarray = field(default_factory=lambda: np.eye(4))
     t: float = 0.0

@@ -219,6 +219,20 @@ class StereoRenderer:
         """Render ``state`` (default: the scene at rest) from the state's true camera pose."""
         return self._render(state, right_labels=False)[0]
 
+    def render_left(self, state: WorldState | None = None) -> StereoFrame:
+        """Only the left image of ``state`` (no right image, depth or segmentation): the live view
+        while a step moves, at half the cost of :meth:`render` or less."""
+        if state is None:
+            state = rest_state(self.spec)
+        self._render(state, right_labels=False, pose_only=True)
+        T_wc = np.asarray(state.T_world_cam, dtype=float)
+        one = lambda: self._render_one(T_wc, with_depth=False)[0]  # noqa: E731
+        left = one() if self._rendered else _silenced(one)  # the EGL plugin prints its GL vendor on first use
+        self._rendered = True
+        left = self._expose(left, state.t, 0)
+        return StereoFrame(left=left, right=None, camera=self.perceived_camera, T_world_cam=T_wc.copy(),
+                           t=float(state.t))
+
     def render_labelled(self, state: WorldState | None = None) -> "LabelledFrame":
         """:meth:`render` plus the right image's segmentation and, in both images, which body is
         seen at each pixel (an index into ``keys``, −1 for none) — ground truth only."""
@@ -226,7 +240,7 @@ class StereoRenderer:
         return LabelledFrame(frame=frame, segmentation_right=extra[0], body_left=extra[1], body_right=extra[2],
                              keys=tuple(self._uids))
 
-    def _render(self, state: WorldState | None, right_labels: bool):
+    def _render(self, state: WorldState | None, right_labels: bool, pose_only: bool = False):
         if self._client is None:
             self._connect()
         elif threading.get_ident() != self._thread:
@@ -245,6 +259,8 @@ class StereoRenderer:
                 T = _HIDDEN if key.split("/")[0] in PSM_BODIES.values() else np.eye(4)
             pb.resetBasePositionAndOrientation(uid, list(T[:3, 3]), list(quat_wxyz_to_xyzw(quat_wxyz_from_R(T[:3, :3]))),
                                                physicsClientId=c)
+        if pose_only:                         # the bodies are placed; the caller renders
+            return None
         T_wc = np.asarray(state.T_world_cam, dtype=float)
         T_right = T_wc.copy()
         T_right[:3, 3] += T_wc[:3, 0] * self.camera.baseline

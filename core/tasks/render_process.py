@@ -45,7 +45,8 @@ def _serve(conn, spec, visuals, backend) -> None:
             if kind == "close":
                 break
             try:
-                conn.send(("frame", renderer.render(WorldState.make(**body))))
+                render = renderer.render_left if kind == "render_left" else renderer.render
+                conn.send(("frame", render(WorldState.make(**body))))
             except Exception as exc:  # noqa: BLE001 - reported to the parent
                 conn.send(("error", repr(exc)))
     finally:
@@ -79,10 +80,17 @@ class RenderProcess:
             raise RuntimeError(body)
 
     def render(self, state):
+        return self._ask("render", state)
+
+    def render_left(self, state):
+        """Only the left image (``StereoRenderer.render_left``): the live view while a step moves."""
+        return self._ask("render_left", state)
+
+    def _ask(self, kind: str, state):
         with self._lock:
             if self._proc is None:
                 raise RuntimeError("render process is closed")
-            self._conn.send(("render", _payload(state)))
+            self._conn.send((kind, _payload(state)))
             try:
                 kind, body = self._conn.recv()
             except EOFError:

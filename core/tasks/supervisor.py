@@ -543,6 +543,9 @@ class Supervisor:
 
     # ---------------------------------------------------------- perception worker
     def _render(self, state):
+        return self._ensure_renderer().render(state)
+
+    def _ensure_renderer(self):
         if self._renderer is None:
             make = getattr(self.rig, "make_renderer", None)
             if make is not None:
@@ -555,15 +558,20 @@ class Supervisor:
                 from core.sim.render import StereoRenderer
 
                 self._renderer = StereoRenderer(self.rig.spec, visuals=self._visuals)
-        return self._renderer.render(state)
+        return self._renderer
 
     def _close_renderer(self) -> None:
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
 
-    def _live_job(self, state):
-        return self._render(state)
+    def _live_job(self, state, left_only: bool = False):
+        """The live view: while a step moves, only the left image (what the pages show), at a
+        fraction of a stereo render's cost; the stereo pair otherwise (a click in the 3D view
+        meets the measured depth)."""
+        renderer = self._ensure_renderer()
+        left = getattr(renderer, "render_left", None) if left_only else None
+        return left(state) if left is not None else renderer.render(state)
 
     # ---------------------------------------------------------- the program (control thread)
     def _resume(self, t: float, value: Any = None, exc: BaseException | None = None) -> None:
@@ -1073,7 +1081,7 @@ class Supervisor:
         perceiving = self._wait is not None and self._wait.kind == "perceive"
         if t - self._t_last_live >= period and not perceiving:
             self._t_last_live = t
-            self._live = self._executor.submit(self._live_job, self.rig.snapshot())
+            self._live = self._executor.submit(self._live_job, self.rig.snapshot(), self._moving)
 
     def _build_snapshot(self, t: float) -> SupervisorSnapshot:
         current = self._current()

@@ -217,6 +217,8 @@ def test_snapshot_rendered_on_another_thread_equals_render_in_thread():
         def other():
             r = StereoRenderer(w.spec, visuals=visuals)
             out["frame"] = r.render(state)
+            out["again"] = r.render(state)       # (a client's first render differs slightly from later ones)
+            out["left"] = r.render_left(state)   # the live view while a step moves: the left image only
             r.close()
 
         th = threading.Thread(target=other)
@@ -224,6 +226,8 @@ def test_snapshot_rendered_on_another_thread_equals_render_in_thread():
         th.join()
         there = out["frame"]
         assert np.array_equal(here.left, there.left) and np.array_equal(here.segmentation, there.segmentation)
+        assert np.array_equal(out["left"].left, out["again"].left) and out["left"].right is None
+        assert np.array_equal(out["left"].T_world_cam, here.T_world_cam)
         assert here.mask("tool").any()
         with pytest.raises(RuntimeError):
             err = {}
