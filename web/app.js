@@ -31,7 +31,7 @@ function send(msg) {
 function onMessage(m) {
   if (m.type === "welcome") { S.clientId = m.client_id; S.role = m.role; S.control = m.control; renderControl(); }
   else if (m.type === "state") { S.state = m; S.control = m.control; render(); }
-  else if (m.type === "refused") note(m.reason, "bad");
+  else if (m.type === "refused") { if (!(m.for === "estop" && !running())) note(m.reason, "bad"); }  // nothing ran: nothing to stop
   else if (m.type === "control") onControl(m);
   else if (m.type === "event") onEvent(m);
   else if (m.type === "input_result") { if (m.result === "refused") note(`click refused: ${m.reason}`, "bad"); else note("plan ready", "ok"); }
@@ -42,6 +42,7 @@ function onControl(m) {
   if (m.you !== undefined) { S.control.you = m.you; S.control.holder = m.holder; renderControl(); return; }
   const wasMine = S.control.you;
   S.control.holder = m.holder; S.control.you = m.holder !== null && m.holder === S.clientId;
+  S.control.vacated = m.holder === null ? { reason: m.reason || "control was released" } : null;
   if (wasMine && !S.control.you && m.holder) note(`control was taken from this page: ${m.reason}`, "bad");
   renderControl();
 }
@@ -101,7 +102,11 @@ function viewPace() { try { return $("viser").contentWindow.assentPace || null; 
 // while a hold key is held the 3D view draws only if its frames are cheap (viser-pace.js)
 function viewHold(on) { const p = viewPace(); if (p) p.hold(on); }
 function onKeyDown(e) {
-  if (Keys.isStop(e.code)) { e.preventDefault(); estop(`key:${e.code}`); S.binding = null; hideAsk(); renderKeys(); return; }
+  if (Keys.isStop(e.code)) {  // a stop key stops, always — also while a key is being bound
+    e.preventDefault(); estop(`key:${e.code}`);
+    if (S.binding && S.binding !== "stop") note(Keys.refusal(S.binding, e.code), "bad");
+    S.binding = null; hideAsk(); renderKeys(); return;
+  }
   if (S.binding) { e.preventDefault(); const why = Keys.bind(S.binding, e.code); S.binding = null; renderKeys(); if (why) note(why, "bad"); return; }
   if (e.target && (e.target.tagName === "INPUT" || e.target.tagName === "SELECT")) return;
   if (Keys.isHold(e.code)) {
@@ -132,7 +137,7 @@ document.addEventListener("visibilitychange", () => {
   if (!document.hidden) return;
   releaseAll("page-hidden");
   const cur = currentStep();
-  if (S.control.you && cur && cur.state === "executing") send({ type: "release_control", reason: "the page was hidden during a moving step" });
+  if (S.control.you && cur && cur.state === "executing") send({ type: "release_control", reason: "the page was hidden or closed mid-step" });
 });
 
 // ---------------------------------------------------------------- buttons
@@ -224,10 +229,12 @@ function stateSig() {
   return [st && st.session && st.session.id, snap && snap.phase, cur && cur.id, cur && cur.state,
     S.control.you, S.control.holder, snap && snap.finished].join("|");
 }
-function note(text, level) { S.note = { text, level, sig: null }; showNote(); }
+// (the state it is about is read a second after the note: a state message already on its way
+// when the note was made must not clear it)
+function note(text, level) { S.note = { text, level, sig: null, t: Date.now() }; showNote(); }
 function showNote() {
   const m = $("message"), n = S.note;
-  if (n && n.sig === null) n.sig = stateSig();
+  if (n && n.sig === null) { if (Date.now() - n.t > 1000) n.sig = stateSig(); }
   else if (n && n.sig !== stateSig()) S.note = null;
   m.textContent = S.note ? S.note.text : "—";
   m.className = S.note ? "note " + S.note.level : "muted";
