@@ -7,9 +7,12 @@ press the emergency stop; everything else they send is refused.
 Protocol — client → server (JSON text, validated by :data:`server.schemas.WS_MESSAGES`; strict
 types, no unknown fields, at most :data:`MAX_MESSAGE_CHARS` characters, flat values only):
 
-``{"type": "take_control"}``, ``{"type": "release_control"}``
+``{"type": "take_control"}``, ``{"type": "release_control", "reason"?}``
     One client holds control at a time; the others watch. Control is taken explicitly; taking it
     from another client first releases that client's pedal (the tool stops). Operators only.
+    Every page is told: ``{"type": "control", "holder", "from", "reason"}`` (the page that lost
+    control reads ``from``); while nobody holds control the state's ``control.vacated`` says why
+    (``{"reason", "t", "console"}``: released — with the page's ``reason`` —, or its connection lost).
 ``{"type": "pedal", "pressed": true|false, "source", "step_id", "digest", "session_id"}``
     The acknowledge/hold key, a USB pedal (a keyboard) or the button. A press while the step the
     page shows (``step_id`` + ``digest``) awaits acknowledgement acknowledges it; presses and
@@ -38,7 +41,8 @@ A refused command is answered with ``{"type": "refused", "reason", "for"}`` and 
 the connection and control stay. Binary frames, malformed, oversized or nested JSON, non-boolean
 ``pressed`` and unknown fields are refused the same way.
 
-Server → client: ``welcome`` (client id, role), ``state`` (~10 Hz: session, snapshot, plan overlay,
+Server → client: ``welcome`` (client id, role; then the last camera frame, also after a session
+ended), ``state`` (~10 Hz: session, snapshot, plan overlay,
 control holder, measured control period, audit-log health), ``event`` (every supervisor event but
 traces), ``control``, ``audit``, ``refused``, and binary messages: the live left camera image as
 JPEG (~10 Hz, only when a new frame exists).
@@ -462,6 +466,10 @@ class Hub:
                 return self.estop(c, msg)
             if kind == "heartbeat":
                 return self.handle(c.id, msg)
+            if kind == "pedal" and not msg["pressed"]:
+                # a release is applied on the event loop at once (its critical section is a queue
+                # append): no hop through the thread pool, which a loaded machine delays
+                return self.dispatch(c.id, msg)
             return await asyncio.to_thread(self.dispatch, c.id, msg)
         except Refusal as e:
             return {"type": "refused", "reason": _clip(str(e)), "for": kind}

@@ -91,7 +91,7 @@ def hold(pg, server: str, sid: str, done_js: str, timeout_s: float) -> int:
     halts the tool for a late heartbeat (a ``heartbeat_lost`` event: this loaded machine starves
     the page), the key gets a fresh press, as hold-to-run asks of the surgeon."""
     def losses() -> int:
-        return len(get_json(f"{server}/api/v1/sessions/{sid}/events?kind=heartbeat_lost")["data"])
+        return starved(server, sid)
 
     pg.keyboard.down("Space")
     presses, seen, t_end = 1, losses(), time.time() + timeout_s
@@ -109,6 +109,14 @@ def hold(pg, server: str, sid: str, done_js: str, timeout_s: float) -> int:
     raise AssertionError(f"not done after holding the key {timeout_s:.0f} s ({presses} presses): "
                          f"{pg.inner_text('#banner-title')!r} — {pg.inner_text('[data-testid=tool-state]')!r}; "
                          f"{heartbeat_gaps(pg)}")
+
+
+def starved(server: str, sid: str) -> int:
+    """Halts of a starved page: heartbeats that came late, and releases by the page's own live worker
+    when the page's main thread stopped responding (``page-unresponsive``)."""
+    ev = get_json(f"{server}/api/v1/sessions/{sid}/events?kind=heartbeat_lost&kind=halt")["data"]
+    return sum(e["kind"] == "heartbeat_lost" or str(e["data"].get("source", "")).startswith("page-unresponsive")
+               for e in ev)
 
 
 def server_tool(server: str) -> np.ndarray:
@@ -216,6 +224,6 @@ def test_thread_grasp_click_plan_acknowledge_trials_and_pull_up(console, server)
     assert states["approach"] == "done" and states["pull-up"] == "done"
     # every press beyond the two the surgeon means was a fresh press after the supervisor halted
     # the tool for a heartbeat that came late (the page, starved of CPU, sent it late)
-    lost = get_json(f"{server}/api/v1/sessions/{sid}/events?kind=heartbeat_lost")["data"]
-    assert presses - 2 <= len(lost), f"{presses} presses, {len(lost)} heartbeat losses; {heartbeat_gaps(pg)}"
+    lost = starved(server, sid)
+    assert presses - 2 <= lost, f"{presses} presses, {lost} heartbeat losses; {heartbeat_gaps(pg)}"
     assert not pg.errors, pg.errors
