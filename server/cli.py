@@ -26,6 +26,7 @@ COMMANDS: dict[tuple[str, ...], tuple[str, str]] = {
     ("bench", "thread"): ("core.bench.thread", "thread segmentation, 3D length error, latency"),
     ("bench", "grasp"): ("core.bench.grasp", "whole thread grasps in simulation (paper 002 Table IV)"),
     ("bench", "review"): ("server.bench_review", "session review reads at scale, SQLite and PostgreSQL"),
+    ("bench", "page"): ("server.bench_page", "the console page in chromium: holds cut, keyup → halt, live rates"),
 }
 
 
