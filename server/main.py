@@ -35,6 +35,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the reviewer's token (default: $ASSENT_REVIEWER_TOKEN; none: no reviewer login)")
     parser.add_argument("--heartbeat-timeout", type=float, default=1.0,
                         help="hold-to-run halts when the controlling page's heartbeats stop for this long (s, default 1)")
+    parser.add_argument("--sim-controls", action="store_true",
+                        help="allow the simulator's controls over the API (POST /api/v1/sessions/{id}/sim/disturb "
+                             "slides the flap or the thread: a scene that moves under a plan)")
     parser.add_argument("--allowed-host", action="append", default=[], metavar="NAME",
                         help="a Host name this console may be reached by besides loopback (repeatable; "
                              "also $ASSENT_ALLOWED_HOSTS, comma-separated)")
@@ -90,7 +93,7 @@ def run(args: argparse.Namespace, configure=None) -> int:
     try:
         settings = Settings(data_dir=args.data_dir, database_url=args.database_url, viser=not args.no_viser,
                             operator_token=operator, reviewer_token=reviewer,
-                            heartbeat_timeout_s=args.heartbeat_timeout)
+                            heartbeat_timeout_s=args.heartbeat_timeout, sim_controls=args.sim_controls)
         settings.allowed_hosts = tuple(dict.fromkeys([*settings.allowed_hosts, *hosts]))
         if args.host not in ("0.0.0.0", "::") and not _is_loopback(args.host):
             # listening on one other interface: its own address is a legitimate Host

@@ -67,6 +67,15 @@ class PlanEditBody(BaseModel):
     source: Source = "api"
 
 
+class DisturbBody(BaseModel):
+    """Slide the scene's flap or thread by ``offset_mm`` (world x, y; mm, each within ±20)."""
+
+    model_config = ConfigDict(extra="forbid")
+    offset_mm: tuple[Annotated[float, Field(ge=-20, le=20, allow_inf_nan=False)],
+                     Annotated[float, Field(ge=-20, le=20, allow_inf_nan=False)]]
+    source: Source = "api"
+
+
 class SourceBody(BaseModel):
     model_config = ConfigDict(extra="forbid")
     source: Source = "api"

@@ -101,3 +101,6 @@ class Settings:
     session_ttl_s: float = 12 * 3600.0
     #: most live-websocket clients at once (the next handshake is refused)
     max_ws_clients: int = 256
+    #: the simulator's own controls over the API (``POST …/sim/disturb``: slide the flap or the
+    #: thread) for demonstrations and browser tests; off by default (``assent serve --sim-controls``)
+    sim_controls: bool = False

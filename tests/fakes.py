@@ -157,9 +157,10 @@ class FakeRig:
         self.closed = False
         self.steps = 0
 
-    def disturb(self, du: float, dv: float) -> None:
-        """Move the target disc by (du, dv) pixels (what every renderer draws from now on)."""
-        self.target_uv += np.array([du, dv], float)
+    def disturb(self, offset) -> None:
+        """Slide the target disc by ``offset`` (x, y on the surface, m; as ``World.disturb``): what
+        every renderer draws from now on."""
+        self.target_uv += np.asarray(offset, float) * CAMERA.fx / SURFACE_Z
 
     def step(self) -> None:
         self.arm.update()

@@ -49,6 +49,7 @@ function onControl(m) {
 // a halt reaches the page as an event at once (the state follows within 100 ms): show it now
 function onEvent(m) {
   if (m.kind === "ack_refused") note(`acknowledgement refused: ${m.data.reason}`, "bad");
+  if (m.kind === "plan_withdrawn") note(`plan withdrawn: ${m.data.reason} — a fresh plan follows`, "bad");
   if ((m.kind === "halt" || m.kind === "estop") && S.state && S.state.snapshot) {
     const snap = S.state.snapshot;
     S.state.snapshot = Object.assign({}, snap, { moving: false, halt: m.kind === "halt"
@@ -341,6 +342,7 @@ function render() {
   const ov = overlayNow();
   const rows = figureRows((ov && ov.figures) || []);
   if (ov && snap.plan && snap.plan.digest) rows.push(`<tr><td>plan digest</td><td class="mono">${esc(snap.plan.digest.slice(0, 12))}</td></tr>`);
+  if (snap.withdrawn && !snap.finished) rows.push(`<tr class="withdrawn"><td>plan ${esc(snap.withdrawn.digest.slice(0, 12))} withdrawn</td><td>${esc(snap.withdrawn.reason)}</td></tr>`);
   $("figures").innerHTML = rows.join("") || `<tr><td class="muted">${esc(snap.finished ? "the session has ended: see its measurements" : snap.message || "—")}</td></tr>`;
   const mrows = figureRows(snap.measurements || []);
   $("measurements").innerHTML = mrows.join("") || `<tr><td class="muted">—</td></tr>`;

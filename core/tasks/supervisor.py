@@ -90,7 +90,7 @@ __all__ = ["Supervisor", "SupervisorConfig", "SupervisorSnapshot", "Event", "Ack
 #: (``detection``, ``trial``, ``simi``, ``message``, ``error``, …)
 EVENT_KINDS = ("session_started", "plan", "step_state", "ack", "ack_refused", "pedal", "halt", "heartbeat_lost",
                "connection_lost", "estop", "abort", "trace", "metrics", "input", "input_refused", "interlock",
-               "fault", "plan_withdrawn", "plan_edited", "edit_refused", "error", "message", "session_ended")
+               "fault", "plan_withdrawn", "plan_edited", "edit_refused", "sim", "error", "message", "session_ended")
 _RESERVED = frozenset(EVENT_KINDS) - {"error", "message"}
 
 #: effects a program may yield in a row without waiting (a program that loops without waiting is a bug)
@@ -469,6 +469,13 @@ class Supervisor:
             reply: concurrent.futures.Future = concurrent.futures.Future()
             self._commands.append(("edit", t, (digest, job, _jsonable_edit(value), reply), source))
             return reply
+
+    def on_rig(self, fn: Callable[[Any], Any], source: str) -> concurrent.futures.Future:
+        """Run ``fn(rig)`` on the control thread at the next tick (the rig belongs to it) and record a
+        ``sim`` event: the simulator's own controls (e.g. ``World.disturb``), never a robot command."""
+        fut: concurrent.futures.Future = concurrent.futures.Future()
+        self._commands.append(("rig", self.now(), (fn, fut), source))
+        return fut
 
     def pedal(self, pressed: bool, source: str) -> None:
         """Pedal (or hold key) pressed/released. A press acknowledges an awaiting hold-to-run step."""
@@ -1037,6 +1044,13 @@ class Supervisor:
                 if not self._ended:
                     self._set_halt("aborted", f"aborted by {source}", source, t)
                     self._interrupt_session(t, "aborted", f"aborted by {source}", step_reason=f"aborted by {source}")
+            elif kind == "rig":
+                fn, fut = value
+                try:
+                    fut.set_result(fn(self.rig))
+                    self._emit("sim", t, None, {"source": source, "what": getattr(fn, "__doc__", None) or repr(fn)})
+                except Exception as err:  # noqa: BLE001 - the caller sees it; the session goes on
+                    fut.set_exception(err)
             elif kind == "edit":
                 digest, job, edit, reply = value
                 if self._ended or getattr(self._plan, "digest", None) != digest or any(

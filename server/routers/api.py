@@ -12,6 +12,7 @@ and no response carries a file-system path of the server (:func:`redact_paths`).
 
 from __future__ import annotations
 
+import concurrent.futures
 import os
 import re
 import sys
@@ -27,7 +28,7 @@ from starlette.requests import HTTPConnection
 from ..auth import principal_of
 from ..console import UV_LIMIT, Busy, Console, InputNotTaken, Refused, TaskMismatch, UnknownScene, check_uv
 from ..review import FilterError, analytics, parse_filter, to_csv
-from ..schemas import INT32_MAX, AckBody, Listing, PlanEditBody, Problem, SessionCreate, Source, SourceBody
+from ..schemas import INT32_MAX, AckBody, DisturbBody, Listing, PlanEditBody, Problem, SessionCreate, Source, SourceBody
 from ..settings import REPO_ROOT
 from ..store import sessions_summary
 
@@ -316,6 +317,31 @@ def edit_plan(session_id: SessionPath, body: PlanEditBody, console: Console = De
         raise HTTPException(422, str(e)) from e
     except Refused as e:
         raise HTTPException(409, str(e)) from e
+
+
+@router.post("/sessions/{session_id}/sim/disturb", responses={**NOT_FOUND, **CONFLICT},
+             summary="Simulator: slide the flap or the thread (console started with --sim-controls)")
+def sim_disturb(session_id: SessionPath, body: DisturbBody, console: Console = Depends(get_console)):
+    """Moves the scene, not a robot: the flap or the thread slides by ``offset_mm`` — what a plan's
+    recheck must catch (docs/plans.md). 404 unless the console was started with ``--sim-controls``."""
+    if not console.settings.sim_controls:
+        raise HTTPException(404, "the simulator's controls are off (assent serve --sim-controls)")
+    sup = _live_command(console, session_id)
+    dx, dy = (float(v) * 1e-3 for v in body.offset_mm)
+
+    def disturb(rig):
+        """slide the tissue object"""
+        if not hasattr(rig, "disturb"):
+            raise ValueError("this rig cannot be disturbed")
+        rig.disturb((dx, dy))
+
+    try:
+        sup.on_rig(disturb, body.source).result(timeout=10)
+    except concurrent.futures.TimeoutError:
+        raise HTTPException(409, "the control loop did not apply the disturbance within 10 s") from None
+    except ValueError as e:
+        raise HTTPException(422, str(e)) from e
+    return {"accepted": True, "offset_mm": list(body.offset_mm)}
 
 
 @router.post("/sessions/{session_id}/abort", responses={**NOT_FOUND, **CONFLICT}, summary="Abort the session")

@@ -166,3 +166,21 @@ def test_a_plan_edit_over_rest_answers_the_edited_plan_or_the_reason_and_the_old
     edited = [e["data"] for e in events if e["kind"] == "plan_edited"]
     assert edited == [{"from_digest": old["digest"], "to_digest": new["digest"], "edit": {"target_px": [u + 3, v - 2]},
                        "source": "test"}]
+
+
+def test_the_simulators_disturbance_is_off_unless_enabled_and_moves_the_scene_not_the_robot(tmp_path):
+    for enabled in (False, True):
+        with TestClient(create_app(fake_settings(tmp_path / str(enabled), sim_controls=enabled)), headers=OPERATOR) as c:
+            sid = c.post("/api/v1/sessions", json=BODY).json()["id"]
+            wait_for(lambda: any(s["state"] == "awaiting_ack" for s in snapshot(c).get("steps", [])))
+            rig = c.app.state.console.live.supervisor.rig
+            before, p0 = rig.target_uv.copy(), rig.arm.p.copy()
+            r = c.post(f"/api/v1/sessions/{sid}/sim/disturb", json={"offset_mm": [2.0, -1.0]})
+            if not enabled:
+                assert r.status_code == 404 and "--sim-controls" in r.json()["detail"]
+                assert (rig.target_uv == before).all()
+                continue
+            assert r.status_code == 200, r.text
+            assert (rig.target_uv != before).any() and (rig.arm.p == p0).all()
+            for bad in ({"offset_mm": [30.0, 0.0]}, {"offset_mm": [1.0]}, {"offset_mm": [1.0, 2.0], "x": 1}):
+                assert c.post(f"/api/v1/sessions/{sid}/sim/disturb", json=bad).status_code == 422, bad

@@ -43,10 +43,12 @@ def get_json(url: str, token: str = TOKEN):
 
 
 @contextlib.contextmanager
-def console_server(tmp_path_factory, name: str = "console-data", env: dict | None = None, prepare=None):
+def console_server(tmp_path_factory, name: str = "console-data", env: dict | None = None, prepare=None,
+                   args: tuple[str, ...] = ()):
     """The console's URL, served by a child ``assent serve`` until the block ends (its log is
     raised if it dies before answering ``/healthz``). ``prepare(data_dir)``, when given, fills the
-    data dir before the console starts (e.g. known sessions for the review page)."""
+    data dir before the console starts (e.g. known sessions for the review page); ``args``: more
+    ``assent serve`` options (e.g. ``--sim-controls``)."""
     if not Path(CHROMIUM).exists() and shutil.which("chromium") is None:
         pytest.fail("Debian's chromium is not installed: `make test` installs it (make chromium)")
     url = os.environ.get("ASSENT_CONSOLE_URL")  # an already running console (development)
@@ -59,7 +61,7 @@ def console_server(tmp_path_factory, name: str = "console-data", env: dict | Non
         prepare(data)
     log = open(data / "server.log", "w")
     proc = subprocess.Popen([sys.executable, "-m", "server.cli", "serve", "--host", "127.0.0.1", "--port", str(port),
-                             "--data-dir", str(data)], cwd=REPO, stdout=log, stderr=subprocess.STDOUT,
+                             "--data-dir", str(data), *args], cwd=REPO, stdout=log, stderr=subprocess.STDOUT,
                             env={**os.environ, "ASSENT_OPERATOR_TOKEN": TOKEN, **(env or {})})
     url = f"http://127.0.0.1:{port}"
     try:

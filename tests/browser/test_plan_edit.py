@@ -1,8 +1,13 @@
-"""Issue 14 part 6: the surgeon edits a plan by dragging and acknowledges it, in Debian's chromium
-with the 3D view open. A retraction on flap-left: the plan's grasping point GP is dragged on the
-live image along the flap's border; the console re-plans (a new digest, GP moved, CT kept); a
-drag far inside the flap is refused with the reason and nothing changes; the key acknowledges the
-edited plan and the approach goes there. The store keeps both plans and the edit."""
+"""Issue 14 part 6, in Debian's chromium with the 3D view open, on flap-left.
+
+Edit by dragging: the plan's grasping point GP is dragged on the live image along the flap's
+border; the console re-plans (a new digest, GP moved, CT kept); a drag far inside the flap is
+refused with the reason and nothing changes; the key acknowledges the edited plan and the approach
+goes there. The store keeps both plans and the edit.
+
+Stale plan: the flap slides (the simulator's control, ``--sim-controls``) while the approach awaits
+its acknowledgement; the page says the plan was withdrawn and why, an acknowledgement of it is
+refused, the tool has not moved, and a fresh plan awaits acknowledgement."""
 
 from __future__ import annotations
 
@@ -18,8 +23,24 @@ SCENE, SEED = "flap-left", 7
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
-    with console_server(tmp_path_factory, "edit-console") as url:
+    with console_server(tmp_path_factory, "edit-console", args=("--sim-controls",)) as url:
         yield url
+
+
+def post(server: str, path: str, body: dict) -> tuple[int, dict]:
+    import json
+    import urllib.error
+    import urllib.request
+
+    from tests.browser.conftest import TOKEN
+
+    req = urllib.request.Request(server + path, method="POST", data=json.dumps(body).encode(),
+                                 headers={"Authorization": f"Bearer {TOKEN}", "content-type": "application/json"})
+    try:
+        with urllib.request.urlopen(req, timeout=30) as r:
+            return r.status, json.loads(r.read())
+    except urllib.error.HTTPError as e:
+        return e.code, json.loads(e.read())
 
 
 def status(server: str) -> dict:
@@ -102,4 +123,41 @@ def test_a_plan_edited_by_dragging_its_grasping_point_is_acknowledged_and_run(se
         e = next(e for e in events if e["kind"] == "plan_edited")["data"]
         assert e["from_digest"] == first["digest"] and e["to_digest"] == plan["digest"] and e["source"] == "drag"
         assert not errors, errors
+        browser.close()
+
+
+def test_a_plan_the_moved_flap_made_stale_is_withdrawn_on_the_page_and_its_ack_refused(server):
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        browser = open_browser(p)
+        pg = browser.new_page(viewport={"width": 1600, "height": 900}, bypass_csp=True)
+        sign_in(pg, server)
+        pg.wait_for_function(f"[...document.querySelectorAll('#scene option')].some(o => o.value === '{SCENE}')")
+        pg.select_option("#scene", SCENE)
+        pg.fill("#seed", str(SEED))
+        pg.click("#start")
+        wait_banner(pg, "acknowledge", 180_000)
+        pg.wait_for_function("S.control.you")
+        st = status(server)
+        sid, first = st["session"]["id"], st["snapshot"]["plan"]["digest"]
+        tool0 = st["snapshot"]["tool"]["T_cam_tool_estimate"]
+        # the page holds control: the script's own request is refused (the control lease) — give it back first
+        pg.evaluate("send({type: 'release_control'})")
+        pg.wait_for_function("!S.control.you")
+        code, body = post(server, f"/api/v1/sessions/{sid}/sim/disturb", {"offset_mm": [3.0, 0.0], "source": "test"})
+        assert code == 200, body
+        pg.wait_for_function("S.state.snapshot.withdrawn !== null && S.state.snapshot.withdrawn !== undefined",
+                             timeout=60_000)
+        shown = pg.inner_text("body")
+        assert "the flap moved" in shown, "the page does not say why the plan was withdrawn"
+        code, body = post(server, f"/api/v1/sessions/{sid}/acknowledge", {"step_id": "approach", "digest": first})
+        assert code == 409 and "withdrawn" in body["detail"]
+        pg.evaluate("send({type: 'take_control'})")                  # the page takes control back
+        pg.wait_for_function("S.control.you")
+        wait_banner(pg, "acknowledge", 180_000)                        # a fresh plan
+        st = status(server)
+        assert st["snapshot"]["plan"]["digest"] != first
+        assert st["snapshot"]["tool"]["T_cam_tool_estimate"] == tool0, "the tool moved while the plan was stale"
+        pg.keyboard.press("Escape")
         browser.close()

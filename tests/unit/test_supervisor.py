@@ -600,7 +600,7 @@ def test_a_scene_moved_while_the_plan_awaits_its_ack_withdraws_it_refuses_its_ac
     ticks(sup, 30)                                         # unchanged scene: rechecks pass, the plan stands
     assert sup.gesture.rechecks >= 3 and step_of(sup, "approach")["state"] == "awaiting_ack"
     p0, servos0 = tip(rig), rig.arm.servos
-    rig.disturb(6.0, 0.0)                                  # the target slides 6 px (tolerance 2 px)
+    rig.disturb((0.003, 0.0))                              # the target slides 3 mm: 6 px (tolerance 2 px)
     until(sup, lambda s: s.withdrawn is not None)
     withdrawn = [e for e in events if e.kind == "plan_withdrawn"]
     assert len(withdrawn) == 1 and withdrawn[0].data["digest"] == old
@@ -622,7 +622,7 @@ def test_the_recheck_after_the_ack_holds_the_step_and_a_moved_scene_withdraws_th
     until(sup, lambda s: s.phase == "awaiting_ack")
     assert sup.gesture.rechecks == 0
     old = step_of(sup, "approach")["digest"]
-    rig.disturb(0.0, -5.0)
+    rig.disturb((0.0, -0.0025))
     sup.acknowledge("approach", old, "test")               # accepted: the plan is not yet known to be stale
     assert "re-checking" in sup.snapshot().message
     until(sup, lambda s: s.withdrawn is not None)
