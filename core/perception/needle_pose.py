@@ -206,3 +206,113 @@ def track(state: TrackerState, measurement: GrasperMeasurement | None, T_Gr_NC: 
     T_C_Gr = make_T(R, kf.nu[6:9])
     T_C_NC = make_T(R @ T_Gr_NC[:3, :3], kf.nu[0:3])
     return TrackerState(kf=kf, rotations=rotations), NeedlePose(T_C_NC=T_C_NC, T_C_Gr=T_C_Gr, measured=measurement is not None)
+
+
+# --- several graspers in one view (the two Raven arms) ---------------------------------------
+
+def group_markers(green_C: np.ndarray, blue_C: np.ndarray, geometry: GrasperGeometry = GrasperGeometry(),
+                  max_rms: float = 1.0e-3) -> list[tuple[np.ndarray, np.ndarray, float]]:
+    """Split the green and blue marker points of several graspers (camera frame, m) into graspers.
+
+    Each grasper's four markers are a rigid copy of the CAD rectangle (two green, two blue): every
+    choice of two green and two blue points is fitted to the CAD points by absolute orientation
+    (Horn), in both orders of each pair, and kept when the RMS residual is under ``max_rms``; the
+    best fits are taken greedily, each point used once. Returns ``[(green 2×3, blue 2×3, rms)]``,
+    best first.
+    """
+    from itertools import combinations
+
+    from core.geometry.registration import absolute_orientation
+
+    G, B = np.asarray(green_C, dtype=float).reshape(-1, 3), np.asarray(blue_C, dtype=float).reshape(-1, 3)
+    cad = np.vstack([geometry.green, geometry.blue])
+    d_g = float(np.linalg.norm(geometry.green[1] - geometry.green[0]))
+    d_b = float(np.linalg.norm(geometry.blue[1] - geometry.blue[0]))
+    span = float(np.max(np.linalg.norm(cad[:, None] - cad[None], axis=2)))
+    tol = 3 * max_rms
+    cands = []
+    for gi in combinations(range(len(G)), 2):
+        if abs(np.linalg.norm(G[gi[0]] - G[gi[1]]) - d_g) > tol:
+            continue
+        for bi in combinations(range(len(B)), 2):
+            if abs(np.linalg.norm(B[bi[0]] - B[bi[1]]) - d_b) > tol:
+                continue
+            if np.linalg.norm(G[list(gi)].mean(axis=0) - B[list(bi)].mean(axis=0)) > span:
+                continue
+            best = None
+            for go in (gi, gi[::-1]):
+                for bo in (bi, bi[::-1]):
+                    P = np.vstack([G[list(go)], B[list(bo)]])
+                    try:
+                        rms = absolute_orientation(cad, P).rms_residual
+                    except ValueError:
+                        continue
+                    if best is None or rms < best[0]:
+                        best = (rms, go, bo)
+            if best is not None and best[0] <= max_rms:
+                cands.append(best)
+    cands.sort(key=lambda c: c[0])
+    used_g: set[int] = set()
+    used_b: set[int] = set()
+    out = []
+    for rms, go, bo in cands:
+        if used_g.intersection(go) or used_b.intersection(bo):
+            continue
+        used_g.update(go)
+        used_b.update(bo)
+        out.append((G[list(go)], B[list(bo)], float(rms)))
+    return out
+
+
+def measure_graspers(left: np.ndarray, right: np.ndarray, camera: StereoCameraModel, predicted: dict,
+                     geometry: GrasperGeometry = GrasperGeometry(), tip_for: str | None = None,
+                     gate: float = 0.04, subpixel: bool = True) -> dict:
+    """The grasper frame of every arm in ``predicted`` (name → predicted ``T_C_Gr``, e.g. from its
+    kinematics and registration) seen in one stereo pair, ``None`` for an arm whose four markers
+    are not seen within ``gate`` (m) of its prediction.
+
+    The markers are grouped into graspers by :func:`group_markers` (several graspers may be in
+    view) and each group goes to the nearest unclaimed prediction. The yellow needle tip is given
+    to arm ``tip_for`` (the arm holding the needle): the yellow point nearest to that grasper's
+    needle circle (radius ``needle_radius`` about ``[d_x, 0, −d_z]`` in its plane).
+    """
+    hl, hr = to_hsv(left), to_hsv(right)
+    rgb = (left, right) if subpixel else None
+    g = stereo_points(hl, hr, camera, GREEN, rgb=rgb).points
+    b = stereo_points(hl, hr, camera, BLUE, rgb=rgb).points
+    groups = [grasper_frame(gg, bb, None, geometry) for gg, bb, _ in group_markers(g, b, geometry)]
+    out: dict = {name: None for name in predicted}
+    y = stereo_points(hl, hr, camera, YELLOW, rgb=rgb).points if tip_for is not None else np.zeros((0, 3))
+
+    def tip_offset(m: GrasperMeasurement) -> tuple[float, int]:
+        """How far the nearest yellow point is off this grasper's needle circle (m), and which."""
+        if not len(y):
+            return np.inf, -1
+        c = m.T_C_Gr[:3, :3] @ np.array([geometry.d_x, 0.0, -geometry.d_z]) + m.T_C_Gr[:3, 3]
+        z = m.T_C_Gr[:3, 2]
+        v = y - c
+        off = np.abs(np.linalg.norm(v - np.outer(v @ z, z), axis=1) - geometry.needle_radius) + np.abs(v @ z)
+        k = int(np.argmin(off))
+        return float(off[k]), k
+
+    offs = [tip_offset(m) for m in groups]
+    taken: set[int] = set()
+    if tip_for in out:                       # the group the needle tip belongs to is the holder's
+        p = np.asarray(predicted[tip_for])[:3, 3]
+        holding = sorted((float(np.linalg.norm(groups[k].T_C_Gr[:3, 3] - p)), k) for k, (o, _) in enumerate(offs)
+                         if o < 0.004)
+        if holding:                          # two graspers on the needle (a hand-off): the predicted one
+            d, k = holding[0]
+            if d <= gate:
+                m = groups[k]
+                out[tip_for] = GrasperMeasurement(T_C_Gr=m.T_C_Gr, plane=m.plane, markers_C=m.markers_C,
+                                                  p_C_NT=y[offs[k][1]])
+                taken.add(k)
+    pairs = sorted(((float(np.linalg.norm(m.T_C_Gr[:3, 3] - np.asarray(T)[:3, 3])), name, k)
+                    for name, T in predicted.items() for k, m in enumerate(groups)))
+    for d, name, k in pairs:
+        if d > gate or out[name] is not None or k in taken:
+            continue
+        out[name] = groups[k]
+        taken.add(k)
+    return out

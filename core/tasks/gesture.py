@@ -228,6 +228,11 @@ class ExecContext:
     main: str
     T_base_cams: Mapping[str, np.ndarray]
     rig: Any = None
+    #: ``submit(job) -> Future``: run ``job(PerceiveContext)`` on the perception worker (the rig's
+    #: state now, rendered off the control thread) and poll the future in later ticks — how a
+    #: vision-in-the-loop executor (paper 001's needle servo) sees the camera without blocking the
+    #: control loop; None where no worker is given (an executor tested on its own)
+    submit: Callable[[Callable[["PerceiveContext"], Any]], Any] | None = None
 
     @property
     def robot(self) -> Any:

@@ -13,6 +13,7 @@ from typing import Any
 GESTURES: dict[str, str] = {
     "retraction": "core.tasks.retraction:RetractionGesture",
     "thread-grasp": "core.tasks.thread_grasp:ThreadGraspGesture",
+    "suturing": "core.tasks.suturing:SuturingGesture",
 }
 
 

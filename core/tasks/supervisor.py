@@ -1017,7 +1017,19 @@ class Supervisor:
             if T is not None:
                 T_base_cams[name] = inv_T(np.asarray(T, dtype=float))
         return ExecContext(t=t, dt=self.control_period, may_move=self._may_move(t), robots=self._robots,
-                           main=self._main, T_base_cams=T_base_cams, rig=self.rig)
+                           main=self._main, T_base_cams=T_base_cams, rig=self.rig, submit=self._submit_exec_job)
+
+    def _submit_exec_job(self, job: Callable[[PerceiveContext], Any]) -> concurrent.futures.Future:
+        """An executing step's perception job (``ExecContext.submit``): ``job(ctx)`` on the perception
+        worker with the rig's state now; the frame it renders becomes the live image."""
+        ctx = PerceiveContext(self.rig.snapshot(), getattr(self.rig, "camera", None), self._render)
+
+        def run() -> Any:
+            out = job(ctx)
+            if ctx.frames:
+                self._latest_frame = ctx.frames[-1]
+            return out
+        return self._executor.submit(run)
 
     def _may_move(self, t: float) -> bool:
         if (self._ended or self._estopped or self._interlocks or self._faults

@@ -1,0 +1,1238 @@
+"""Autonomous bimanual suturing on a Raven pair as a supervised gesture — paper 001, Fig. 7 and 9
+(:class:`SuturingGesture`, task ``suturing``).
+
+```
+session start   tissue markers + wound → γ, I_d, O_d, E_i, E_o, S   Perceive(tissue) (§II-E.2)
+                surgeon: deep or point suture (ξ presets, §III-B.2)  AskInput("choice")
+                close the inserting jaws on the needle               Run "grasp-needle" (acknowledge)
+                ten sample poses of both arms, markers seen          Run "register-i" (automatic) + Perceive
+                → ᶜT_B per arm (eq. 4–7), ᴳʳT_NC (eq. 8–10)
+                surgeon: number of throws                            AskInput("choice")
+per throw k     tissue → planner (eq. 1–3) → plan + view             Perceive(tissue), Propose
+ (II)           approach, enter perpendicularly                      Run "enter-k" (acknowledge)
+ (III)          stitch along the fixed-centre path, vision servo     Run "stitch-k" (hold to run)
+ (IV)           extracting arm approaches, grasps (tip kept visible) Run "regrasp-k" (acknowledge)
+                ᴳʳT_NC of the extracting arm (eq. 8–10)              Perceive(tip)
+ (V)            extract along the circle, lift                       Run "extract-k" (acknowledge)
+ (VII)          hand off to the inserting arm, ᴳʳT_NC again          Run "handoff-k" (acknowledge), Perceive
+                e_in, e_out, β_in, β_out, d_h, s_n (eq. 16–17)       Record("throw"), Metrics
+```
+
+The vision-based controller (Fig. 4, eq. 11–13) is look-then-move: at each waypoint the arm is
+commanded, a stereo pair is rendered and measured on the perception worker
+(:attr:`ExecContext.submit`), the grasper markers give ᶜT_Gr (eq. 14) through the Kalman filter
+(eq. 15), mapped into the base frame with the *registered* ᶜT_B, and eq. 13 gives the next joint
+command from the encoders' q̂; a waypoint is done when the grasper is within tolerance (its count
+of eq. 13 steps is the vision iteration count). With ``controller="kinematic"`` the same
+waypoints are commanded by inverse kinematics through the robot's nominal registration, with no
+vision in the loop (the benchmark's baseline). The simulator's truth never reaches the
+controller: the gesture reads only rendered frames, encoders, the robots' nominal registrations
+and the grasp sensor ``rig.needle_holder()``.
+
+Needle frame NC (§II-E.1): x toward the tip, z = z_Gr (the marker face's normal, toward the
+camera), the body trailing at negative angles about z_NC. The planner's fixed-centre path (its
+needle frame has z = z_S and the tip turning clockwise about z_S) therefore carries NC with
+z_NC = −z_S; the entry side is chosen so that z_S points away from the camera (the markers face
+it through the stitch).
+
+Faults the surgeon sees (each halts the arms, fails the step with its reason and is an event
+``suture_fault``): the needle slipping from the grasper, the markers occluded longer than the
+filter's bridge, a target outside an arm's workspace (found when the plan is made), the vision
+correction diverging or not converging.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import time
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+from scipy.spatial.transform import Rotation, Slerp
+
+from core.geometry.registration import register_base_to_camera, register_needle_to_grasper
+from core.geometry.se3 import inv_T, make_T, rotation_angle, transform_points
+from core.metrics.suture import measure_suture
+from core.perception.needle_pose import (
+    GrasperGeometry,
+    TrackerConfig,
+    TrackerState,
+    measure_graspers,
+    track,
+)
+from core.planning.needle_path import (
+    CTX,
+    XI_DEEP,
+    XI_POINT,
+    InfeasiblePlan,
+    Needle,
+    NeedlePlan,
+    TissueGeometry,
+    plan_fixed,
+)
+from core.robots.raven import pose_error, vision_servo_step
+from core.tasks.gesture import (
+    AskInput,
+    ExecContext,
+    Interrupted,
+    Metrics,
+    Outcome,
+    Perceive,
+    PerceiveContext,
+    Propose,
+    Record,
+    Refuse,
+    Run,
+)
+from core.tasks.steps import Step, StepKind
+from core.tasks.view import Arrow, Figure, Frame, PlanView, Point, Polyline
+
+#: the surgeon's presets (paper §III-B.2): ξ favouring the depth, or the entry/exit points
+PRESETS: dict[str, np.ndarray] = {"deep": XI_DEEP, "point": XI_POINT}
+#: NC of the planner's path (z = z_S) → the needle frame of the grasper (z_NC = −z_S)
+R_FLIP = np.diag([1.0, -1.0, -1.0])
+#: Gr in the end-effector frame E when the robot does not give its own ``T_E_Gr`` (our mount):
+#: the grasper 6 mm out along the jaws (x_E), its marker face's normal z_Gr back along them (−x_E)
+#: and x_Gr along the jaw axis z_E, so that the needle plane is normal to the jaws and tool roll
+#: turns the needle about its centre
+T_E_GR_DEFAULT = make_T(np.array([[0.0, 0.0, -1.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0]]), [0.006, 0.0, 0.0])
+CONTROLLERS = ("vision", "kinematic")
+
+
+def preset_xi(name: Any) -> np.ndarray:
+    """ξ of a preset name; ValueError naming the presets for anything else."""
+    if not isinstance(name, str) or name not in PRESETS:
+        raise ValueError(f"unknown suture preset {name!r}: choose one of {', '.join(PRESETS)}")
+    return PRESETS[name]
+
+
+def parse_throws(value: Any, n_max: int) -> int:
+    """The number of throws, 1 … ``n_max`` (the marked entry/exit pairs); ValueError saying why not."""
+    try:
+        n = int(str(value).strip())
+    except (TypeError, ValueError):
+        raise ValueError(f"the number of throws is a whole number, got {value!r}") from None
+    if n < 1:
+        raise ValueError(f"{n} throws: at least one throw is needed")
+    if n > n_max:
+        raise ValueError(f"{n} throws: the tissue marks only {n_max} entry/exit pair{'s' if n_max != 1 else ''} "
+                         f"(I_d, O_d) along the wound; choose 1–{n_max}")
+    return n
+
+
+# ----------------------------------------------------------------------------- settings
+
+@dataclass(frozen=True, kw_only=True)
+class SuturingConfig:
+    """Settings of the gesture (m, rad, s).
+
+    Registration: ``registration_samples`` poses within ``sample_translation`` / ``sample_rotation``
+    of each arm's start pose. Motion: joints stream at ``joint_speed`` (rad/s; m/s on the
+    insertion); a waypoint is reached when the encoders are within ``reach_tolerance`` of the
+    command (or ``reach_timeout`` after it), then ``settle`` s pass before the frame is taken.
+    Vision servo: converged within ``position_tolerance`` and ``angle_tolerance``; at most
+    ``max_iterations`` eq. 13 steps per waypoint; an error growing by ``diverge_factor`` twice in
+    a row (and above 3× the tolerance) is divergence. Path: tip waypoints every ``step_angle``;
+    the approach ends ``approach_angle`` before the entry; ``grasp_standoff`` before a grasp;
+    the stitch goes on past the plan's hand-off angle until ``expose_length`` of needle is out
+    (a grasp with the tip in view) while the inserting grasper keeps ``clear_length`` from the
+    entry; extraction goes ``extract_margin`` past the rear end leaving O_a, then lifts ``lift``.
+    ``bridge``: how long the filter may carry an arm's pose without its markers (s).
+    """
+
+    registration_samples: int = 10
+    sample_translation: float = 0.005
+    sample_rotation: float = np.radians(8.0)
+    joint_speed: tuple[float, ...] = (0.6, 0.6, 0.04, 3.0, 3.0, 3.0)
+    reach_tolerance: float = 1e-4
+    reach_timeout: float = 1.0
+    settle: float = 0.05
+    jaw_time: float = 0.3
+    position_tolerance: float = 0.0005
+    angle_tolerance: float = np.radians(1.0)
+    max_iterations: int = 12
+    diverge_factor: float = 1.5
+    step_angle: float = np.radians(4.0)
+    approach_angle: float = np.radians(15.0)
+    approach_steps: int = 3
+    grasp_standoff: float = 0.008
+    extract_margin: float = np.radians(10.0)
+    lift: float = 0.01
+    expose_length: float = 0.016
+    clear_length: float = 0.005
+    bridge: float = 0.35
+    tip_frames: int = 3
+    controller: str = "vision"
+    needle: Needle = CTX
+    h_ti: float = 2e-3
+    l_ins: float = 4e-3
+    tracker: TrackerConfig = TrackerConfig(accel_sigma=2.0, window=1)
+    grasper: GrasperGeometry = GrasperGeometry()
+
+    def __post_init__(self) -> None:
+        if self.controller not in CONTROLLERS:
+            raise ValueError(f"controller must be one of {CONTROLLERS}, got {self.controller!r}")
+        if self.registration_samples < 3:
+            raise ValueError(f"the registration needs at least 3 samples, got {self.registration_samples}")
+        if len(self.joint_speed) != 6 or min(self.joint_speed) <= 0:
+            raise ValueError("joint_speed is 6 positive speeds")
+        if self.max_iterations < 1:
+            raise ValueError("max_iterations must be at least 1")
+
+
+# ----------------------------------------------------------------------------- robot adapters
+
+def _q6(robot: Any) -> np.ndarray:
+    """The encoders' 6-DoF joint estimate q̂ (θ₁, θ₂, d₃, θ₄, θ₅, θ₆ = mean jaw angle)."""
+    q = np.asarray(robot.measured_jp(), dtype=float).reshape(-1)
+    return q[:6].copy() if len(q) == 6 else np.r_[q[:5], 0.5 * (q[5] + q[6])]
+
+
+def _servo(robot: Any, q6: np.ndarray) -> None:
+    """Stream a 6-DoF command; a 7-joint robot keeps its jaw opening as measured."""
+    n = len(np.asarray(robot.measured_jp()).reshape(-1))
+    if n == 6:
+        robot.servo_jp(np.asarray(q6, dtype=float))
+    else:
+        g = np.asarray(robot.measured_jp(), dtype=float).reshape(-1)
+        o = g[5] - g[6]
+        robot.servo_jp(np.r_[q6[:5], q6[5] + o / 2, q6[5] - o / 2])
+
+
+def _jaw(robot: Any, action: str) -> None:
+    if hasattr(robot, f"jaw_{action}"):
+        getattr(robot, f"jaw_{action}")()
+    else:
+        getattr(robot.jaw, action)()
+
+
+def _T_E_Gr(robot: Any) -> np.ndarray:
+    T = getattr(robot, "T_E_Gr", None)
+    return T_E_GR_DEFAULT if T is None else np.asarray(T, dtype=float)
+
+
+def _holder(rig: Any) -> str | None | bool:
+    """Who holds the needle by the rig's grasp sensor; False when the rig has none."""
+    f = getattr(rig, "needle_holder", None)
+    return f() if callable(f) else False
+
+
+def T_Gr_NC_at(psi: float, geometry: GrasperGeometry) -> np.ndarray:
+    """ᴳʳT_NC of a grasp at needle angle ψ (about z_NC from the tip): the slot x = d_x + r_n on x_Gr
+    lies on the needle (eq. 10a's offsets, NC z = Gr z)."""
+    return make_T(Rotation.from_euler("z", -psi).as_matrix(), [geometry.d_x, 0.0, -geometry.d_z])
+
+
+def interpolate_pose(T0: np.ndarray, T1: np.ndarray, n: int) -> list[np.ndarray]:
+    """``n`` poses from T0 (excluded) to T1 (included): linear position, slerp orientation."""
+    R = Rotation.from_matrix(np.stack([T0[:3, :3], T1[:3, :3]]))
+    sl = Slerp([0.0, 1.0], R)
+    out = []
+    for s in np.linspace(0.0, 1.0, n + 1)[1:]:
+        out.append(make_T(sl(s).as_matrix(), (1 - s) * T0[:3, 3] + s * T1[:3, 3]))
+    return out
+
+
+# ----------------------------------------------------------------------------- shared state
+
+@dataclass
+class ArmTrack:
+    """One arm's vision state: its filter (eq. 15), the last filtered ᶜT_Gr and when it was seen."""
+
+    tracker: TrackerState = field(default_factory=TrackerState)
+    T_C_Gr: np.ndarray | None = None
+    t_measured: float | None = None
+    t_seen: float | None = None
+    tip: np.ndarray | None = None
+
+
+class SutureState:
+    """What the program and its executors share (control thread): registrations, filters, logs."""
+
+    def __init__(self, rig: Any, arms: tuple[str, str], cfg: SuturingConfig) -> None:
+        self.cfg = cfg
+        self.arms = arms
+        robots = rig.robots
+        self.T_C_B_nominal = {a: np.asarray(robots[a].T_cam_base_estimate, dtype=float) for a in arms}
+        self.T_C_B = dict(self.T_C_B_nominal)
+        self.T_E_Gr = {a: _T_E_Gr(robots[a]) for a in arms}
+        self.T_Gr_NC: dict[str, np.ndarray | None] = {a: None for a in arms}
+        self.registration_source: dict[str, str] = {}
+        self.tracks = {a: ArmTrack() for a in arms}
+        self.holder: str | None = arms[0]
+        self.trajectory: list[dict] = []
+        self.iterations: list[int] = []
+        self.first_iterations: list[int] = []
+        self.recording = False
+        self.phase = ""
+
+    def predicted_T_C_Gr(self, robot: Any, arm: str) -> np.ndarray:
+        """ᶜT_Gr by the encoders and the current registration."""
+        return self.T_C_B[arm] @ robot.arm.fk(_q6(robot)) @ self.T_E_Gr[arm]
+
+    def T_C_NC(self) -> np.ndarray | None:
+        """The needle-centre pose from the holding arm's filtered grasper (eq. 8)."""
+        a = self.holder
+        if a is None or self.T_Gr_NC.get(a) is None or self.tracks[a].T_C_Gr is None:
+            return None
+        return self.tracks[a].T_C_Gr @ self.T_Gr_NC[a]
+
+    def update(self, arm: str, meas: Any, t: float) -> None:
+        """Eq. 15 for one arm with this frame's measurement (None: predicted through the gap)."""
+        tr = self.tracks[arm]
+        dt = self.cfg.tracker.dt if tr.t_measured is None else max(t - tr.t_measured, 1e-3)
+        cfg = replace(self.cfg.tracker, dt=dt)
+        T_Gr_NC = self.T_Gr_NC.get(arm)
+        T_Gr_NC = T_Gr_NC_at(0.0, self.cfg.grasper) if T_Gr_NC is None else T_Gr_NC
+        if meas is None and tr.tracker.kf is None:
+            return
+        tr.tracker, pose = track(tr.tracker, meas, T_Gr_NC, cfg)
+        tr.T_C_Gr, tr.t_measured = pose.T_C_Gr, t
+        if meas is not None:
+            tr.t_seen = t
+            tr.tip = None if meas.p_C_NT is None else np.asarray(meas.p_C_NT, dtype=float)
+
+    def reset_filter(self, arm: str) -> None:
+        self.tracks[arm] = ArmTrack()
+
+    def log(self, t: float) -> None:
+        """A sample of the needle's measured trajectory (centre and tip, camera frame)."""
+        T = self.T_C_NC()
+        if T is None:
+            return
+        r = self.cfg.grasper.needle_radius
+        self.trajectory.append({"t": float(t), "phase": self.phase, "holder": self.holder,
+                                "T_C_NC": T.copy(), "tip": transform_points(T, np.array([r, 0.0, 0.0]))})
+
+
+# ----------------------------------------------------------------------------- waypoints and executors
+
+@dataclass(frozen=True, kw_only=True)
+class Goal:
+    """Where one arm goes at a waypoint: its grasper ``T_C_Gr``, or — ``carry`` — the needle's
+    ``T_C_NC`` carried by this arm (mapped through its ᴳʳT_NC when the step starts); ``jaw``
+    ("open" / "close") after reaching; ``servo``: iterate eq. 13 to tolerance there."""
+
+    arm: str
+    T: np.ndarray | None = None
+    carry: bool = False
+    jaw: str | None = None
+    servo: bool = True
+
+
+@dataclass(frozen=True, kw_only=True)
+class Waypoint:
+    goals: tuple[Goal, ...]
+    record: bool = False                 # sample the needle's trajectory here
+    holder_after: str | None = None      # the grasp sensor must say this after the jaws moved
+
+
+class SutureFault(Exception):
+    """A fault the surgeon must see: ``kind`` (slip, occlusion, workspace, divergence), ``reason``."""
+
+    def __init__(self, kind: str, reason: str) -> None:
+        super().__init__(reason)
+        self.kind, self.reason = kind, reason
+
+
+class ServoExecutor:
+    """Moves the arms through waypoints (control thread), one control period at a time.
+
+    Per waypoint: a joint command per arm (vision: eq. 13 from the filtered grasper pose, or
+    inverse kinematics through the nominal registration for ``kinematic``), streamed at bounded
+    joint speeds; once reached and settled, a frame is measured on the perception worker; vision
+    goals iterate until within tolerance; then the jaws act and the grasp sensor is checked.
+    ``hold_to_run``: moves only while ``ctx.may_move``; a release halts and a new press resumes.
+    """
+
+    def __init__(self, state: SutureState, waypoints: list[Waypoint], *, label: str, hold_to_run: bool = False,
+                 record_phase: str = "") -> None:
+        self.S, self.cfg = state, state.cfg
+        self.waypoints, self.label, self.hold_to_run, self.record_phase = list(waypoints), label, hold_to_run, record_phase
+        self.moving = False
+        self.fault: SutureFault | None = None
+        self.i = 0
+        self.phase = "command"
+        self.goal_q: dict[str, np.ndarray] = {}
+        self.sp: dict[str, np.ndarray] = {}
+        self.t_phase = 0.0
+        self.future = None
+        self.iter = 0
+        self.errors: list[float] = []
+        self.grows = 0
+        self.halts = 0
+
+    # the goals of the current waypoint in the camera frame (grasper poses)
+    def _goal_T(self, g: Goal) -> np.ndarray | None:
+        if g.T is None:
+            return None
+        if not g.carry:
+            return g.T
+        T_Gr_NC = self.S.T_Gr_NC[g.arm]
+        if T_Gr_NC is None:
+            raise SutureFault("registration", f"{g.arm} carries the needle but its ᴳʳT_NC is not registered")
+        return g.T @ inv_T(T_Gr_NC)
+
+    def start(self, ctx: ExecContext) -> None:
+        self.S.phase = self.record_phase or self.label
+        self.S.recording = False
+        for name in self.S.arms:
+            self.sp[name] = _q6(ctx.robots[name])
+        self.phase, self.t_phase = "command", ctx.t
+
+    def halt(self, ctx: ExecContext) -> None:
+        for name in self.S.arms:
+            ctx.robots[name].hold()
+            self.sp[name] = _q6(ctx.robots[name])
+        if self.moving:
+            self.halts += 1
+        self.moving = False
+
+    def _fail(self, ctx: ExecContext, fault: SutureFault) -> tuple[str, str]:
+        self.fault = fault
+        self.halt(ctx)
+        return "failed", fault.reason
+
+    def tick(self, ctx: ExecContext) -> tuple[str, str]:
+        try:
+            return self._tick(ctx)
+        except SutureFault as f:
+            return self._fail(ctx, f)
+
+    def _check_holder(self, ctx: ExecContext) -> None:
+        h = _holder(ctx.rig)
+        if h is False or self.S.holder is None:
+            return
+        if h != self.S.holder:
+            who = "nobody" if h is None else h
+            raise SutureFault("slip", f"needle slipped from {self.S.holder}'s grasper during '{self.label}' "
+                                      f"(the grasp sensor reports it held by {who})")
+
+    def _tick(self, ctx: ExecContext) -> tuple[str, str]:
+        if self.i >= len(self.waypoints):
+            return "done", f"{self.label}: {len(self.waypoints)} waypoints"
+        if self.phase != "jaw":
+            self._check_holder(ctx)
+        wp = self.waypoints[self.i]
+        if self.phase == "command":
+            self._command(ctx, wp, first=True)
+        if self.phase == "move":
+            if self.hold_to_run and not ctx.may_move:
+                if self.moving:
+                    self.halt(ctx)
+                return "running", ""
+            if self._stream(ctx):
+                self.phase, self.t_phase = "reach", ctx.t
+            return "running", ""
+        if self.phase == "reach":
+            self.moving = False
+            close = all(np.max(np.abs(_q6(ctx.robots[a]) - q)) <= self.cfg.reach_tolerance
+                        for a, q in self.goal_q.items())
+            if close or ctx.t - self.t_phase >= self.cfg.reach_timeout:
+                self.phase, self.t_phase = "settle", ctx.t
+            return "running", ""
+        if self.phase == "settle":
+            if ctx.t - self.t_phase + 1e-12 < self.cfg.settle:
+                return "running", ""
+            if self.cfg.controller == "kinematic":
+                self.phase = "jaw_start"
+            else:
+                self._submit(ctx, wp)
+                self.phase = "measure"
+        if self.phase == "measure":
+            if self.future is None or not self.future.done():
+                return "running", ""
+            meas, t_frame = self.future.result()
+            self.future = None
+            self._measured(ctx, wp, meas, t_frame)
+            if self.phase == "measure":         # converged: on to the jaws
+                self.phase = "jaw_start"
+            else:
+                return "running", ""
+        if self.phase == "jaw_start":
+            if wp.record:
+                self.S.log(ctx.t)
+            acts = [g for g in wp.goals if g.jaw]
+            for g in acts:
+                _jaw(ctx.robots[g.arm], g.jaw)
+            self.phase, self.t_phase = ("jaw", ctx.t) if acts else ("next", ctx.t)
+        if self.phase == "jaw":
+            if ctx.t - self.t_phase + 1e-12 < self.cfg.jaw_time:
+                return "running", ""
+            if wp.holder_after is not None or any(g.jaw for g in wp.goals):
+                h = _holder(ctx.rig)
+                if wp.holder_after is not None and h is not False and h != wp.holder_after:
+                    who = "nobody" if h is None else h
+                    raise SutureFault("slip", f"'{self.label}': after the jaws moved the needle is held by {who}, "
+                                              f"not {wp.holder_after}")
+                if wp.holder_after is not None:
+                    self.S.holder = wp.holder_after
+            self.phase = "next"
+        if self.phase == "next":
+            self.i += 1
+            self.phase, self.iter, self.errors, self.grows = "command", 0, [], 0
+            if self.i >= len(self.waypoints):
+                return "done", f"{self.label}: {len(self.waypoints)} waypoints"
+        return "running", ""
+
+    def _command(self, ctx: ExecContext, wp: Waypoint, first: bool) -> None:
+        self.goal_q = {}
+        for g in wp.goals:
+            T = self._goal_T(g)
+            if T is None:
+                continue
+            robot = ctx.robots[g.arm]
+            T_E = self.S.T_E_Gr[g.arm]
+            q_hat = _q6(robot)
+            tr = self.S.tracks[g.arm]
+            vision = self.cfg.controller == "vision" and tr.T_C_Gr is not None
+            if vision:
+                T_B_C = inv_T(self.S.T_C_B[g.arm])
+                T_des, T_hat = T_B_C @ T @ inv_T(T_E), T_B_C @ tr.T_C_Gr @ inv_T(T_E)
+                q = vision_servo_step(robot.arm, q_hat, T_des, T_hat)   # eq. 11–13
+            else:
+                T_B_C = inv_T(self.S.T_C_B_nominal[g.arm] if self.cfg.controller == "kinematic" else self.S.T_C_B[g.arm])
+                try:
+                    q = robot.arm.ik(T_B_C @ T @ inv_T(T_E), q_ref=q_hat)
+                except ValueError as e:
+                    raise SutureFault("workspace", f"'{self.label}': target outside {g.arm}'s workspace ({e})") from None
+            self.goal_q[g.arm] = q
+        self.iter += 1
+        self.phase, self.t_phase = "move", ctx.t
+
+    def _stream(self, ctx: ExecContext) -> bool:
+        """One period of joint streaming toward the goals; True when every setpoint is there."""
+        done = True
+        v = np.asarray(self.cfg.joint_speed) * ctx.dt
+        for a, q in self.goal_q.items():
+            d = q - self.sp[a]
+            step = np.clip(d, -v, v)
+            if np.any(np.abs(d) > 0):
+                self.sp[a] = self.sp[a] + step
+                _servo(ctx.robots[a], self.sp[a])
+            done &= bool(np.all(np.abs(q - self.sp[a]) <= 1e-12))
+        self.moving = not done
+        return done
+
+    def _submit(self, ctx: ExecContext, wp: Waypoint) -> None:
+        predicted = {a: (self.S.tracks[a].T_C_Gr if self.S.tracks[a].T_C_Gr is not None
+                         else self.S.predicted_T_C_Gr(ctx.robots[a], a)) for a in self.S.arms}
+        geometry, holder, t = self.cfg.grasper, self.S.holder, ctx.t
+
+        def job(pctx: PerceiveContext):
+            frame = pctx.render()
+            return measure_graspers(frame.left, frame.right, frame.camera, predicted, geometry, tip_for=holder), t
+
+        if ctx.submit is None:
+            raise SutureFault("perception", f"'{self.label}': no perception worker to measure the graspers")
+        self.future = ctx.submit(job)
+
+    def _measured(self, ctx: ExecContext, wp: Waypoint, meas: dict, t_frame: float) -> None:
+        for a in self.S.arms:
+            self.S.update(a, meas.get(a), t_frame)
+        watched = {g.arm for g in wp.goals if g.T is not None} | ({self.S.holder} if self.S.holder else set())
+        for a in watched:
+            tr = self.S.tracks[a]
+            gap = t_frame - (tr.t_seen if tr.t_seen is not None else -np.inf)
+            if gap > self.cfg.bridge:
+                seen = "never seen" if tr.t_seen is None else f"unseen for {gap:.2f} s"
+                raise SutureFault("occlusion", f"'{self.label}': {a}'s grasper markers {seen}, past the Kalman "
+                                               f"filter's bridge of {self.cfg.bridge:.2f} s")
+        servoed = [g for g in wp.goals if g.T is not None and g.servo]
+        if not servoed:
+            return                                            # stays in "measure": converged
+        err_p, err_r = 0.0, 0.0
+        for g in servoed:
+            T = self._goal_T(g)
+            e = pose_error(T, self.S.tracks[g.arm].T_C_Gr)
+            err_p, err_r = max(err_p, float(np.linalg.norm(e[:3]))), max(err_r, float(np.linalg.norm(e[3:])))
+        if err_p <= self.cfg.position_tolerance and err_r <= self.cfg.angle_tolerance:
+            self.S.iterations.append(self.iter)
+            return
+        score = max(err_p / self.cfg.position_tolerance, err_r / self.cfg.angle_tolerance)
+        if self.errors and score > self.cfg.diverge_factor * self.errors[-1] and score > 3:
+            self.grows += 1
+        else:
+            self.grows = 0
+        self.errors.append(score)
+        if self.grows >= 2:
+            raise SutureFault("divergence", f"'{self.label}': vision correction diverging — the grasper error grew "
+                                            f"to {err_p * 1e3:.1f} mm, {np.degrees(err_r):.1f}° over {self.iter} "
+                                            "eq. 13 steps")
+        if self.iter >= self.cfg.max_iterations:
+            raise SutureFault("divergence", f"'{self.label}': vision correction did not converge in {self.iter} eq. 13 "
+                                            f"steps ({err_p * 1e3:.2f} mm, {np.degrees(err_r):.2f}° left)")
+        self._command(ctx, wp, first=False)
+
+
+class JawExecutor:
+    """Close or open one arm's jaws and check the grasp sensor (``holder_after``)."""
+
+    def __init__(self, state: SutureState, arm: str, action: str, holder_after: str | None, label: str) -> None:
+        self.S, self.arm, self.action, self.holder_after, self.label = state, arm, action, holder_after, label
+        self.moving = False
+        self.t0 = 0.0
+        self.fault: SutureFault | None = None
+
+    def start(self, ctx: ExecContext) -> None:
+        _jaw(ctx.robots[self.arm], self.action)
+        self.t0 = ctx.t
+
+    def tick(self, ctx: ExecContext) -> tuple[str, str]:
+        if ctx.t - self.t0 + 1e-12 < self.S.cfg.jaw_time:
+            return "running", ""
+        h = _holder(ctx.rig)
+        if h is not False and h != self.holder_after:
+            self.fault = SutureFault("slip", f"'{self.label}': the needle is held by {h or 'nobody'} after "
+                                             f"{self.arm}'s jaws {'closed' if self.action == 'close' else 'opened'}")
+            ctx.robots[self.arm].hold()
+            return "failed", self.fault.reason
+        self.S.holder = self.holder_after
+        return "done", f"{self.arm} jaws {self.action}"
+
+    def halt(self, ctx: ExecContext) -> None:
+        ctx.robots[self.arm].hold()
+
+
+class JointMoveExecutor:
+    """Move arms to joint goals (the registration's sample poses), no vision in the loop."""
+
+    def __init__(self, state: SutureState, goals: dict[str, np.ndarray], label: str) -> None:
+        self.S, self.goals, self.label = state, goals, label
+        self.sp: dict[str, np.ndarray] = {}
+        self.moving = False
+        self.t_reached: float | None = None
+
+    def start(self, ctx: ExecContext) -> None:
+        self.sp = {a: _q6(ctx.robots[a]) for a in self.goals}
+
+    def tick(self, ctx: ExecContext) -> tuple[str, str]:
+        cfg = self.S.cfg
+        if self.t_reached is None:
+            v = np.asarray(cfg.joint_speed) * ctx.dt
+            done = True
+            for a, q in self.goals.items():
+                self.sp[a] = self.sp[a] + np.clip(q - self.sp[a], -v, v)
+                _servo(ctx.robots[a], self.sp[a])
+                done &= bool(np.all(np.abs(q - self.sp[a]) <= 1e-12))
+            self.moving = not done
+            if done:
+                self.t_reached = ctx.t
+            return "running", ""
+        self.moving = False
+        if ctx.t - self.t_reached + 1e-12 < cfg.settle:
+            return "running", ""
+        return "done", self.label
+
+    def halt(self, ctx: ExecContext) -> None:
+        for a in self.goals:
+            ctx.robots[a].hold()
+        self.moving = False
+
+
+# ----------------------------------------------------------------------------- plans
+
+def _digest(*parts: Any) -> str:
+    h = hashlib.sha256()
+    for p in parts:
+        if isinstance(p, np.ndarray):
+            h.update(np.round(np.asarray(p, dtype=float), 9).tobytes())
+        else:
+            h.update(repr(p).encode())
+    return h.hexdigest()[:16]
+
+
+@dataclass(frozen=True, kw_only=True)
+class SetupPlan:
+    """Session start: close the inserting jaws on the needle, then the registration's sample poses
+    (both arms; camera frame, through the robots' nominal registrations)."""
+
+    preset: str
+    inserting: str
+    extracting: str
+    samples: tuple[dict, ...]           # per sample: arm → T_C_Gr (nominal)
+    joint_goals: tuple[dict, ...]       # per sample: arm → q (6)
+    digest: str = ""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "digest", _digest("setup", self.preset, self.inserting, self.extracting,
+                                                   *[s[a] for s in self.samples for a in sorted(s)]))
+
+    def to_dict(self) -> dict:
+        return {"kind": "suturing-setup", "digest": self.digest, "preset": self.preset, "xi": PRESETS[self.preset].tolist(),
+                "inserting": self.inserting, "extracting": self.extracting,
+                "samples": [{a: np.round(T, 6).tolist() for a, T in s.items()} for s in self.samples]}
+
+    def view(self) -> PlanView:
+        prims = []
+        for a, col in ((self.inserting, (80, 220, 255)), (self.extracting, (255, 170, 60))):
+            P = np.array([s[a][:3, 3] for s in self.samples])
+            prims.append(Polyline(id=f"samples-{a}", label=f"registration poses, {a}", xyz_cam=P, color=col, dashed=True))
+        return PlanView(primitives=prims, figures=(
+            Figure(label="registration samples per arm", value=float(len(self.samples)), digits=0),
+            Figure(label="preset", value=None, unit=self.preset)))
+
+
+@dataclass(frozen=True, kw_only=True)
+class ThrowPlan:
+    """One throw: the stitch (tissue frame S in the camera), the needle plan (eq. 1–3) and every
+    waypoint of its steps (camera frame, m). ``psi_extract``: the extracting arm's grasp angle on
+    the needle (about z_NC from the tip), chosen to keep the tip in view."""
+
+    index: int
+    preset: str
+    inserting: str
+    extracting: str
+    tissue: TissueGeometry
+    needle_plan: NeedlePlan
+    T_C_S: np.ndarray
+    I_d: np.ndarray
+    O_d: np.ndarray
+    E_i: np.ndarray
+    E_o: np.ndarray
+    psi_extract: float
+    waypoints: dict                      # step → list[Waypoint]
+    plan_ms: float = 0.0
+    digest: str = ""
+
+    def __post_init__(self) -> None:
+        wp = [g.T for k in sorted(self.waypoints) for w in self.waypoints[k] for g in w.goals if g.T is not None]
+        object.__setattr__(self, "digest", _digest("throw", self.index, self.preset, self.needle_plan.r_n, self.T_C_S,
+                                                   self.psi_extract, *wp))
+
+    def T_C_NC(self, phi: float) -> np.ndarray:
+        """The needle's centre frame (grasper convention, z_NC = −z_S) with the tip at angle φ in S."""
+        return self.T_C_S @ self.needle_plan.path.T_S_NC(phi) @ make_T(R_FLIP)
+
+    def cam(self, P_S: np.ndarray) -> np.ndarray:
+        return transform_points(self.T_C_S, np.asarray(P_S, dtype=float))
+
+    def to_dict(self) -> dict:
+        p, r = self.needle_plan, self.needle_plan.r_s
+        path = p.path
+        return {"kind": "suturing-throw", "digest": self.digest, "throw": self.index, "preset": self.preset,
+                "xi": p.xi.tolist(), "inserting": self.inserting, "extracting": self.extracting,
+                "needle": {"d_c_m": p.needle.d_c, "a_n": p.needle.a_n, "name": p.needle.name},
+                "centre_S_m": [p.s0, p.l0], "centre_cam_m": np.round(self.cam(path.centre), 6).tolist(),
+                "tissue": {"gamma_rad": self.tissue.gamma, "l_io_m": self.tissue.l_io, "w_w_m": self.tissue.w_w,
+                           "h_ti_m": self.tissue.h_ti, "l_ins_m": self.tissue.l_ins},
+                "T_cam_S": np.round(self.T_C_S, 6).tolist(),
+                "desired": {"beta_in_rad": float(np.pi / 2), "e_in_m": 0.0, "d_h_m": self.tissue.l_io / 2, "s_n_m": 0.0,
+                            "beta_out_rad": float(np.pi / 2), "e_out_m": 0.0},
+                "planned": {k: float(v) for k, v in zip(("beta_in_rad", "e_in_m", "d_h_m", "s_n_m", "beta_out_rad",
+                                                        "e_out_m"), r.as_array())},
+                "objective": p.objective, "psi_extract_rad": self.psi_extract, "plan_ms": self.plan_ms,
+                "waypoints": {k: len(v) for k, v in self.waypoints.items()}}
+
+    def view(self) -> PlanView:
+        path, r = self.needle_plan.path, self.needle_plan.r_s
+        k = self.index
+        tip_arc = self.cam(path.tip_arc)
+        n_entry = self.cam(path.needle_points(path.phi_entry))
+        n_hand = self.cam(path.needle_points(path.phi_handoff))
+        c = self.cam(path.centre)
+        t_in = self.cam(path.entry + 0.004 * np.array([np.sin(path.phi_entry), -np.cos(path.phi_entry), 0.0]))
+        t_out = self.cam(path.exit + 0.004 * np.array([np.sin(path.phi_exit), -np.cos(path.phi_exit), 0.0]))
+        prims = [
+            Polyline(id=f"tip-sweep-{k}", label="needle tip path (fixed centre)", xyz_cam=tip_arc, color=(255, 220, 40)),
+            Polyline(id=f"needle-entry-{k}", label="needle at entry", xyz_cam=n_entry, color=(200, 200, 210)),
+            Polyline(id=f"needle-handoff-{k}", label="needle at hand-off", xyz_cam=n_hand, color=(200, 200, 210),
+                     dashed=True),
+            Point(id=f"centre-{k}", label="needle centre (fixed)", xyz_cam=c, color=(255, 255, 255), marker="cross"),
+            Point(id=f"I_d-{k}", label="I_d desired entry", xyz_cam=self.I_d, color=(255, 60, 60), marker="ring"),
+            Point(id=f"O_d-{k}", label="O_d desired exit", xyz_cam=self.O_d, color=(255, 60, 60), marker="ring"),
+            Point(id=f"I_a-{k}", label="planned entry", xyz_cam=self.cam(path.entry), color=(80, 255, 120)),
+            Point(id=f"O_a-{k}", label="planned exit", xyz_cam=self.cam(path.exit), color=(80, 255, 120)),
+            Point(id=f"M-{k}", label=f"deepest point, bite depth {r.d_h * 1e3:.1f} mm", xyz_cam=self.cam(path.deepest),
+                  color=(80, 200, 255), marker="diamond"),
+            Polyline(id=f"wound-{k}", label="wound edges", xyz_cam=np.stack([self.E_i, self.E_o]), color=(140, 40, 60)),
+            Arrow(id=f"entry-dir-{k}", label=f"entry {np.degrees(r.beta_in):.1f}°",
+                  xyz_cam=np.stack([self.cam(path.entry), t_in]), color=(80, 255, 120)),
+            Arrow(id=f"exit-dir-{k}", label=f"exit {np.degrees(r.beta_out):.1f}°", xyz_cam=np.stack([self.cam(path.exit), t_out]),
+                  color=(80, 255, 120)),
+            Frame(id=f"S-{k}", label="stitch frame S", T_cam=self.T_C_S, size_m=0.005),
+        ]
+        figs = (Figure(label="bite depth d_h (desired l_io/2)", value=r.d_h * 1e3, unit="mm", digits=2),
+                Figure(label="entry angle β_in (desired 90°)", value=np.degrees(r.beta_in), unit="°"),
+                Figure(label="exit angle β_out (desired 90°)", value=np.degrees(r.beta_out), unit="°"),
+                Figure(label="entry offset e_in", value=r.e_in * 1e3, unit="mm", digits=2),
+                Figure(label="exit offset e_out", value=r.e_out * 1e3, unit="mm", digits=2),
+                Figure(label="symmetry s_n", value=r.s_n * 1e3, unit="mm", digits=2),
+                Figure(label="needle d_c", value=self.needle_plan.needle.d_c * 1e3, unit="mm"),
+                Figure(label="throw", value=float(k), digits=0))
+        return PlanView(primitives=prims, figures=figs)
+
+
+def _stitch_tissue(tis: Any, k: int, cfg: SuturingConfig) -> TissueGeometry:
+    st = tis.stitches[k]
+    return TissueGeometry(gamma=float(tis.gamma), l_io=float(st.l_io), w_w=float(st.w_w), h_ti=cfg.h_ti, l_ins=cfg.l_ins)
+
+
+def choose_extract_grasp(T_C_NC: np.ndarray, phi_tip: float, phi_exit: float, camera: Any, cfg: SuturingConfig,
+                         n: int = 25) -> float:
+    """ψ of the extracting arm's grasp on the needle part out of the tissue (tip angle φ_tip, exit
+    at φ_exit in S; ψ about z_NC from the tip): of the angles leaving ``h_ti`` to the exit and the
+    jaws' half width to the tip, the one whose projected grasper body lies farthest from the
+    projected tip (the tip stays visible for eq. 10). Falls back to the middle of the exposed arc."""
+    g = cfg.grasper
+    r = g.needle_radius
+    span = phi_exit - phi_tip                       # exposed arc, rad
+    lo, hi = -span + (cfg.h_ti + 0.004) / r, -0.004 / r
+    if hi <= lo:
+        return -span / 2
+    tip_uv = camera.project(transform_points(T_C_NC, np.array([[r, 0.0, 0.0]])))[0]
+    box = np.array([[x, y, z] for x in (g.body_min[0], g.body_max[0]) for y in (g.body_min[1], g.body_max[1])
+                    for z in (g.body_min[2], g.body_max[2])])
+    best, best_d = (lo + hi) / 2, -np.inf
+    import cv2
+
+    for psi in np.linspace(lo, hi, n):
+        T_C_Gr = T_C_NC @ inv_T(T_Gr_NC_at(psi, g))
+        uv = camera.project(transform_points(T_C_Gr, box)).astype(np.float32)
+        hull = cv2.convexHull(uv)
+        d = cv2.pointPolygonTest(hull, (float(tip_uv[0]), float(tip_uv[1])), True)
+        if -d > best_d:                             # outside the hull: d < 0
+            best, best_d = float(psi), -d
+    return best
+
+
+def make_throw_plan(index: int, preset: str, tis: Any, stitch_index: int, state: SutureState, robots: dict,
+                    camera: Any, T_C_NC_home: np.ndarray, cfg: SuturingConfig) -> ThrowPlan:
+    """The plan of one throw; ValueError (the surgeon's reason) when the path is infeasible or a
+    waypoint is outside an arm's workspace."""
+    t0 = time.perf_counter()
+    ins, ext = state.arms
+    st = tis.stitches[stitch_index]
+    tissue = _stitch_tissue(tis, stitch_index, cfg)
+    plan = plan_fixed(tissue, cfg.needle, preset_xi(preset))
+    if isinstance(plan, InfeasiblePlan):
+        raise ValueError(f"no needle path for throw {index}: {plan.reason}")
+    plan_ms = (time.perf_counter() - t0) * 1e3
+    path = plan.path
+    T_C_S = np.asarray(st.T_C_S, dtype=float)
+
+    def nc(phi: float) -> np.ndarray:
+        return T_C_S @ path.T_S_NC(phi) @ make_T(R_FLIP)
+
+    def arc(a: float, b: float) -> list[float]:
+        m = max(1, int(np.ceil(abs(b - a) / cfg.step_angle)))
+        return list(np.linspace(a, b, m + 1)[1:])
+
+    phi_pre = path.phi_entry + cfg.approach_angle
+    enter = [Waypoint(goals=(Goal(arm=ins, T=T, carry=True),)) for T in
+             interpolate_pose(T_C_NC_home, nc(phi_pre), cfg.approach_steps)]
+    enter += [Waypoint(goals=(Goal(arm=ins, T=nc(f), carry=True),), record=True) for f in arc(phi_pre, path.phi_entry)]
+    # stitch past the plan's hand-off angle (l_g out on each side) until ``expose_length`` of needle is
+    # out of the exit, for a grasp that leaves the tip in view, while the inserting grasper stays
+    # ``clear_length`` from the entry (its grasp point is at S angle φ_tip − ψ_ins)
+    r_n = path.radius
+    psi_ins = -float(np.arctan2(state.T_Gr_NC[ins][1, 0], state.T_Gr_NC[ins][0, 0]))
+    phi_end = min(path.phi_handoff, max(path.phi_exit - cfg.expose_length / r_n,
+                                        path.phi_entry + cfg.clear_length / r_n + psi_ins))
+    stitch = [Waypoint(goals=(Goal(arm=ins, T=nc(f), carry=True),), record=True) for f in arc(path.phi_entry, phi_end)]
+    psi = choose_extract_grasp(nc(phi_end), phi_end, path.phi_exit, camera, cfg)
+    G2 = nc(phi_end) @ inv_T(T_Gr_NC_at(psi, cfg.grasper))
+    out = make_T(np.eye(3), [cfg.grasp_standoff, 0.0, 0.0])
+    regrasp = [Waypoint(goals=(Goal(arm=ext, T=G2 @ out),)), Waypoint(goals=(Goal(arm=ext, T=G2, jaw="close"),)),
+               Waypoint(goals=(Goal(arm=ins, jaw="open"),), holder_after=ext)]
+    G1_hand = nc(phi_end) @ inv_T(state.T_Gr_NC[ins])
+    phi_out = path.phi_exit - path.arc_angle - cfg.extract_margin
+    extract = [Waypoint(goals=(Goal(arm=ins, T=G1_hand @ out, servo=False),))]
+    extract += [Waypoint(goals=(Goal(arm=ext, T=nc(f), carry=True),), record=True) for f in arc(phi_end, phi_out)]
+    lift = make_T(np.eye(3), T_C_S[:3, 1] * cfg.lift) @ nc(phi_out)
+    extract.append(Waypoint(goals=(Goal(arm=ext, T=lift, carry=True),)))
+    G1_home = T_C_NC_home @ inv_T(state.T_Gr_NC[ins])
+    handoff = [Waypoint(goals=(Goal(arm=ext, T=T, carry=True),)) for T in interpolate_pose(lift, T_C_NC_home, 3)]
+    handoff += [Waypoint(goals=(Goal(arm=ins, T=G1_home @ out),)), Waypoint(goals=(Goal(arm=ins, T=G1_home, jaw="close"),)),
+                Waypoint(goals=(Goal(arm=ext, jaw="open"),), holder_after=ins)]
+    G2_home = T_C_NC_home @ inv_T(T_Gr_NC_at(psi, cfg.grasper))
+    handoff.append(Waypoint(goals=(Goal(arm=ext, T=G2_home @ out, servo=False),)))
+    waypoints = {"enter": enter, "stitch": stitch, "regrasp": regrasp, "extract": extract, "handoff": handoff}
+    # every grasper goal must be reachable through the registration (the needle as planned in each arm)
+    T_Gr_NC_plan = {ins: state.T_Gr_NC[ins], ext: T_Gr_NC_at(psi, cfg.grasper)}
+    q_ref = {a: _q6(robots[a]) for a in (ins, ext)}             # chained: the roll stays continuous
+    for step, wps in waypoints.items():
+        for j, w in enumerate(wps):
+            for g in w.goals:
+                if g.T is None:
+                    continue
+                T = g.T @ inv_T(T_Gr_NC_plan[g.arm]) if g.carry else g.T
+                robot = robots[g.arm]
+                T_B_E = inv_T(state.T_C_B[g.arm]) @ T @ inv_T(state.T_E_Gr[g.arm])
+                try:
+                    q_ref[g.arm] = robot.arm.ik(T_B_E, q_ref=q_ref[g.arm])
+                except ValueError as e:
+                    raise ValueError(f"throw {index}: target outside {g.arm}'s workspace at step '{step}' "
+                                     f"(waypoint {j + 1} of {len(wps)}): {e}") from None
+    return ThrowPlan(index=index, preset=preset, inserting=ins, extracting=ext, tissue=tissue, needle_plan=plan,
+                     T_C_S=T_C_S, I_d=np.asarray(st.I_d), O_d=np.asarray(st.O_d), E_i=np.asarray(st.E_i),
+                     E_o=np.asarray(st.E_o), psi_extract=psi, waypoints=waypoints, plan_ms=plan_ms)
+
+
+def throw_steps(plan: ThrowPlan) -> tuple[Step, ...]:
+    k, d = plan.index, plan.digest
+    return (Step(id=f"enter-{k}", name=f"throw {k}: approach and enter perpendicularly", kind=StepKind.ACKNOWLEDGE,
+                 digest=d, description=f"{plan.inserting} carries the needle above the planned entry and enters"),
+            Step(id=f"stitch-{k}", name=f"throw {k}: stitch (hold the pedal)", kind=StepKind.HOLD_TO_RUN, digest=d,
+                 description="fixed-centre rotation to the hand-off angle under the vision-based controller"),
+            Step(id=f"regrasp-{k}", name=f"throw {k}: extracting arm grasps the needle", kind=StepKind.ACKNOWLEDGE,
+                 digest=d, description=f"{plan.extracting} grasps the exposed needle; {plan.inserting} lets go"),
+            Step(id=f"extract-{k}", name=f"throw {k}: extract", kind=StepKind.ACKNOWLEDGE, digest=d,
+                 description=f"{plan.extracting} pulls the needle out along its circle and lifts it"),
+            Step(id=f"handoff-{k}", name=f"throw {k}: hand off", kind=StepKind.ACKNOWLEDGE, digest=d,
+                 description=f"{plan.extracting} hands the needle back to {plan.inserting}"))
+
+
+def setup_steps(plan: SetupPlan) -> tuple[Step, ...]:
+    d = plan.digest
+    out = [Step(id="grasp-needle", name="grasp the needle with the inserting arm", kind=StepKind.ACKNOWLEDGE, digest=d,
+                description=f"{plan.inserting} closes its jaws on the needle")]
+    out += [Step(id=f"register-{i + 1}", name=f"registration pose {i + 1} of {len(plan.samples)}",
+                 kind=StepKind.AUTOMATIC, digest=d, description="both arms; grasper markers measured (eq. 4–10)")
+            for i in range(len(plan.samples))]
+    return tuple(out)
+
+
+# ----------------------------------------------------------------------------- perception jobs
+
+def _tissue_job(cfg: SuturingConfig):
+    def job(ctx: PerceiveContext):
+        from core.perception.tissue_tracking import track_tissue
+
+        t0 = time.perf_counter()
+        frame = ctx.render()
+        last = None
+        for side in ("right", "left"):
+            try:
+                tis = track_tissue(frame.left, frame.right, frame.camera, entry_side=side)
+            except ValueError as e:
+                last = str(e)
+                continue
+            # the markers must face the camera through the stitch: z_S pointing away from it
+            T = tis.stitches[0].T_C_S
+            if float(T[:3, 2] @ T[:3, 3]) > 0:
+                return tis, frame, (time.perf_counter() - t0) * 1e3
+            last = "the needle plane would turn the grasper markers away from the camera on either entry side"
+        return last, frame, (time.perf_counter() - t0) * 1e3
+    return job
+
+
+def _sample_job(predicted: dict, holder: str, geometry: GrasperGeometry):
+    def job(ctx: PerceiveContext):
+        frame = ctx.render()
+        return measure_graspers(frame.left, frame.right, frame.camera, predicted, geometry, tip_for=holder), frame
+    return job
+
+
+# ----------------------------------------------------------------------------- the gesture
+
+class SuturingGesture:
+    """Paper 001's bimanual suturing on the Raven pair, as a program the supervisor drives.
+
+    ``inserting`` / ``extracting``: the arms (default: ``rig.spec.suture.inserting`` or
+    ``raven_left``, and the other); ``config``: :class:`SuturingConfig` (or its fields as keywords,
+    e.g. ``controller="kinematic"``); ``seed``: the registration's sample poses.
+    """
+
+    name = "suturing"
+    main_robot = "raven_left"
+
+    def __init__(self, *, inserting: str | None = None, extracting: str | None = None,
+                 config: SuturingConfig | None = None, seed: int = 0, **overrides: Any) -> None:
+        self.config = replace(config or SuturingConfig(), **overrides)
+        self.inserting, self.extracting, self.seed = inserting, extracting, int(seed)
+        self.state: SutureState | None = None
+        self.throws: list[dict] = []
+
+    def versions(self) -> dict:
+        return {}
+
+    def _arms(self, rig: Any) -> tuple[str, str]:
+        names = list(rig.robots)
+        sut = getattr(getattr(rig, "spec", None), "suture", None)
+        ins = self.inserting or getattr(sut, "inserting", None) or ("raven_left" if "raven_left" in names else names[0])
+        ext = self.extracting or next(n for n in names if n != ins)
+        for a in (ins, ext):
+            if a not in rig.robots:
+                raise ValueError(f"the rig has no robot {a!r} (robots: {', '.join(names)})")
+        return ins, ext
+
+    def _setup_plan(self, rig: Any, S: SutureState, preset: str) -> SetupPlan:
+        rng = np.random.default_rng([self.seed, 0x5E7])
+        cfg = self.config
+        samples, goals = [], []
+        start = {a: S.predicted_T_C_Gr(rig.robots[a], a) for a in S.arms}
+        for i in range(cfg.registration_samples):
+            s, q = {}, {}
+            for a in S.arms:
+                robot = rig.robots[a]
+                T0 = start[a]
+                if i == 0:
+                    dT = np.eye(4)
+                else:
+                    axis = rng.normal(size=3)
+                    dT = make_T(Rotation.from_rotvec(cfg.sample_rotation * rng.uniform(0.3, 1.0)
+                                                     * axis / np.linalg.norm(axis)).as_matrix(),
+                                rng.uniform(-cfg.sample_translation, cfg.sample_translation, 3))
+                T = make_T(T0[:3, :3] @ dT[:3, :3], T0[:3, 3] + dT[:3, 3])
+                T_B_E = inv_T(S.T_C_B_nominal[a]) @ T @ inv_T(S.T_E_Gr[a])
+                s[a] = T
+                q[a] = robot.arm.ik(T_B_E, q_ref=_q6(robot))
+            samples.append(s)
+            goals.append(q)
+        return SetupPlan(preset=preset, inserting=S.arms[0], extracting=S.arms[1], samples=tuple(samples),
+                         joint_goals=tuple(goals))
+
+    def program(self, rig: Any):
+        """Fig. 7: tissue → preset → grasp + registration → throws → per throw the five steps and the
+        measured suture."""
+        cfg = self.config
+        ins, ext = self._arms(rig)
+        self.main_robot = ins
+        S = self.state = SutureState(rig, (ins, ext), cfg)
+        m: dict = {"throws_done": 0, "controller": cfg.controller}
+        try:
+            outcome = yield from self._program(rig, S, m)
+        except Interrupted as stop:
+            outcome = Outcome(stop.outcome, stop.reason)
+        m["vision_iterations"] = list(S.iterations)
+        yield Metrics(dict(m), figures=self.figures(m))
+        return outcome
+
+    def _fault(self, kind: str, reason: str, step: str | None = None):
+        return Record("suture_fault", {"kind": kind, "reason": reason, "step": step})
+
+    def _run(self, step_id: str, ex: Any):
+        r = yield Run(step_id, ex)
+        fault = getattr(ex, "fault", None)
+        if not r.done and fault is not None:
+            yield self._fault(fault.kind, fault.reason, step_id)
+        return r
+
+    def _program(self, rig: Any, S: SutureState, m: dict):
+        cfg = self.config
+        ins, ext = S.arms
+        tis, frame, ms = yield Perceive(_tissue_job(cfg), "perceiving: tissue dots and wound → γ, I_d, O_d, w_w (§II-E.2)")
+        if isinstance(tis, str) or tis is None:
+            yield Record("detection", {"found": False, "reason": tis, "ms": ms}, {"left": frame.left})
+            return Outcome("nothing_detected", f"tissue not found: {tis}")
+        n_max = len(tis.stitches)
+        yield Record("detection", {"found": True, "gamma_deg": float(np.degrees(tis.gamma)), "stitches": n_max, "ms": ms,
+                                   "w_w_mm": [s.w_w * 1e3 for s in tis.stitches]}, {"left": frame.left})
+        while True:
+            inp = yield AskInput("choice", "suture: deep (ξ favours the bite depth) or point (ξ favours the entry "
+                                           "and exit points)", tuple(PRESETS))
+            try:
+                preset_xi(inp.value)
+                preset = inp.value
+                break
+            except ValueError as e:
+                yield Refuse(str(e))
+        m["preset"] = preset
+        try:
+            setup = self._setup_plan(rig, S, preset)
+        except ValueError as e:
+            reason = f"a registration pose is outside an arm's workspace: {e}"
+            yield self._fault("workspace", reason)
+            yield Refuse(reason)
+            return Outcome("failed", reason)
+        yield Propose(setup, setup_steps(setup))
+        r = yield from self._run("grasp-needle", JawExecutor(S, ins, "close", ins, "grasp the needle"))
+        if not r.done:
+            return Outcome("failed", f"step 'grasp-needle' failed: {r.reason}")
+        Tb, Tc, grasps, tips = {a: [] for a in S.arms}, {a: [] for a in S.arms}, [], []
+        for i, goals in enumerate(setup.joint_goals):
+            r = yield from self._run(f"register-{i + 1}", JointMoveExecutor(S, goals, f"registration pose {i + 1}"))
+            if not r.done:
+                return Outcome("failed", f"step 'register-{i + 1}' failed: {r.reason}")
+            q = {a: _q6(rig.robots[a]) for a in S.arms}
+            pred = {a: S.T_C_B_nominal[a] @ rig.robots[a].arm.fk(q[a]) @ S.T_E_Gr[a] for a in S.arms}
+            meas, frame = yield Perceive(_sample_job(pred, ins, cfg.grasper), f"registration sample {i + 1}: markers")
+            for a in S.arms:
+                if meas.get(a) is not None:
+                    Tb[a].append(rig.robots[a].arm.fk(q[a]))
+                    Tc[a].append(meas[a].T_C_Gr @ inv_T(S.T_E_Gr[a]))          # eq. 4
+            if meas.get(ins) is not None and meas[ins].p_C_NT is not None:
+                grasps.append(meas[ins].T_C_Gr)
+                tips.append(meas[ins].p_C_NT)
+        reg = {}
+        for a in S.arms:
+            if len(Tb[a]) < 3:
+                reason = f"registration of {a}: its grasper markers were seen in only {len(Tb[a])} of {len(setup.samples)} poses"
+                yield self._fault("occlusion", reason, "register")
+                return Outcome("failed", reason)
+            R = register_base_to_camera(np.stack(Tb[a]), np.stack(Tc[a]))        # eq. 5–7
+            S.T_C_B[a] = R.T
+            reg[a] = {"samples": len(Tb[a]), "rms_residual_mm": R.rms_residual * 1e3,
+                      "change_from_nominal_mm": float(np.linalg.norm(R.T[:3, 3] - S.T_C_B_nominal[a][:3, 3]) * 1e3),
+                      "change_from_nominal_deg": float(np.degrees(rotation_angle(R.T[:3, :3], S.T_C_B_nominal[a][:3, :3])))}
+        if len(grasps) < 3:
+            reason = f"needle-to-grasper registration: the needle tip was seen in only {len(grasps)} poses"
+            yield self._fault("occlusion", reason, "register")
+            return Outcome("failed", reason)
+        g = cfg.grasper
+        S.T_Gr_NC[ins] = register_needle_to_grasper(np.stack(grasps), np.stack(tips), g.d_x, g.d_z).T   # eq. 8–10
+        yield Record("registration", {"arms": reg, "needle_samples": len(grasps),
+                                      "T_Gr_NC": np.round(S.T_Gr_NC[ins], 6).tolist()})
+        yield from self._refresh(rig, S, ins)
+        while True:
+            inp = yield AskInput("choice", f"number of throws along the wound (1–{n_max}: the tissue marks {n_max} "
+                                           "entry/exit pairs)", tuple(str(i + 1) for i in range(n_max)))
+            try:
+                throws = parse_throws(inp.value, n_max)
+                break
+            except ValueError as e:
+                yield Refuse(str(e))
+        m["throws"] = throws
+        for k in range(1, throws + 1):
+            if k > 1:
+                tis2, frame, _ = yield Perceive(_tissue_job(cfg), f"throw {k}: tissue tracking")
+                if not isinstance(tis2, str) and tis2 is not None and len(tis2.stitches) >= k:
+                    tis = tis2
+            home = S.T_C_NC()
+            try:
+                plan = make_throw_plan(k, preset, tis, k - 1, S, rig.robots, rig.camera, home, cfg)
+            except ValueError as e:
+                kind = "workspace" if "workspace" in str(e) else "plan"
+                yield self._fault(kind, str(e))
+                if k == 1:
+                    yield Refuse(str(e))
+                return Outcome("failed", str(e))
+            yield Propose(plan, throw_steps(plan), data={"plan_ms": plan.plan_ms})
+            out = yield from self._throw(rig, S, plan, m)
+            if out is not None:
+                return out
+        return Outcome("done", f"{throws} throw{'s' if throws > 1 else ''} sutured ({preset}); the needle is back "
+                               f"in {ins}'s grasper")
+
+    def _refresh(self, rig: Any, S: SutureState, holder: str):
+        """Fresh frames of both graspers into the filters (and the tip) after a registration."""
+        for a in S.arms:
+            S.reset_filter(a)
+        for _ in range(self.config.tip_frames):
+            pred = {a: S.predicted_T_C_Gr(rig.robots[a], a) for a in S.arms}
+            meas, _ = yield Perceive(_sample_job(pred, holder, self.config.grasper), "measuring the graspers")
+            for a in S.arms:
+                S.update(a, meas.get(a), float(getattr(rig, "time", 0.0)))
+
+    def _register_tip(self, rig: Any, S: SutureState, arm: str, label: str, other: str | None = None):
+        """ᴳʳT_NC of ``arm`` from a few frames of its grasper and the needle tip (eq. 8–10); where the
+        tip is hidden in every frame (the grasper in front of it), eq. 8 with ᶜT_NC from ``other``,
+        the arm that held the needle until now and has not moved (its grasper and ᴳʳT_NC)."""
+        grasps, tips, via = [], [], []
+        for _ in range(self.config.tip_frames):
+            pred = {a: S.predicted_T_C_Gr(rig.robots[a], a) if S.tracks[a].T_C_Gr is None else S.tracks[a].T_C_Gr
+                    for a in S.arms}
+            meas, _ = yield Perceive(_sample_job(pred, arm, self.config.grasper), f"{label}: needle tip (eq. 8–10)")
+            mm = meas.get(arm)
+            if mm is not None and mm.p_C_NT is not None:
+                grasps.append(mm.T_C_Gr)
+                tips.append(mm.p_C_NT)
+            mo = meas.get(other) if other is not None else None
+            if mm is not None and mo is not None and S.T_Gr_NC.get(other) is not None:
+                via.append(inv_T(mm.T_C_Gr) @ mo.T_C_Gr @ S.T_Gr_NC[other])          # eq. 8
+        g = self.config.grasper
+        if grasps:
+            S.T_Gr_NC[arm] = register_needle_to_grasper(np.stack(grasps), np.stack(tips), g.d_x, g.d_z).T
+            S.registration_source[arm] = "tip"
+        elif via:
+            from core.geometry.registration import absolute_orientation, theta_points
+
+            S.T_Gr_NC[arm] = absolute_orientation(np.tile(theta_points(np.eye(4)), (len(via), 1)),
+                                                  np.vstack([theta_points(T) for T in via])).T
+            S.registration_source[arm] = other
+        else:
+            return False
+        S.reset_filter(arm)
+        yield from self._refresh(rig, S, arm)
+        return True
+
+    def _throw(self, rig: Any, S: SutureState, plan: ThrowPlan, m: dict):
+        k, ins, ext = plan.index, plan.inserting, plan.extracting
+        S.trajectory = []
+        wp = plan.waypoints
+        t0 = float(getattr(rig, "time", 0.0))
+        for step, hold in (("enter", False), ("stitch", True)):
+            r = yield from self._run(f"{step}-{k}", ServoExecutor(S, wp[step], label=f"{step} {k}", hold_to_run=hold,
+                                                                   record_phase=step))
+            if not r.done:
+                return Outcome("failed", f"step '{step}-{k}' failed: {r.reason}")
+        r = yield from self._run(f"regrasp-{k}", ServoExecutor(S, wp["regrasp"], label=f"regrasp {k}"))
+        if not r.done:
+            return Outcome("failed", f"step 'regrasp-{k}' failed: {r.reason}")
+        ok = yield from self._register_tip(rig, S, ext, f"throw {k}: extracting grasp", other=ins)
+        if not ok:
+            reason = f"throw {k}: the needle tip is not visible after {ext}'s grasp: ᴳʳT_NC cannot be registered"
+            yield self._fault("occlusion", reason, f"regrasp-{k}")
+            return Outcome("failed", reason)
+        r = yield from self._run(f"extract-{k}", ServoExecutor(S, wp["extract"], label=f"extract {k}",
+                                                               record_phase="extract"))
+        if not r.done:
+            return Outcome("failed", f"step 'extract-{k}' failed: {r.reason}")
+        r = yield from self._run(f"handoff-{k}", ServoExecutor(S, wp["handoff"], label=f"hand-off {k}"))
+        if not r.done:
+            return Outcome("failed", f"step 'handoff-{k}' failed: {r.reason}")
+        ok = yield from self._register_tip(rig, S, ins, f"throw {k}: hand-off", other=ext)
+        if not ok:
+            reason = f"throw {k}: the needle tip is not visible after the hand-off"
+            yield self._fault("occlusion", reason, f"handoff-{k}")
+            return Outcome("failed", reason)
+        row = self.measure_throw(plan, S.trajectory)
+        row.update(throw=k, time_s=float(getattr(rig, "time", 0.0)) - t0, plan_ms=plan.plan_ms,
+                   digest=plan.digest)
+        self.throws.append(row)
+        yield Record("throw", row)
+        m["throws_done"] = k
+        m[f"throw_{k}"] = row
+        yield Metrics({"throws_done": k, "last_throw": row}, figures=self.throw_figures(row))
+        return None
+
+    @staticmethod
+    def measure_throw(plan: ThrowPlan, trajectory: list[dict]) -> dict:
+        """e_in, e_out, β_in, β_out, d_h, s_n (eq. 16–17) from the measured needle trajectory, beside
+        the planned and desired values (SI; ``…_mm`` / ``…_deg`` for display)."""
+        rows = [s for s in trajectory if s["phase"] in ("enter", "stitch", "extract")]
+        out: dict = {"samples": len(rows), "planned": plan.needle_plan.r_s.in_report_units(),
+                     "desired": {"beta_in": 90.0, "e_in": 0.0, "d_h": plan.tissue.l_io / 2 * 1e3, "s_n": 0.0,
+                                 "beta_out": 90.0, "e_out": 0.0},
+                     "trajectory": [{"t": s["t"], "phase": s["phase"], "centre": np.round(s["T_C_NC"][:3, 3], 6).tolist(),
+                                     "normal": np.round(s["T_C_NC"][:3, 2], 6).tolist(),
+                                     "tip": np.round(s["tip"], 6).tolist()} for s in rows]}
+        if len(rows) < 3:
+            out["measured"], out["error"] = None, "too few needle samples"
+            return out
+        C = np.array([s["T_C_NC"][:3, 3] for s in rows])
+        P = np.array([s["tip"] for s in rows])
+        try:
+            ms = measure_suture(C, P, plan.tissue, plan.T_C_S, plan.needle_plan)
+        except ValueError as e:
+            out["measured"], out["error"] = None, str(e)
+            return out
+        out["measured"] = ms.r_s.in_report_units()
+        out["errors"] = ms.errors.in_report_units()
+        return out
+
+    @staticmethod
+    def throw_figures(row: dict) -> tuple[Figure, ...]:
+        meas = row.get("measured") or {}
+        plan = row.get("planned") or {}
+        labels = (("e_in", "e_in", "mm"), ("e_out", "e_out", "mm"), ("beta_in", "β_in", "°"), ("beta_out", "β_out", "°"),
+                  ("d_h", "d_h", "mm"), ("s_n", "s_n", "mm"))
+        figs = []
+        for key, name, unit in labels:
+            figs.append(Figure(label=f"{name} measured (throw {row.get('throw')})", value=meas.get(key), unit=unit, digits=2))
+            figs.append(Figure(label=f"{name} planned", value=plan.get(key), unit=unit, digits=2))
+        return tuple(figs)
+
+    @staticmethod
+    def figures(m: dict) -> tuple[Figure, ...]:
+        it = m.get("vision_iterations") or []
+        return (Figure(label="throws done", value=float(m.get("throws_done", 0)), digits=0),
+                Figure(label="vision iterations per waypoint (median)", value=float(np.median(it)) if it else None,
+                       digits=1))
+
+
+__all__ = ["SuturingGesture", "SuturingConfig", "SetupPlan", "ThrowPlan", "ServoExecutor", "JawExecutor",
+           "JointMoveExecutor", "SutureState", "SutureFault", "Goal", "Waypoint", "PRESETS", "preset_xi", "parse_throws",
+           "make_throw_plan", "choose_extract_grasp", "T_Gr_NC_at", "R_FLIP", "T_E_GR_DEFAULT", "CONTROLLERS"]
