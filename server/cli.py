@@ -25,6 +25,7 @@ COMMANDS: dict[tuple[str, ...], tuple[str, str]] = {
     ("bench", "needle-pose"): ("core.bench.needle_pose", "marker-based needle pose RMSE"),
     ("bench", "thread"): ("core.bench.thread", "thread segmentation, 3D length error, latency"),
     ("bench", "grasp"): ("core.bench.grasp", "whole thread grasps in simulation (paper 002 Table IV)"),
+    ("bench", "suture"): ("core.bench.suture", "whole suturing gestures on the Raven pair (paper 001 Tables III–V)"),
 }
 
 

@@ -298,6 +298,7 @@ class SutureWorld(SimRig):
             self._robots[name] = SimRaven(name=name, side=side, client=c, T_world_cam=T_wc,
                                           T_cam_base_nominal=inv_T(T_wc) @ T_wb, q0=q0, jaw0=JAW_HOME, rng=rng,
                                           params=params, world=self, pot_seed=(self.seed << 4) + k)
+            self._robots[name].T_E_Gr = T_E_Gr()    # the grasper's CAD mount (a known geometric relationship)
         self._was_open = {n: True for n in self._robots}
         self._grasps: dict[str, tuple[int, np.ndarray]] = {}     # robot → (constraint, T_E_NC)
         self._tissue_hold: int | None = None

@@ -1,0 +1,146 @@
+"""``assent bench suture``: whole suturing gestures in simulation (paper 001 §IV, Tables III–V).
+
+The paper's design: 16 trials = hard/soft phantom × deep/point ξ × 4 repetitions. Each trial is
+one session of the real gesture on the real Supervisor (inline perception) on the pybullet rig
+(``suture-hard`` / ``suture-soft``, cable error on, placements drawn from the seed; seeds start at
+7 000 000 and were never tuned on), a scripted surgeon choosing the preset and one throw,
+acknowledging each step and holding the pedal through the stitch. The same scene and seed is then
+run again with ``controller="kinematic"`` (no vision in the loop, the robots' nominal
+registration) for the kinematic baseline.
+
+Per tick of the stitch and extraction steps the simulator's truth (``rig.truth``, read here only,
+never by the gesture) gives the needle centre and plane normal; their RMSE against the planned
+fixed centre and the stitch-frame normal are ``needle_centre_rmse_mm`` / ``…_deg`` (Table III's
+definition) and, for the kinematic runs, ``kinematic_rmse_mm`` / ``…_deg``. The suture parameters
+are the gesture's own measurement (eq. 16–17, from the marker-measured trajectory): their
+absolute errors against the plan are averaged (``e_in_mm_mean`` …). ``success_count``: sessions
+ending ``done`` with the needle back in the inserting arm (the rig's grasp state).
+``vision_iterations_median``: eq. 13 steps per waypoint; ``plan_ms_median``: the planner.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from core.bench.common import add_json_argument, median, progress, report
+
+SEED_START = 7_000_000
+KEYS = ("e_in", "e_out", "beta_in", "beta_out", "d_h", "s_n")
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("--trials", type=int, default=16, help="sessions (hard/soft × deep/point × repetitions), 16")
+    parser.add_argument("--seed", type=int, default=SEED_START, help=f"first seed (default {SEED_START})")
+    parser.add_argument("--max-time", type=float, default=120.0, help="simulated seconds per session at most")
+    parser.add_argument("--no-kinematic", action="store_true", help="skip the kinematic-controller baseline runs")
+    add_json_argument(parser)
+
+
+def trial_design(n: int, seed0: int) -> list[tuple[str, str, int]]:
+    """(scene, preset, seed) of trial i: scenes and presets alternate so any prefix is balanced."""
+    out = []
+    for i in range(n):
+        scene = ("suture-hard", "suture-soft")[i % 2]
+        preset = ("deep", "point")[(i // 2) % 2]
+        out.append((scene, preset, seed0 + i))
+    return out
+
+
+def run_session(scene: str, preset: str, seed: int, *, controller: str = "vision", max_time: float = 120.0) -> dict:
+    """One scripted session; returns its outcome, truth errors and the gesture's measurements."""
+    from core.sim.world import World
+    from core.tasks.supervisor import Supervisor, SupervisorConfig
+    from core.tasks.suturing import SuturingGesture
+
+    t0 = time.perf_counter()
+    rig = World.from_scene(scene, seed)
+    gesture = SuturingGesture(controller=controller, seed=seed)
+    sup = Supervisor(gesture=gesture, rig=rig, config=SupervisorConfig(heartbeat_timeout=None, live_frame_period=None))
+    events: list = []
+    sup.add_listener(events.append)
+    truth = []
+    try:
+        for _ in range(int(max_time / rig.control_period)):
+            s = sup.snapshot()
+            if s.finished:
+                break
+            if s.input and not s.input["pending"]:
+                sup.submit_input("choice", preset if preset in s.input["options"] else "1", "bench")
+            cur = next((st for st in s.steps if st["id"] == s.current_step), None)
+            if cur and cur["state"] == "awaiting_ack":
+                if cur["kind"] == "acknowledge":
+                    sup.acknowledge(cur["id"], cur["digest"], "bench")
+                elif not s.pedal_held:
+                    sup.pedal(True, "bench")
+            if cur and cur["state"] == "executing" and cur["id"].split("-")[0] in ("stitch", "extract"):
+                truth.append(rig.truth.T_cam_needle())
+            sup.tick()
+        s = sup.snapshot()
+        plan = sup.plan
+        row: dict = {"scene": scene, "preset": preset, "seed": seed, "controller": controller, "outcome": s.outcome,
+                     "message": s.message, "wall_s": time.perf_counter() - t0, "sim_s": float(rig.time),
+                     "handed_back": s.outcome == "done" and rig.needle_holder() == gesture.state.arms[0],
+                     "iterations": list(gesture.state.iterations) if gesture.state else []}
+        if truth and hasattr(plan, "needle_plan"):
+            c = plan.cam(plan.needle_plan.path.centre)
+            z = plan.T_C_S[:3, 2]
+            e = np.array([np.linalg.norm(T[:3, 3] - c) for T in truth])
+            a = np.array([np.arccos(np.clip(abs(T[:3, 2] @ z), 0, 1)) for T in truth])
+            row.update(centre_rmse_mm=float(np.sqrt(np.mean(e ** 2)) * 1e3),
+                       normal_rmse_deg=float(np.degrees(np.sqrt(np.mean(a ** 2)))), plan_ms=plan.plan_ms)
+        throws = [e.data for e in events if e.kind == "throw"]
+        if throws and throws[0].get("errors"):
+            row["errors"] = {k: abs(float(throws[0]["errors"][k])) for k in KEYS}
+        faults = [dict(e.data) for e in events if e.kind == "suture_fault"]
+        if faults:
+            row["faults"] = faults
+        return row
+    finally:
+        sup.close()
+
+
+def run(args) -> int:
+    rows = []
+    design = trial_design(args.trials, args.seed)
+    for scene, preset, seed in progress(design, "sessions"):
+        row = {"vision": run_session(scene, preset, seed, max_time=args.max_time)}
+        if not args.no_kinematic:
+            row["kinematic"] = run_session(scene, preset, seed, controller="kinematic", max_time=args.max_time)
+        rows.append(row)
+        if args.json:
+            with open(Path(args.json).with_suffix(".rows.jsonl"), "a") as fh:
+                fh.write(json.dumps(row, default=float) + "\n")
+    v = [r["vision"] for r in rows]
+    k = [r["kinematic"] for r in rows if "kinematic" in r]
+
+    def rms(vals):
+        vals = [x for x in vals if x is not None]
+        return float(np.sqrt(np.mean(np.square(vals)))) if vals else None
+
+    def mean_err(key):
+        vals = [r["errors"][key] for r in v if r.get("errors")]
+        return float(np.mean(vals)) if vals else None
+
+    its = [i for r in v for i in r["iterations"]]
+    summary = {
+        "needle_centre_rmse_mm": rms([r.get("centre_rmse_mm") for r in v]),
+        "needle_centre_rmse_deg": rms([r.get("normal_rmse_deg") for r in v]),
+        "kinematic_rmse_mm": rms([r.get("centre_rmse_mm") for r in k]),
+        "kinematic_rmse_deg": rms([r.get("normal_rmse_deg") for r in k]),
+        "e_in_mm_mean": mean_err("e_in"), "e_out_mm_mean": mean_err("e_out"),
+        "beta_in_deg_mean": mean_err("beta_in"), "beta_out_deg_mean": mean_err("beta_out"),
+        "d_h_mm_mean": mean_err("d_h"), "s_n_mm_mean": mean_err("s_n"),
+        "success_count": int(sum(bool(r["handed_back"]) for r in v)),
+        "vision_iterations_median": median(its) if its else None,
+        "plan_ms_median": median([r["plan_ms"] for r in v if r.get("plan_ms") is not None]) if v else None,
+    }
+    details = {"trials": len(rows), "seed": args.seed, "rows": rows,
+               "paper": {"needle_centre_rmse_mm": 2.07, "needle_centre_rmse_deg": 4.29, "e_in_mm": 0.71,
+                         "e_out_mm": 1.09, "beta_in_deg": 3.75, "beta_out_deg": 3.51, "d_h_mm": 0.59, "s_n_mm": 0.48},
+               "units": "mm and degrees in this report; SI inside; suture parameter errors are |measured − planned|"}
+    report("suture", summary, details, args.json)
+    return 0
