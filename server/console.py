@@ -193,7 +193,8 @@ class Console:
         return {"accepted": True, "plan": body, "digest": (body or {}).get("digest")}
 
     def input_message(self, msg: dict, source: str, notify) -> dict:
-        """The websocket ``{"type": "input", "kind": "click", "uv": [u, v], "session_id": …}``: handed
+        """The websocket ``{"type": "input", "kind": "click", "uv": [u, v], "session_id": …}`` (or
+        ``"kind": "choice", "value": <one of the options>``): handed
         to the supervisor at once; its answer goes to every page as ``input_result`` (``notify``)."""
         live = self.live
         sid = msg.get("session_id")
@@ -201,10 +202,11 @@ class Console:
             return {"type": "refused", "reason": f"session {sid} is not running; nothing was changed"
                     if sid else "no session is running"}
         kind = msg.get("kind")
-        if kind != "click":
-            return {"type": "refused", "reason": f"unknown input kind {kind!r} (known: click)"}
+        if kind not in ("click", "choice"):
+            return {"type": "refused", "reason": f"unknown input kind {kind!r} (known: click, choice)"}
         try:
-            fut = self.submit_input("click", check_uv(msg.get("uv")), source, session_id=live.session_id)
+            value = check_uv(msg.get("uv")) if kind == "click" else str(msg.get("value", ""))[:64]
+            fut = self.submit_input(kind, value, source, session_id=live.session_id)
         except (ValueError, Refused) as e:
             return {"type": "refused", "reason": str(e)}
 

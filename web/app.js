@@ -24,7 +24,7 @@ function connect() {
     else if (m.type === "refused") { flash(m.reason, true); }
     else if (m.type === "control") { if (m.you !== undefined) S.control.you = m.you; }
     else if (m.type === "event" && m.kind === "ack_refused") { flash(`acknowledgement refused: ${m.data.reason}`, true); }
-    else if (m.type === "input_result") { if (m.result === "refused") flash(`click refused: ${m.reason}`, true); else flash("plan ready", false); }
+    else if (m.type === "input_result") { if (m.result === "refused") flash(`${m.kind || "input"} refused: ${m.reason}`, true); else flash("plan ready", false); }
     else if (m.type === "session_ended") { loadSessions(); }
   };
 }
@@ -178,6 +178,7 @@ function render() {
   else if (faults.length) setBanner("fault", `Fault: ${faults.map(([n]) => n).join(", ")} — the tool holds`, faults.map(([n, r]) => `${n}: ${r}`).join("; "));
   else if (snap.finished) setBanner(snap.outcome === "done" ? "done" : "stopped", snap.outcome === "done" ? `${sess.task} complete` : `Ended: ${snap.outcome}`, snap.message);
   else if (snap.input && snap.input.kind === "click") setBanner("await", "Click", `${snap.input.prompt} — on the live image or in the 3D view` + (snap.input.error ? ` (last click refused: ${snap.input.error})` : ""));
+  else if (snap.input && snap.input.kind === "choice") setBanner("await", "Choose", snap.input.prompt + (snap.input.error ? ` (refused: ${snap.input.error})` : ""));
   else if (cur && cur.state === "awaiting_ack") setBanner("await", cur.kind === "hold_to_run" ? `Hold ${keyName(keys.hold0)} to run: ${cur.name}` : `Acknowledge: ${cur.name}`, `${cur.description || ""} — press ${keyName(keys.hold0)} / ${keyName(keys.hold1)} or the button`);
   else if (moving || runs) setBanner("moving", `Moving: ${cur ? cur.name : ""}`, cur && cur.kind === "hold_to_run" ? "release the key to stop" : `${cur.name} runs to completion — Escape stops`);
   else if (cur && cur.state === "executing") setBanner("halted", "Halted", `hold ${keyName(keys.hold0)} to resume`);
@@ -189,6 +190,7 @@ function render() {
   $("figures").innerHTML = rows.join("") || `<tr><td class="muted">${esc(snap.message || "—")}</td></tr>`;
   const mrows = figureRows(snap.measurements || []);
   $("measurements").innerHTML = mrows.join("") || `<tr><td class="muted">—</td></tr>`;
+  renderChoice(snap);
   $("cam-hint").textContent = snap.input && snap.input.kind === "click" ? "click to answer: " + snap.input.prompt : "";
   $("cam").classList.toggle("clickable", !!(snap.input && snap.input.kind === "click"));
   const p = st.period;
@@ -280,6 +282,29 @@ function mark(g, p, c, shape, text, lw) {
 function label(g, p, text, c) {
   if (!text) return;
   g.font = "600 13px system-ui"; g.lineWidth = 3; g.strokeStyle = "rgba(0,0,0,.8)"; g.strokeText(text, p[0] + 9, p[1] - 8); g.fillStyle = c; g.fillText(text, p[0] + 9, p[1] - 8);
+}
+
+// a choice the gesture asks for (e.g. deep or point suture): one button per option, under the banner
+function renderChoice(snap) {
+  let box = $("choice");
+  if (!box) { box = document.createElement("div"); box.id = "choice"; box.dataset.testid = "choice"; $("banner").appendChild(box); }
+  const inp = snap.input && snap.input.kind === "choice" && !snap.finished ? snap.input : null;
+  const key = inp ? inp.prompt + "|" + inp.options.join("|") + "|" + inp.pending : "";
+  if (box.dataset.key === key) return;
+  box.dataset.key = key;
+  box.innerHTML = "";
+  if (!inp) return;
+  for (const o of inp.options) {
+    const b = document.createElement("button");
+    b.textContent = o; b.dataset.option = o; b.disabled = !!inp.pending;
+    b.addEventListener("click", () => {
+      if (!S.control.you) { flash("take control first: this page is watching", true); return; }
+      const st = S.state;
+      send({ type: "input", kind: "choice", value: o, session_id: st && st.session && st.session.id, source: "button" });
+      flash(`chose ${o}`, false);
+    });
+    box.appendChild(b);
+  }
 }
 
 // a click on the live image while the gesture asks for one: left-image pixels to the supervisor

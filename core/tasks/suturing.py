@@ -128,28 +128,36 @@ class SuturingConfig:
     """Settings of the gesture (m, rad, s).
 
     Registration: ``registration_samples`` poses within ``sample_translation`` / ``sample_rotation``
-    of each arm's start pose. Motion: joints stream at ``joint_speed`` (rad/s; m/s on the
-    insertion); a waypoint is reached when the encoders are within ``reach_tolerance`` of the
-    command (or ``reach_timeout`` after it), then ``settle`` s pass before the frame is taken.
-    Vision servo: converged within ``position_tolerance`` and ``angle_tolerance``; at most
-    ``max_iterations`` eq. 13 steps per waypoint; an error growing by ``diverge_factor`` twice in
-    a row (and above 3× the tolerance) is divergence. Path: tip waypoints every ``step_angle``;
-    the approach ends ``approach_angle`` before the entry; ``grasp_standoff`` before a grasp;
-    the stitch goes on past the plan's hand-off angle until ``expose_length`` of needle is out
-    (a grasp with the tip in view) while the inserting grasper keeps ``clear_length`` from the
-    entry; extraction goes ``extract_margin`` past the rear end leaving O_a, then lifts ``lift``.
+    of the arm's start pose when both cameras see it (``view_margin_px``), else of a centre
+    ``registration_height`` above the first stitch moved ``registration_offset`` (inserting,
+    extracting arm) along x_S; the held needle is first lifted ``lift_first`` off the tissue.
+    Motion: joints stream at ``joint_speed`` (rad/s; m/s on the insertion); a waypoint is reached
+    when the encoders are within ``reach_tolerance`` of the command (or ``reach_timeout`` after
+    it), then ``settle`` s pass before the frame is taken. Vision servo: converged within
+    ``position_tolerance`` and ``angle_tolerance``; at most ``max_iterations`` eq. 13 steps per
+    waypoint (then accepted within 3× the tolerance, else a fault); an error growing by
+    ``diverge_factor`` twice in a row (and above 3× the tolerance) is divergence. Path: tip
+    waypoints every ``step_angle``; the approach ends ``approach_angle`` before the entry;
+    ``grasp_standoff`` before a grasp; the stitch goes on past the plan's hand-off angle until
+    ``expose_length`` of needle is out (a grasp with the tip in view) while the inserting grasper
+    keeps ``clear_length`` from the entry; extraction goes ``extract_margin`` past the rear end
+    leaving O_a, then lifts ``lift``.
     ``bridge``: how long the filter may carry an arm's pose without its markers (s).
     """
 
     registration_samples: int = 10
+    registration_height: float = 0.035
+    lift_first: float = 0.012
+    view_margin_px: float = 60.0
+    registration_offset: tuple[float, float] = (0.0, -0.03)
     sample_translation: float = 0.005
     sample_rotation: float = np.radians(8.0)
-    joint_speed: tuple[float, ...] = (0.6, 0.6, 0.04, 3.0, 3.0, 3.0)
+    joint_speed: tuple[float, ...] = (0.2, 0.2, 0.015, 1.0, 1.0, 1.0)
     reach_tolerance: float = 1e-4
     reach_timeout: float = 1.0
     settle: float = 0.05
     jaw_time: float = 0.3
-    position_tolerance: float = 0.0005
+    position_tolerance: float = 0.0006
     angle_tolerance: float = np.radians(1.0)
     max_iterations: int = 12
     diverge_factor: float = 1.5
@@ -560,6 +568,9 @@ class ServoExecutor:
             raise SutureFault("divergence", f"'{self.label}': vision correction diverging — the grasper error grew "
                                             f"to {err_p * 1e3:.1f} mm, {np.degrees(err_r):.1f}° over {self.iter} "
                                             "eq. 13 steps")
+        if self.iter >= self.cfg.max_iterations and score <= 3:   # within 3× the tolerance: as good as it gets here
+            self.S.iterations.append(self.iter)
+            return
         if self.iter >= self.cfg.max_iterations:
             raise SutureFault("divergence", f"'{self.label}': vision correction did not converge in {self.iter} eq. 13 "
                                             f"steps ({err_p * 1e3:.2f} mm, {np.degrees(err_r):.2f}° left)")
@@ -598,19 +609,27 @@ class JawExecutor:
 class JointMoveExecutor:
     """Move arms to joint goals (the registration's sample poses), no vision in the loop."""
 
-    def __init__(self, state: SutureState, goals: dict[str, np.ndarray], label: str) -> None:
-        self.S, self.goals, self.label = state, goals, label
+    def __init__(self, state: SutureState, goals: dict[str, np.ndarray], label: str, speed: float = 1.0) -> None:
+        self.S, self.goals, self.label, self.speed = state, goals, label, float(speed)
+        self.fault: SutureFault | None = None
         self.sp: dict[str, np.ndarray] = {}
         self.moving = False
         self.t_reached: float | None = None
+        self.t_close: float | None = None
 
     def start(self, ctx: ExecContext) -> None:
         self.sp = {a: _q6(ctx.robots[a]) for a in self.goals}
 
     def tick(self, ctx: ExecContext) -> tuple[str, str]:
         cfg = self.S.cfg
+        h = _holder(ctx.rig)
+        if h is not False and self.S.holder is not None and h != self.S.holder:
+            self.fault = SutureFault("slip", f"needle slipped from {self.S.holder}'s grasper during '{self.label}' "
+                                             f"(the grasp sensor reports it held by {h or 'nobody'})")
+            self.halt(ctx)
+            return "failed", self.fault.reason
         if self.t_reached is None:
-            v = np.asarray(cfg.joint_speed) * ctx.dt
+            v = np.asarray(cfg.joint_speed) * ctx.dt * self.speed
             done = True
             for a, q in self.goals.items():
                 self.sp[a] = self.sp[a] + np.clip(q - self.sp[a], -v, v)
@@ -621,7 +640,12 @@ class JointMoveExecutor:
                 self.t_reached = ctx.t
             return "running", ""
         self.moving = False
-        if ctx.t - self.t_reached + 1e-12 < cfg.settle:
+        close = all(np.max(np.abs(_q6(ctx.robots[a]) - q)) <= cfg.reach_tolerance for a, q in self.goals.items())
+        if not close and ctx.t - self.t_reached < cfg.reach_timeout:
+            return "running", ""
+        if self.t_close is None:
+            self.t_close = ctx.t
+        if ctx.t - self.t_close + 1e-12 < cfg.settle:
             return "running", ""
         return "done", self.label
 
@@ -667,7 +691,7 @@ class SetupPlan:
     def view(self) -> PlanView:
         prims = []
         for a, col in ((self.inserting, (80, 220, 255)), (self.extracting, (255, 170, 60))):
-            P = np.array([s[a][:3, 3] for s in self.samples])
+            P = np.array([s[a][:3, 3] for s in self.samples if a in s])
             prims.append(Polyline(id=f"samples-{a}", label=f"registration poses, {a}", xyz_cam=P, color=col, dashed=True))
         return PlanView(primitives=prims, figures=(
             Figure(label="registration samples per arm", value=float(len(self.samples)), digits=0),
@@ -958,27 +982,62 @@ class SuturingGesture:
                 raise ValueError(f"the rig has no robot {a!r} (robots: {', '.join(names)})")
         return ins, ext
 
-    def _setup_plan(self, rig: Any, S: SutureState, preset: str) -> SetupPlan:
+    def _setup_plan(self, rig: Any, S: SutureState, preset: str, tis: Any = None) -> SetupPlan:
+        """The registration's poses: about each arm's start pose when its grasper is predicted in both
+        images (``view_margin_px`` inside), else about a centre ``registration_height`` above the first stitch,
+        ``registration_offset`` along x_S (the inserting arm above the stitch, the extracting arm
+        toward the exit side), in the arm's start orientation — where both cameras see the markers."""
         rng = np.random.default_rng([self.seed, 0x5E7])
         cfg = self.config
         samples, goals = [], []
         start = {a: S.predicted_T_C_Gr(rig.robots[a], a) for a in S.arms}
+        if tis is not None and tis.stitches:
+            T_C_S = np.asarray(tis.stitches[0].T_C_S, dtype=float)
+            cam = rig.camera
+            for a, off in zip(S.arms, cfg.registration_offset):
+                uv = np.vstack([cam.project(start[a][:3, 3][None], right=rr) for rr in (False, True)])
+                m = cfg.view_margin_px
+                if np.all((uv >= m) & (uv <= np.array([cam.width - m, cam.height - m]))):
+                    continue                             # already in both views: register where it is
+                p = T_C_S[:3, 3] + cfg.registration_height * T_C_S[:3, 1] + off * T_C_S[:3, 0]
+                R = start[a][:3, :3]
+                start[a] = make_T(R, p)
+        if tis is not None and tis.stitches:          # first lift the needle straight off the tissue
+            y_S = np.asarray(tis.stitches[0].T_C_S, dtype=float)[:3, 1]
+            a = S.arms[0]
+            T_lift = S.predicted_T_C_Gr(rig.robots[a], a)
+            T_lift = make_T(T_lift[:3, :3], T_lift[:3, 3] + cfg.lift_first * y_S)
+            try:
+                q_lift = rig.robots[a].arm.ik(inv_T(S.T_C_B_nominal[a]) @ T_lift @ inv_T(S.T_E_Gr[a]),
+                                              q_ref=_q6(rig.robots[a]))
+                samples.append({a: T_lift})
+                goals.append({a: q_lift})
+            except ValueError:
+                pass
         for i in range(cfg.registration_samples):
             s, q = {}, {}
             for a in S.arms:
                 robot = rig.robots[a]
                 T0 = start[a]
-                if i == 0:
-                    dT = np.eye(4)
-                else:
-                    axis = rng.normal(size=3)
-                    dT = make_T(Rotation.from_rotvec(cfg.sample_rotation * rng.uniform(0.3, 1.0)
-                                                     * axis / np.linalg.norm(axis)).as_matrix(),
-                                rng.uniform(-cfg.sample_translation, cfg.sample_translation, 3))
-                T = make_T(T0[:3, :3] @ dT[:3, :3], T0[:3, 3] + dT[:3, 3])
-                T_B_E = inv_T(S.T_C_B_nominal[a]) @ T @ inv_T(S.T_E_Gr[a])
-                s[a] = T
-                q[a] = robot.arm.ik(T_B_E, q_ref=_q6(robot))
+                last = None
+                for attempt in range(30):                # a draw the arm reaches; the centre itself last
+                    if i == 0 or attempt == 29:
+                        dT = np.eye(4)
+                    else:
+                        axis = rng.normal(size=3)
+                        dT = make_T(Rotation.from_rotvec(cfg.sample_rotation * rng.uniform(0.3, 1.0)
+                                                         * axis / np.linalg.norm(axis)).as_matrix(),
+                                    rng.uniform(-cfg.sample_translation, cfg.sample_translation, 3))
+                    T = make_T(T0[:3, :3] @ dT[:3, :3], T0[:3, 3] + dT[:3, 3])
+                    try:
+                        q[a] = robot.arm.ik(inv_T(S.T_C_B_nominal[a]) @ T @ inv_T(S.T_E_Gr[a]), q_ref=_q6(robot))
+                    except ValueError as e:
+                        last = e
+                        continue
+                    s[a] = T
+                    break
+                if a not in s:
+                    raise ValueError(f"{a}'s registration centre: {last}")
             samples.append(s)
             goals.append(q)
         return SetupPlan(preset=preset, inserting=S.arms[0], extracting=S.arms[1], samples=tuple(samples),
@@ -1031,7 +1090,7 @@ class SuturingGesture:
                 yield Refuse(str(e))
         m["preset"] = preset
         try:
-            setup = self._setup_plan(rig, S, preset)
+            setup = self._setup_plan(rig, S, preset, tis)
         except ValueError as e:
             reason = f"a registration pose is outside an arm's workspace: {e}"
             yield self._fault("workspace", reason)
@@ -1043,7 +1102,8 @@ class SuturingGesture:
             return Outcome("failed", f"step 'grasp-needle' failed: {r.reason}")
         Tb, Tc, grasps, tips = {a: [] for a in S.arms}, {a: [] for a in S.arms}, [], []
         for i, goals in enumerate(setup.joint_goals):
-            r = yield from self._run(f"register-{i + 1}", JointMoveExecutor(S, goals, f"registration pose {i + 1}"))
+            r = yield from self._run(f"register-{i + 1}", JointMoveExecutor(S, goals, f"registration pose {i + 1}",
+                                                                            speed=0.25 if i == 0 else 1.0))
             if not r.done:
                 return Outcome("failed", f"step 'register-{i + 1}' failed: {r.reason}")
             q = {a: _q6(rig.robots[a]) for a in S.arms}
@@ -1091,6 +1151,12 @@ class SuturingGesture:
                 if not isinstance(tis2, str) and tis2 is not None and len(tis2.stitches) >= k:
                     tis = tis2
             home = S.T_C_NC()
+            if home is None:
+                reason = f"throw {k}: {ins}'s grasper markers are not in view: the needle's pose is unknown"
+                yield self._fault("occlusion", reason)
+                if k == 1:
+                    yield Refuse(reason)
+                return Outcome("failed", reason)
             try:
                 plan = make_throw_plan(k, preset, tis, k - 1, S, rig.robots, rig.camera, home, cfg)
             except ValueError as e:

@@ -119,8 +119,11 @@ def test_one_throw_on_the_fake_pair():
     assert np.sqrt(np.mean(st ** 2)) < 1.5e-3
     # the executed suture, measured from the trajectory, beside the plan
     assert row["measured"] is not None
-    for k in ("e_in", "e_out", "d_h", "s_n"):
-        assert abs(row["errors"][k]) < 1.5, (k, row["errors"])
+    for k in ("e_in", "e_out", "d_h"):
+        assert abs(row["errors"][k]) < 1.0, (k, row["errors"])
+    # s_n is x of the deepest tip sample: on the flat bottom of the arc 0.05 mm of depth noise moves it
+    # by about √(2·0.05·r) ≈ 1.2 mm
+    assert abs(row["errors"]["s_n"]) < 3.0, row["errors"]
     for k in ("beta_in", "beta_out"):
         assert abs(row["errors"][k]) < 3.0, (k, row["errors"])
     assert s.metrics["throws_done"] == 1 and s.metrics["vision_iterations"]
