@@ -205,7 +205,9 @@ class Console:
         if kind not in ("click", "choice"):
             return {"type": "refused", "reason": f"unknown input kind {kind!r} (known: click, choice)"}
         try:
-            value = check_uv(msg.get("uv")) if kind == "click" else str(msg.get("value", ""))[:64]
+            if kind == "choice" and not msg.get("value"):
+                raise ValueError("a choice input needs a value (one of the offered options)")
+            value = check_uv(msg.get("uv")) if kind == "click" else str(msg["value"])
             fut = self.submit_input(kind, value, source, session_id=live.session_id)
         except (ValueError, Refused) as e:
             return {"type": "refused", "reason": str(e)}

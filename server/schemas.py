@@ -128,12 +128,14 @@ class Abort(WsMessage):
 
 
 class InputMsg(WsMessage):
-    """A click on the live left image (pixels) while the gesture asks for one (``AskInput``)."""
+    """A click on the live left image (``uv``, pixels) or a choice among the offered options
+    (``value``) while the gesture asks for one (``AskInput``)."""
 
     acts: ClassVar[bool] = True
     type: Literal["input"]
-    kind: Literal["click"]
-    uv: Annotated[list[Pixel], Field(min_length=2, max_length=2)]
+    kind: Literal["click", "choice"]
+    uv: Annotated[list[Pixel], Field(min_length=2, max_length=2)] | None = None
+    value: Name | None = None
     source: Source = "console"
 
 

@@ -138,7 +138,8 @@ class SuturingConfig:
     waypoint (then accepted within 3× the tolerance, else a fault); an error growing by
     ``diverge_factor`` twice in a row (and above 3× the tolerance) is divergence. Path: tip
     waypoints every ``step_angle``; the approach ends ``approach_angle`` before the entry;
-    ``grasp_standoff`` before a grasp; the stitch goes on past the plan's hand-off angle until
+    ``grasp_standoff`` before a grasp (the extracting arm parks ``park_distance`` out from its grasp
+    while the inserting arm enters and stitches); the stitch goes on past the plan's hand-off angle until
     ``expose_length`` of needle is out (a grasp with the tip in view) while the inserting grasper
     keeps ``clear_length`` from the entry; extraction goes ``extract_margin`` past the rear end
     leaving O_a, then lifts ``lift``.
@@ -165,6 +166,7 @@ class SuturingConfig:
     approach_angle: float = np.radians(15.0)
     approach_steps: int = 3
     grasp_standoff: float = 0.008
+    park_distance: float = 0.025
     extract_margin: float = np.radians(10.0)
     lift: float = 0.01
     expose_length: float = 0.016
@@ -494,7 +496,9 @@ class ServoExecutor:
             T_E = self.S.T_E_Gr[g.arm]
             q_hat = _q6(robot)
             tr = self.S.tracks[g.arm]
-            vision = self.cfg.controller == "vision" and tr.T_C_Gr is not None
+            # eq. 13 from a fresh measurement; a stale one (the arm moved unseen) → the registered kinematics
+            fresh = tr.T_C_Gr is not None and tr.t_seen is not None and ctx.t - tr.t_seen <= self.cfg.bridge
+            vision = self.cfg.controller == "vision" and fresh
             if vision:
                 T_B_C = inv_T(self.S.T_C_B[g.arm])
                 T_des, T_hat = T_B_C @ T @ inv_T(T_E), T_B_C @ tr.T_C_Gr @ inv_T(T_E)
@@ -539,7 +543,9 @@ class ServoExecutor:
     def _measured(self, ctx: ExecContext, wp: Waypoint, meas: dict, t_frame: float) -> None:
         for a in self.S.arms:
             self.S.update(a, meas.get(a), t_frame)
-        watched = {g.arm for g in wp.goals if g.T is not None} | ({self.S.holder} if self.S.holder else set())
+        # the arms the vision loop needs now: those servoed at this waypoint and the needle's holder (a
+        # transit move of the other arm is commanded from its last pose and need not be in view)
+        watched = {g.arm for g in wp.goals if g.T is not None and g.servo} | ({self.S.holder} if self.S.holder else set())
         for a in watched:
             tr = self.S.tracks[a]
             gap = t_frame - (tr.t_seen if tr.t_seen is not None else -np.inf)
@@ -858,6 +864,9 @@ def make_throw_plan(index: int, preset: str, tis: Any, stitch_index: int, state:
     psi = choose_extract_grasp(nc(phi_end), phi_end, path.phi_exit, camera, cfg)
     G2 = nc(phi_end) @ inv_T(T_Gr_NC_at(psi, cfg.grasper))
     out = make_T(np.eye(3), [cfg.grasp_standoff, 0.0, 0.0])
+    # the extracting arm waits out of the inserting arm's way, ``park_distance`` radially out from its grasp
+    park = G2 @ make_T(np.eye(3), [cfg.park_distance, 0.0, 0.0])
+    enter.insert(0, Waypoint(goals=(Goal(arm=ext, T=park, servo=False),)))
     regrasp = [Waypoint(goals=(Goal(arm=ext, T=G2 @ out),)), Waypoint(goals=(Goal(arm=ext, T=G2, jaw="close"),)),
                Waypoint(goals=(Goal(arm=ins, jaw="open"),), holder_after=ext)]
     G1_hand = nc(phi_end) @ inv_T(state.T_Gr_NC[ins])

@@ -98,7 +98,9 @@ def test_a_click_over_the_websocket_needs_control_and_its_answer_reaches_every_p
         recv_until(a, lambda m: m["type"] == "control" and m.get("you"))
         for bad, why in (({"uv": [u, float("1e9")]}, "uv.1: Input should be less than or equal to 10000"),
                          ({"uv": "x"}, "malformed 'input' message: uv"),
-                         ({"kind": "choice", "uv": [u, v]}, "malformed 'input' message: kind"),
+                         ({"kind": "wave", "uv": [u, v]}, "malformed 'input' message: kind"),
+                         ({"kind": "choice", "uv": [u, v]}, "a choice input needs a value"),
+                         ({"kind": "choice", "value": "deep"}, "no choice is awaited"),
                          ({"session_id": "old"}, "is running; nothing was changed")):
             a.send_text(json.dumps({"type": "input", "kind": "click", "uv": [u, v], "session_id": sid, **bad}))
             assert why in recv_until(a, lambda m: m["type"] == "refused")["reason"], bad

@@ -174,3 +174,36 @@ def test_target_outside_the_workspace_is_refused_before_anything_moves():
     assert fault.data["kind"] == "workspace"
     assert not any(e.data.get("to") == "executing" and str(e.step_id).startswith("enter") for e in surgeon.of("step_state"))
     sup.close()
+
+
+def test_plan_view_drawn_in_3d_and_on_the_image():
+    """The throw plan's view goes through the generic 3D nodes and image overlay: tip sweep, fixed
+    centre, I_d/O_d, entry/exit directions, stitch frame; figures in mm and degrees; its digest binds
+    the preset."""
+    from core.perception.tissue_tracking import track_tissue
+    from core.tasks.suturing import SutureState, SuturingConfig, make_throw_plan
+    from server.overlay import plan_overlay
+    from server.view3d import plan_nodes
+
+    rig = FakeSutureRig(3)
+    frame = rig.render()
+    tis = track_tissue(frame.left, frame.right, frame.camera, entry_side="left")
+    cfg = SuturingConfig()
+    S = SutureState(rig, ("raven_left", "raven_right"), cfg)
+    for a in S.arms:                                     # registration as measured: here the truth (a unit test)
+        S.T_C_B[a] = rig.truth.T_cam_base(a)
+    S.T_Gr_NC["raven_left"] = rig._T_Gr_NC["raven_left"]
+    home = rig.truth.T_cam_needle()
+    plans = {p: make_throw_plan(1, p, tis, 0, S, rig.robots, rig.camera, home, cfg) for p in ("deep", "point")}
+    assert plans["deep"].digest != plans["point"].digest
+    assert plans["deep"].needle_plan.r_s.d_h > plans["point"].needle_plan.r_s.d_h      # the presets differ as §IV says
+    view = plans["deep"].view()
+    nodes = {n["id"]: n for n in plan_nodes(view.to_json())}
+    assert nodes["tip-sweep-1"]["kind"] == "segments" and len(nodes["tip-sweep-1"]["points"]) >= 60
+    assert nodes["centre-1"]["kind"] == "sphere" and nodes["S-1"]["kind"] == "frame"
+    assert {"I_d-1", "O_d-1", "entry-dir-1", "exit-dir-1"} <= set(nodes)
+    ov = plan_overlay(view, rig.camera)
+    uv = np.array(ov["points"]["I_d-1"])
+    assert np.linalg.norm(uv - rig.camera.project(plans["deep"].I_d[None])[0]) < 0.01
+    units = {f["label"].split(" (")[0]: f["unit"] for f in ov["figures"]}
+    assert units["bite depth d_h"] == "mm" and units["entry angle β_in"] == "°"
