@@ -126,6 +126,7 @@ def run(args) -> int:
         return float(np.mean(vals)) if vals else None
 
     its = [i for r in v for i in r["iterations"]]
+    plan_ms = [r["plan_ms"] for r in v if r.get("plan_ms") is not None]
     summary = {
         "needle_centre_rmse_mm": rms([r.get("centre_rmse_mm") for r in v]),
         "needle_centre_rmse_deg": rms([r.get("normal_rmse_deg") for r in v]),
@@ -136,9 +137,12 @@ def run(args) -> int:
         "d_h_mm_mean": mean_err("d_h"), "s_n_mm_mean": mean_err("s_n"),
         "success_count": int(sum(bool(r["handed_back"]) for r in v)),
         "vision_iterations_median": median(its) if its else None,
-        "plan_ms_median": median([r["plan_ms"] for r in v if r.get("plan_ms") is not None]) if v else None,
+        "plan_ms_median": median(plan_ms) if plan_ms else None,
     }
-    details = {"trials": len(rows), "seed": args.seed, "rows": rows,
+    outcomes: dict = {}
+    for r in v:
+        outcomes[r["message"][:120]] = outcomes.get(r["message"][:120], 0) + 1
+    details = {"trials": len(rows), "seed": args.seed, "rows": rows, "vision_outcomes": outcomes,
                "paper": {"needle_centre_rmse_mm": 2.07, "needle_centre_rmse_deg": 4.29, "e_in_mm": 0.71,
                          "e_out_mm": 1.09, "beta_in_deg": 3.75, "beta_out_deg": 3.51, "d_h_mm": 0.59, "s_n_mm": 0.48},
                "units": "mm and degrees in this report; SI inside; suture parameter errors are |measured − planned|"}
