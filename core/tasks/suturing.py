@@ -142,7 +142,8 @@ class SuturingConfig:
     while the inserting arm enters and stitches); the stitch goes on past the plan's hand-off angle until
     ``expose_length`` of needle is out (a grasp with the tip in view) while the inserting grasper
     keeps ``clear_length`` from the entry; extraction goes ``extract_margin`` past the rear end
-    leaving O_a, then lifts ``lift``.
+    leaving O_a, then lifts ``lift``; the hand-off is where the throw began, or on the way from there
+    to ``handoff_height`` above the planned centre where the camera sees both graspers.
     ``bridge``: how long the filter may carry an arm's pose without its markers (s).
     """
 
@@ -167,6 +168,7 @@ class SuturingConfig:
     approach_steps: int = 3
     grasp_standoff: float = 0.008
     park_distance: float = 0.025
+    handoff_height: float = 0.012
     extract_margin: float = np.radians(10.0)
     lift: float = 0.01
     expose_length: float = 0.016
@@ -827,6 +829,49 @@ def choose_extract_grasp(T_C_NC: np.ndarray, phi_tip: float, phi_exit: float, ca
     return best
 
 
+def graspers_in_view(T_C_Grs: dict, camera: Any, geometry: GrasperGeometry, margin: float = 20.0) -> bool:
+    """Whether every grasper's four markers project inside both images (``margin`` px in) and no
+    grasper's body covers another's markers in either image (so the vision loop sees them all)."""
+    import cv2
+
+    box = np.array([[x, y, z] for x in (geometry.body_min[0], geometry.body_max[0])
+                    for y in (geometry.body_min[1], geometry.body_max[1]) for z in (geometry.body_min[2], geometry.body_max[2])])
+    markers = np.vstack([geometry.green, geometry.blue])
+    for right in (False, True):
+        hulls, marks = {}, {}
+        for a, T in T_C_Grs.items():
+            uv = camera.project(transform_points(T, markers), right=right)
+            if (uv < margin).any() or (uv[:, 0] > camera.width - margin).any() or (uv[:, 1] > camera.height - margin).any():
+                return False
+            marks[a] = uv
+            hulls[a] = cv2.convexHull(camera.project(transform_points(T, box), right=right).astype(np.float32))
+        for a in T_C_Grs:
+            for b in T_C_Grs:
+                if a != b and any(cv2.pointPolygonTest(hulls[b], (float(u), float(v)), True) > -3.0 for u, v in marks[a]):
+                    return False
+    return True
+
+
+def choose_handoff(T_C_NC_home: np.ndarray, p_above: np.ndarray, T_Gr_NCs: dict, state: SutureState, robots: dict,
+                   camera: Any, cfg: SuturingConfig) -> np.ndarray:
+    """Where the needle is handed back: the pose the throw began from, or the first pose on the way
+    from it to ``p_above`` (above the planned centre; same orientation) where both graspers are in
+    both views, clear of each other (:func:`graspers_in_view`) and within reach."""
+    last = None
+    for lam in np.linspace(0.0, 1.0, 9):
+        T = make_T(T_C_NC_home[:3, :3], (1 - lam) * T_C_NC_home[:3, 3] + lam * np.asarray(p_above, dtype=float))
+        Grs = {a: T @ inv_T(X) for a, X in T_Gr_NCs.items()}
+        try:
+            for a, G in Grs.items():
+                robots[a].arm.ik(inv_T(state.T_C_B[a]) @ G @ inv_T(state.T_E_Gr[a]), q_ref=_q6(robots[a]))
+        except ValueError:
+            continue
+        last = T
+        if graspers_in_view(Grs, camera, cfg.grasper):
+            return T
+    return T_C_NC_home if last is None else last
+
+
 def make_throw_plan(index: int, preset: str, tis: Any, stitch_index: int, state: SutureState, robots: dict,
                     camera: Any, T_C_NC_home: np.ndarray, cfg: SuturingConfig) -> ThrowPlan:
     """The plan of one throw; ValueError (the surgeon's reason) when the path is infeasible or a
@@ -875,11 +920,13 @@ def make_throw_plan(index: int, preset: str, tis: Any, stitch_index: int, state:
     extract += [Waypoint(goals=(Goal(arm=ext, T=nc(f), carry=True),), record=True) for f in arc(phi_end, phi_out)]
     lift = make_T(np.eye(3), T_C_S[:3, 1] * cfg.lift) @ nc(phi_out)
     extract.append(Waypoint(goals=(Goal(arm=ext, T=lift, carry=True),)))
-    G1_home = T_C_NC_home @ inv_T(state.T_Gr_NC[ins])
-    handoff = [Waypoint(goals=(Goal(arm=ext, T=T, carry=True),)) for T in interpolate_pose(lift, T_C_NC_home, 3)]
+    T_hand = choose_handoff(T_C_NC_home, transform_points(T_C_S, path.centre) + cfg.handoff_height * T_C_S[:3, 1],
+                            {ins: state.T_Gr_NC[ins], ext: T_Gr_NC_at(psi, cfg.grasper)}, state, robots, camera, cfg)
+    G1_home = T_hand @ inv_T(state.T_Gr_NC[ins])
+    handoff = [Waypoint(goals=(Goal(arm=ext, T=T, carry=True),)) for T in interpolate_pose(lift, T_hand, 3)]
     handoff += [Waypoint(goals=(Goal(arm=ins, T=G1_home @ out),)), Waypoint(goals=(Goal(arm=ins, T=G1_home, jaw="close"),)),
                 Waypoint(goals=(Goal(arm=ext, jaw="open"),), holder_after=ins)]
-    G2_home = T_C_NC_home @ inv_T(T_Gr_NC_at(psi, cfg.grasper))
+    G2_home = T_hand @ inv_T(T_Gr_NC_at(psi, cfg.grasper))
     handoff.append(Waypoint(goals=(Goal(arm=ext, T=G2_home @ out, servo=False),)))
     waypoints = {"enter": enter, "stitch": stitch, "regrasp": regrasp, "extract": extract, "handoff": handoff}
     # every grasper goal must be reachable through the registration (the needle as planned in each arm)
