@@ -8,9 +8,11 @@
 * **Arms**: ``raven_left`` and ``raven_right`` (:class:`~core.sim.raven_arms.SimRaven`, CRTK, cable
   error between command and motion), remote centres ``rcm_distance`` from the workspace on
   either side of the wound (``raven_left`` on the entry side, which is the image's left), each
-  arm's base drawn off its nominal registration by the cable model's δT. Homes: the closed-form
-  IK (through the *believed* kinematics) of a grasper pose above each flank, markers toward the
-  camera — where the arm really is differs by the cable error.
+  arm's base drawn off its nominal registration by the cable model's δT. Homes: an assistant
+  has placed each grasper above its flank, clear of the tissue, markers toward the camera,
+  inside the stereo overlap (the true joints are the closed-form IK of that pose in the true
+  base); the encoders read the motor positions the cables need for it, so the kinematic
+  estimate of the home is off by the cable error (≈ 26 mm, 20°).
 * **Needle** (CTX: 48 mm half circle, d_c = 30.6 mm, 0.9 mm wire; tip marked yellow): a rigid
   body in its centre frame NC (tip on +x_NC), a light ring. At the start it lies in the
   inserting arm's open jaws, in the slot of its grasper at a seeded position along the arc (an
@@ -43,7 +45,8 @@ Collision rules (the needle passes through the tissue):
   * needle wire (the arc, a chain of boxes) — phantom: collide only while the needle is free
     (held by nobody and not embedded), so a dropped needle lands on the phantom; while it is held
     or embedded the wire passes through;
-  * embedded ends when no point of the needle lies inside the phantom (:meth:`PhantomGeometry.inside`);
+  * embedded ends when no point of the needle lies inside the phantom or within ``EXIT_MARGIN``
+    (1.5 mm) of it (:meth:`PhantomGeometry.inside`);
     an embedded needle that no arm holds is held by the tissue (a fixed constraint to the phantom,
     its friction) — it stays where it was released; a free one falls onto the phantom or tray;
   * needle — tray: always; phantom — tray: never (the phantom hangs on its spring).
@@ -90,14 +93,18 @@ CAPTURE_ANGLE = np.radians(25.0)
 GRIP_FORCE = 5.0                       # N (and N·m) the grasp constraint may exert
 SLIP_DISTANCE = 0.001
 SLIP_ANGLE = np.radians(5.0)
+GRIP_ERP = 0.9                         # error reduction of the grasp constraint (Bullet's 0.2 lets it lag)
+EXIT_MARGIN = 0.0015                   # m: the needle has left the tissue when no point is within this of it
 NEEDLE_MASS = 0.001                    # kg (a CTX needle is ≈ 0.1 g; ×10 for the solver)
-TISSUE_MASS = 0.05                     # kg, the phantom's moving part
+TISSUE_MASS = 0.02                     # kg, the phantom's moving part
 TISSUE_DAMPING_RATIO = 0.7
 HOME_HEIGHT = 0.030                    # m, grasper homes above the crest
-HOME_ACROSS = 0.018                    # m, beside the wound
-HOME_ALONG = 0.002                     # m, along the wound, away from the marked edge
+HOME_ACROSS = 0.014                    # m, beside the wound
+HOME_ALONG = 0.010                     # m, along the wound, away from the marked edge
+HOME_JITTER = 0.003                    # m, each trial's homes are moved by up to this
+HOME_STEREO_SHIFT = 0.010              # m toward the right camera: into the middle of the stereo overlap
 JAW_HOME = np.radians(40.0)
-GRASP_PSI = np.radians(-130.0)         # nominal grasp position along the needle (tip at 0)
+GRASP_PSI = np.radians(-110.0)         # nominal grasp position along the needle (tip at 0)
 
 
 def _T(p, q) -> np.ndarray:
@@ -121,6 +128,7 @@ class NeedleEvent:
     kind: str
     robot: str | None
     detail: str = ""
+    depression: float | None = None     # puncture: how far the phantom had given (m)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -162,9 +170,10 @@ class SutureTruth:
         return self._cam(self._w.robots[name].T_world_link(E_LINK))
 
     def T_cam_grasper(self, name: str) -> np.ndarray:
-        """True grasper frame Gr (core.perception.needle_pose) of the marker-carrying finger."""
+        """True grasper frame Gr (core.perception.needle_pose) on the end-effector: where the
+        markers are when the jaws are closed (open jaws carry them apart with the fingers)."""
         r = self._w.robots[name]
-        return self._cam(r.T_world_link(self._w.marker_finger(name)) @ T_E_Gr())
+        return self._cam(r.T_world_link(E_LINK) @ T_E_Gr(r.arm.side))
 
     def T_cam_needle(self) -> np.ndarray:
         """The needle-centre frame NC in the camera (tip on +x_NC, the body toward −ψ)."""
@@ -189,6 +198,34 @@ class SutureTruth:
         """How far the phantom is pushed in along its normal now (m, positive = pushed in)."""
         return -self._w.tissue_offset()
 
+    def servo_E(self, name: str, T_cam_E_des: np.ndarray, *, iterations: int = 12, periods: int = 25,
+                tol: tuple[float, float] = (2e-4, np.radians(0.2))) -> tuple[float, float]:
+        """Drive arm ``name``'s true end-effector to ``T_cam_E_des`` with the vision-based law of
+        eq. 11–13 fed by the *true* pose (a perfect camera and registration) — for benchmarks'
+        ground-truth comparisons and for tests that must place a tool exactly; never the gesture's
+        controller. A coarse joint move (true IK through the inverse cable model), then iterations
+        of one ``vision_servo_step`` and ``periods`` control periods each, until within ``tol``
+        (m, rad). Returns the final (position, angle) error."""
+        from core.robots.raven import vision_servo_step
+
+        r = self._w.robots[name]
+        T_B_des = inv_T(self.T_cam_base(name)) @ np.asarray(T_cam_E_des, dtype=float)
+        try:           # the coarse move: the true joints of the pose, through the inverse cable model
+            q = r.arm.ik(T_B_des, q_ref=self.q_true(name))
+            h = r.move_jp(q if r.cable is None else r.cable.command_for(q))
+            h.wait(5.0)
+        except ValueError:
+            pass       # unreachable exactly: the iterations below get as near as the limits allow
+        for _ in range(int(iterations)):
+            T_B_hat = inv_T(self.T_cam_base(name)) @ self.T_cam_E(name)
+            e = np.linalg.norm(T_B_des[:3, 3] - T_B_hat[:3, 3]), _angle(T_B_des[:3, :3] @ T_B_hat[:3, :3].T)
+            if e[0] <= tol[0] and e[1] <= tol[1]:
+                break
+            r.servo_jp(vision_servo_step(r.arm, r.measured_jp(), T_B_des, T_B_hat))
+            self._w.step(int(periods))
+        T_B_hat = inv_T(self.T_cam_base(name)) @ self.T_cam_E(name)
+        return float(np.linalg.norm(T_B_des[:3, 3] - T_B_hat[:3, 3])), _angle(T_B_des[:3, :3] @ T_B_hat[:3, :3].T)
+
 
 def trial_suture_spec(spec: SceneSpec, seed: int) -> SceneSpec:
     """The scene as laid out for one trial: the phantom moved by ≤ ``placement_shift`` and turned
@@ -204,16 +241,18 @@ def trial_suture_spec(spec: SceneSpec, seed: int) -> SceneSpec:
 def arm_placements(spec: SceneSpec) -> dict[str, np.ndarray]:
     """Nominal ``T_world_base`` of each arm (the design placement around the scene's phantom pose):
     the left arm's tool axis at mid-workspace (θ₁ = 0, θ₂ = 90°) points from its remote centre,
-    ``rcm_distance`` away on the entry side and ``approach_tilt`` from the vertical, at the
-    workspace centre (``HOME_HEIGHT`` above the crest), its shoulder axis as close to up as
-    possible; the right arm is its mirror image through the phantom's Y–Z plane."""
+    ``rcm_distance`` away, ``approach_tilt`` from the vertical, on the entry side and beyond the
+    wound's far end (``approach_azimuth`` from the wound's axis), at the workspace centre
+    (``HOME_HEIGHT`` above the crest), its shoulder axis as close to up as possible; the right arm
+    is its mirror image through the phantom's Y–Z plane. The camera looks from the near end."""
     s = spec.suture
     T_wT = phantom_pose(s, s.phantom_xy, s.phantom_yaw)
     arm = RavenArm(side="left")
     q_mid = np.array([0.0, np.pi / 2, s.rcm_distance, 0.0, 0.0, 0.0])
     z3 = arm.frames(q_mid)[2][:3, 2]
     target = T_wT[:3, 3] + T_wT[:3, 1] * HOME_HEIGHT
-    to_rcm = np.cos(s.approach_tilt) * T_wT[:3, 1] + np.sin(s.approach_tilt) * T_wT[:3, 0]
+    across = np.sin(s.approach_azimuth) * T_wT[:3, 0] + np.cos(s.approach_azimuth) * T_wT[:3, 2]
+    to_rcm = np.cos(s.approach_tilt) * T_wT[:3, 1] + np.sin(s.approach_tilt) * across
     d = -to_rcm
 
     def frame(a3, up):
@@ -228,16 +267,19 @@ def arm_placements(spec: SceneSpec) -> dict[str, np.ndarray]:
     return {"raven_left": T_left, "raven_right": M @ T_left @ S}
 
 
-def home_pose_world(spec: SceneSpec, name: str, T_world_cam: np.ndarray) -> np.ndarray:
+def home_pose_world(spec: SceneSpec, name: str, T_world_cam: np.ndarray, jitter: np.ndarray | None = None
+                    ) -> np.ndarray:
     """Desired grasper frame Gr of an arm's home (world): above the flank on its side, the marker
-    face toward the camera, the needle's centre toward the wound."""
+    face toward the camera, x_Gr down (the needle's centre above the slot, so the slot is the
+    needle's lowest point and the needle clears the tissue)."""
     s = spec.suture
     T_wT = phantom_pose(s, s.phantom_xy, s.phantom_yaw)
     sign = 1.0 if name == "raven_left" else -1.0
     p = T_wT @ np.array([sign * HOME_ACROSS, HOME_HEIGHT, HOME_ALONG, 1.0])
+    p[:3] += HOME_STEREO_SHIFT * T_world_cam[:3, 0] + (0.0 if jitter is None else jitter)
     z = T_world_cam[:3, 3] - p[:3]
     z /= np.linalg.norm(z)
-    x = sign * T_wT[:3, 0]
+    x = -T_wT[:3, 1] + 0.3 * sign * T_wT[:3, 0]
     x = x - (x @ z) * z
     x /= np.linalg.norm(x)
     return make_T(np.column_stack([x, np.cross(z, x), z]), p[:3])
@@ -246,7 +288,7 @@ def home_pose_world(spec: SceneSpec, name: str, T_world_cam: np.ndarray) -> np.n
 def home_joints(arm: RavenArm, T_world_base: np.ndarray, T_world_Gr: np.ndarray) -> np.ndarray:
     """IK of a grasper pose (turned about its marker normal in 10° steps until reachable, the
     least turned first), keeping 0.1 rad from the joint limits where possible."""
-    T_E_Gr_inv = inv_T(T_E_Gr())
+    T_E_Gr_inv = inv_T(T_E_Gr(arm.side))
     for k in sorted(range(-18, 18), key=abs):
         Rz = make_T(Rotation.from_euler("z", np.radians(10 * k)).as_matrix())
         T_B_E = inv_T(T_world_base) @ T_world_Gr @ Rz @ T_E_Gr_inv
@@ -290,21 +332,28 @@ class SutureWorld(SimRig):
         params = s.cable_error.params() if s.cable_error.enabled else None
         self._robots: dict[str, SimRaven] = {}
         T_wc = self._T_world_cam
+        home_rng = np.random.default_rng([self.seed & 0x7FFFFFFF, 0x40E])
         for k, (name, T_wb) in enumerate(arm_placements(spec).items()):     # around the scene's phantom pose
             side = "left" if name == "raven_left" else "right"
             arm = RavenArm(side=side)
-            q0 = home_joints(arm, T_wb, home_pose_world(spec, name, T_wc))
+            T_home = home_pose_world(spec, name, T_wc, jitter=home_rng.uniform(-HOME_JITTER, HOME_JITTER, 3))
             rng = np.random.default_rng([self.seed & 0x7FFFFFFF, 0xCAB, k])
             self._robots[name] = SimRaven(name=name, side=side, client=c, T_world_cam=T_wc,
-                                          T_cam_base_nominal=inv_T(T_wc) @ T_wb, q0=q0, jaw0=JAW_HOME, rng=rng,
-                                          params=params, world=self, pot_seed=(self.seed << 4) + k)
-            self._robots[name].T_E_Gr = T_E_Gr()    # the grasper's CAD mount (a known geometric relationship)
+                                          T_cam_base_nominal=inv_T(T_wc) @ T_wb,
+                                          q0=lambda T_wb_true, arm=arm, T_home=T_home: home_joints(arm, T_wb_true, T_home),
+                                          jaw0=JAW_HOME, rng=rng, params=params, world=self,
+                                          pot_seed=(self.seed << 4) + k)
+            self._robots[name].T_E_Gr = T_E_Gr(side)    # the grasper's CAD mount (a known geometric relationship)
         self._was_open = {n: True for n in self._robots}
         self._grasps: dict[str, tuple[int, np.ndarray]] = {}     # robot → (constraint, T_E_NC)
         self._tissue_hold: int | None = None
         self._embedded = False
         self._build_needle()
         self.truth = SutureTruth(self)
+        P = transform_points(inv_T(self.T_world_phantom()) @ self.T_world_needle(), self._needle_NC)
+        if self.phantom.inside(P).any():         # an arm's error put it into the tissue: it is in there
+            self._embedded = True
+            self._update_collisions()
 
     # ---------------------------------------------------------------------------- build
     def _build_tray_and_phantom(self) -> None:
@@ -363,10 +412,11 @@ class SutureWorld(SimRig):
         pb.changeDynamics(self.needle_uid, -1, localInertiaDiagonal=[I / 2, I / 2, I], lateralFriction=0.5,
                           linearDamping=0.1, angularDamping=0.1, physicsClientId=c)
         pb.changeDynamics(self.needle_uid, 0, localInertiaDiagonal=[1e-10] * 3, physicsClientId=c)
+        pb.changeDynamics(self.needle_uid, -1, activationState=pb.ACTIVATION_STATE_DISABLE_SLEEPING, physicsClientId=c)
         # the assistant holds it in the inserting arm's open jaws until a grasper takes it
         self._assistant: int | None = pb.createConstraint(self.needle_uid, -1, -1, -1, pb.JOINT_FIXED, [0, 0, 0],
                                                           [0, 0, 0], p, childFrameOrientation=q, physicsClientId=c)
-        pb.changeConstraint(self._assistant, maxForce=GRIP_FORCE, physicsClientId=c)
+        pb.changeConstraint(self._assistant, maxForce=GRIP_FORCE, erp=GRIP_ERP, physicsClientId=c)
         self._update_collisions()
 
     def _needle_start(self) -> np.ndarray:
@@ -380,7 +430,7 @@ class SutureWorld(SimRig):
                      rng.normal(size=3) / np.sqrt(3) * rng.uniform(0, 0.0003))
         arm = self._robots[s.inserting]
         T_w_E = arm.T_world_base @ arm.arm.fk(arm.true_jp())
-        return T_w_E @ T_E_Gr() @ T_Gr_NC_slot(psi) @ off
+        return T_w_E @ T_E_Gr(arm.arm.side) @ T_Gr_NC_slot(psi) @ off
 
     # ---------------------------------------------------------------------------- robots
     @property
@@ -396,8 +446,9 @@ class SutureWorld(SimRig):
         return "left" if u < v else "right"
 
     def marker_finger(self, name: str) -> int:
-        """pybullet link of the finger carrying the markers (the one opening toward −y_E)."""
-        return FINGER_LINKS[0] if self._robots[name].arm.side == "left" else FINGER_LINKS[1]
+        """pybullet link of the finger carrying green 0 and blue 0 (the one opening toward the side
+        :data:`~core.sim.suture_bodies.MARKER_HALF_Y` names: finger 2 on both arms)."""
+        return FINGER_LINKS[1]
 
     # ---------------------------------------------------------------------------- truth helpers
     def T_world_cam(self) -> np.ndarray:
@@ -455,7 +506,7 @@ class SutureWorld(SimRig):
             p, q = _pq(T)
             self._tissue_hold = pb.createConstraint(self.phantom_uid, 0, self.needle_uid, -1, pb.JOINT_FIXED, [0, 0, 0],
                                                     p, [0, 0, 0], parentFrameOrientation=q, physicsClientId=c)
-            pb.changeConstraint(self._tissue_hold, maxForce=GRIP_FORCE, physicsClientId=c)
+            pb.changeConstraint(self._tissue_hold, maxForce=GRIP_FORCE, erp=GRIP_ERP, physicsClientId=c)
             self.needle_events.append(NeedleEvent(t=self.time, kind="tissue_hold", robot=None))
         if not self._embedded and self._tissue_hold is not None:
             pb.removeConstraint(self._tissue_hold, physicsClientId=c)
@@ -473,8 +524,8 @@ class SutureWorld(SimRig):
         arm = self._robots[name]
         T_E_NC = inv_T(arm.T_world_link(E_LINK)) @ self.T_world_needle()
         P = transform_points(T_E_NC, self._needle_NC)
-        d = float(np.min(np.linalg.norm(P - slot_point_E(), axis=1)))
-        cos = abs(float(T_E_NC[:3, 2] @ T_E_Gr()[:3, 2]))
+        d = float(np.min(np.linalg.norm(P - slot_point_E(arm.arm.side), axis=1)))
+        cos = abs(float(T_E_NC[:3, 2] @ T_E_Gr(arm.arm.side)[:3, 2]))
         if d > CAPTURE_DISTANCE:
             return False, f"needle {d * 1e3:.1f} mm from the slot"
         if cos < np.cos(CAPTURE_ANGLE):
@@ -494,7 +545,7 @@ class SutureWorld(SimRig):
                     p, q = _pq(T_E_NC)
                     cid = pb.createConstraint(arm.uid, E_LINK, self.needle_uid, -1, pb.JOINT_FIXED, [0, 0, 0], p,
                                               [0, 0, 0], parentFrameOrientation=q, physicsClientId=c)
-                    pb.changeConstraint(cid, maxForce=GRIP_FORCE, physicsClientId=c)
+                    pb.changeConstraint(cid, maxForce=GRIP_FORCE, erp=GRIP_ERP, physicsClientId=c)
                     self._grasps[name] = (cid, T_E_NC)
                     self.needle_events.append(NeedleEvent(t=self.time, kind="grasp", robot=name))
                     self._after_change()
@@ -504,27 +555,32 @@ class SutureWorld(SimRig):
                 self._was_open[name] = True
             elif theta < CLOSE_BELOW:
                 self._was_open[name] = False
+
+    def _check_slip(self) -> None:
         for name, (_, T_E_NC) in list(self._grasps.items()):
             D = inv_T(self._robots[name].T_world_link(E_LINK) @ T_E_NC) @ self.T_world_needle()
             dist, ang = float(np.linalg.norm(D[:3, 3])), _angle(D[:3, :3])
             if dist > SLIP_DISTANCE or ang > SLIP_ANGLE:
                 self._drop(name, "slip", f"pulled {dist * 1e3:.1f} mm, {np.degrees(ang):.1f}° off the grasp")
 
-    def _update_tissue(self) -> None:
-        c = self._c
-        if not self._embedded:
-            contact = pb.getContactPoints(self.needle_uid, self.phantom_uid, 0, 0, physicsClientId=c)
-            if contact and -self._k * self.tissue_offset() >= self.spec.suture.puncture_force:
-                self._embedded = True
-                self.needle_events.append(NeedleEvent(t=self.time, kind="puncture", robot=None,
-                                                      detail=f"after {-self.tissue_offset() * 1e3:.2f} mm"))
-                self._after_change()
-        else:
-            P = transform_points(inv_T(self.T_world_phantom()) @ self.T_world_needle(), self._needle_NC)
-            if not self.phantom.inside(P).any():
-                self._embedded = False
-                self.needle_events.append(NeedleEvent(t=self.time, kind="exit", robot=None))
-                self._after_change()
+    def _check_puncture(self) -> None:
+        """After a physics step: the tip pierces once it has pushed the phantom in so far that its
+        spring carries the puncture force (k·x ≥ F_p: the tissue gives x = F_p/k first)."""
+        if not pb.getContactPoints(self.needle_uid, self.phantom_uid, 0, 0, physicsClientId=self._c):
+            return
+        x = -self.tissue_offset()
+        if self._k * x >= self.spec.suture.puncture_force:
+            self._embedded = True
+            self.needle_events.append(NeedleEvent(t=self.time, kind="puncture", robot=None,
+                                                  detail=f"after the tissue gave {x * 1e3:.2f} mm", depression=x))
+            self._after_change()
+
+    def _check_exit(self) -> None:
+        P = transform_points(inv_T(self.T_world_phantom()) @ self.T_world_needle(), self._needle_NC)
+        if not self.phantom.inside(P, margin=EXIT_MARGIN).any():
+            self._embedded = False
+            self.needle_events.append(NeedleEvent(t=self.time, kind="exit", robot=None))
+            self._after_change()
 
     def _spring(self) -> None:
         x, v = pb.getJointState(self.phantom_uid, 0, physicsClientId=self._c)[:2]
@@ -533,16 +589,21 @@ class SutureWorld(SimRig):
 
     # ---------------------------------------------------------------------------- stepping
     def step(self, n: int = 1) -> None:
-        """Advance ``n`` control periods (arms, grasp rule, tissue, then ``substeps`` physics steps)."""
+        """Advance ``n`` control periods: arms, grasp rule, then ``substeps`` physics steps (the
+        phantom's spring and the puncture check after each), then the exit and slip checks."""
         self._claim()
         for _ in range(int(n)):
             for arm in self._robots.values():
                 arm.update(self.control_period)
             self._update_grasps()
-            self._update_tissue()
             for _ in range(self.substeps):
                 self._spring()
                 pb.stepSimulation(physicsClientId=self._c)
+                if not self._embedded:
+                    self._check_puncture()
+            if self._embedded:
+                self._check_exit()
+            self._check_slip()
             self._steps += 1
             self.time = self._steps * self.control_period
 
