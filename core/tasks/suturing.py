@@ -257,6 +257,7 @@ class ArmTrack:
     t_measured: float | None = None
     t_seen: float | None = None
     tip: np.ndarray | None = None
+    q_seen: np.ndarray | None = None          # the encoders when the markers were last seen
 
 
 class SutureState:
@@ -499,7 +500,9 @@ class ServoExecutor:
             q_hat = _q6(robot)
             tr = self.S.tracks[g.arm]
             # eq. 13 from a fresh measurement; a stale one (the arm moved unseen) → the registered kinematics
-            fresh = tr.T_C_Gr is not None and tr.t_seen is not None and ctx.t - tr.t_seen <= self.cfg.bridge
+            # (or older, when the arm has not moved since: e.g. its jaws opened, which hides the markers)
+            still = tr.q_seen is not None and float(np.max(np.abs(q_hat - tr.q_seen))) < 1e-4
+            fresh = tr.T_C_Gr is not None and tr.t_seen is not None and (ctx.t - tr.t_seen <= self.cfg.bridge or still)
             vision = self.cfg.controller == "vision" and fresh
             if vision:
                 T_B_C = inv_T(self.S.T_C_B[g.arm])
@@ -545,6 +548,8 @@ class ServoExecutor:
     def _measured(self, ctx: ExecContext, wp: Waypoint, meas: dict, t_frame: float) -> None:
         for a in self.S.arms:
             self.S.update(a, meas.get(a), t_frame)
+            if meas.get(a) is not None:
+                self.S.tracks[a].q_seen = _q6(ctx.robots[a])
         # the arms the vision loop needs now: those servoed at this waypoint and the needle's holder (a
         # transit move of the other arm is commanded from its last pose and need not be in view)
         watched = {g.arm for g in wp.goals if g.T is not None and g.servo} | ({self.S.holder} if self.S.holder else set())
@@ -586,16 +591,19 @@ class ServoExecutor:
 
 
 class JawExecutor:
-    """Close or open one arm's jaws and check the grasp sensor (``holder_after``)."""
+    """Close or open arms' jaws (the first one's is the grasp) and check the grasp sensor (``holder_after``)."""
 
-    def __init__(self, state: SutureState, arm: str, action: str, holder_after: str | None, label: str) -> None:
-        self.S, self.arm, self.action, self.holder_after, self.label = state, arm, action, holder_after, label
+    def __init__(self, state: SutureState, arm: str | tuple[str, ...], action: str, holder_after: str | None,
+                 label: str) -> None:
+        self.arms = (arm,) if isinstance(arm, str) else tuple(arm)
+        self.S, self.arm, self.action, self.holder_after, self.label = state, self.arms[0], action, holder_after, label
         self.moving = False
         self.t0 = 0.0
         self.fault: SutureFault | None = None
 
     def start(self, ctx: ExecContext) -> None:
-        _jaw(ctx.robots[self.arm], self.action)
+        for a in self.arms:
+            _jaw(ctx.robots[a], self.action)
         self.t0 = ctx.t
 
     def tick(self, ctx: ExecContext) -> tuple[str, str]:
@@ -852,24 +860,33 @@ def graspers_in_view(T_C_Grs: dict, camera: Any, geometry: GrasperGeometry, marg
     return True
 
 
-def choose_handoff(T_C_NC_home: np.ndarray, p_above: np.ndarray, T_Gr_NCs: dict, state: SutureState, robots: dict,
-                   camera: Any, cfg: SuturingConfig) -> np.ndarray:
-    """Where the needle is handed back: the pose the throw began from, or the first pose on the way
-    from it to ``p_above`` (above the planned centre; same orientation) where both graspers are in
-    both views, clear of each other (:func:`graspers_in_view`) and within reach."""
-    last = None
-    for lam in np.linspace(0.0, 1.0, 9):
-        T = make_T(T_C_NC_home[:3, :3], (1 - lam) * T_C_NC_home[:3, 3] + lam * np.asarray(p_above, dtype=float))
-        Grs = {a: T @ inv_T(X) for a, X in T_Gr_NCs.items()}
-        try:
-            for a, G in Grs.items():
-                robots[a].arm.ik(inv_T(state.T_C_B[a]) @ G @ inv_T(state.T_E_Gr[a]), q_ref=_q6(robots[a]))
-        except ValueError:
-            continue
-        last = T
-        if graspers_in_view(Grs, camera, cfg.grasper):
-            return T
-    return T_C_NC_home if last is None else last
+def choose_handoff(T_C_NC_home: np.ndarray, T_lift: np.ndarray, p_above: np.ndarray, T_Gr_NCs: dict, carrier: str,
+                   state: SutureState, robots: dict, camera: Any, cfg: SuturingConfig) -> np.ndarray:
+    """Where the needle is handed back: candidate poses from the throw's start pose toward ``p_above``
+    (above the planned centre) in position, and from the start orientation toward the extracted
+    needle's (``T_lift``) in orientation; the first where both graspers are in both views and clear
+    of each other (:func:`graspers_in_view`) and that the ``carrier`` reaches along the way from
+    ``T_lift`` and the other arm at its grasp, joint limits kept continuous."""
+    fallback = None
+    sl = Slerp([0.0, 1.0], Rotation.from_matrix(np.stack([T_C_NC_home[:3, :3], T_lift[:3, :3]])))
+    for beta in np.linspace(0.0, 1.0, 5):
+        R = sl(beta).as_matrix()
+        for lam in np.linspace(0.0, 1.0, 5):
+            T = make_T(R, (1 - lam) * T_C_NC_home[:3, 3] + lam * np.asarray(p_above, dtype=float))
+            Grs = {a: T @ inv_T(X) for a, X in T_Gr_NCs.items()}
+            try:
+                for a in T_Gr_NCs:
+                    q = _q6(robots[a])
+                    path = interpolate_pose(T_lift, T, 3) if a == carrier else [T]
+                    for P in path:
+                        G = P @ inv_T(T_Gr_NCs[a])
+                        q = robots[a].arm.ik(inv_T(state.T_C_B[a]) @ G @ inv_T(state.T_E_Gr[a]), q_ref=q)
+            except ValueError:
+                continue
+            fallback = T if fallback is None else fallback
+            if graspers_in_view(Grs, camera, cfg.grasper):
+                return T
+    return T_C_NC_home if fallback is None else fallback
 
 
 def make_throw_plan(index: int, preset: str, tis: Any, stitch_index: int, state: SutureState, robots: dict,
@@ -912,22 +929,29 @@ def make_throw_plan(index: int, preset: str, tis: Any, stitch_index: int, state:
     # the extracting arm waits out of the inserting arm's way, ``park_distance`` radially out from its grasp
     park = G2 @ make_T(np.eye(3), [cfg.park_distance, 0.0, 0.0])
     enter.insert(0, Waypoint(goals=(Goal(arm=ext, T=park, servo=False),)))
-    regrasp = [Waypoint(goals=(Goal(arm=ext, T=G2 @ out),)), Waypoint(goals=(Goal(arm=ext, T=G2, jaw="close"),)),
+    # a grasp: servo through the pre-grasp to the grasp pose with the jaws closed (the markers on the
+    # two jaws form the CAD rectangle only then; the arms touch nothing), then open and close there,
+    # "staying stationary" (§III-B.2)
+    regrasp = [Waypoint(goals=(Goal(arm=ext, T=G2 @ out),)), Waypoint(goals=(Goal(arm=ext, T=G2),)),
+               Waypoint(goals=(Goal(arm=ext, T=G2, jaw="open", servo=False),)),
+               Waypoint(goals=(Goal(arm=ext, T=G2, jaw="close", servo=False),)),
                Waypoint(goals=(Goal(arm=ins, jaw="open"),), holder_after=ext)]
     G1_hand = nc(phi_end) @ inv_T(state.T_Gr_NC[ins])
     phi_out = path.phi_exit - path.arc_angle - cfg.extract_margin
-    extract = [Waypoint(goals=(Goal(arm=ins, T=G1_hand @ out, servo=False),))]
+    extract = [Waypoint(goals=(Goal(arm=ins, T=G1_hand @ out, jaw="close", servo=False),))]
     extract += [Waypoint(goals=(Goal(arm=ext, T=nc(f), carry=True),), record=True) for f in arc(phi_end, phi_out)]
     lift = make_T(np.eye(3), T_C_S[:3, 1] * cfg.lift) @ nc(phi_out)
     extract.append(Waypoint(goals=(Goal(arm=ext, T=lift, carry=True),)))
-    T_hand = choose_handoff(T_C_NC_home, transform_points(T_C_S, path.centre) + cfg.handoff_height * T_C_S[:3, 1],
-                            {ins: state.T_Gr_NC[ins], ext: T_Gr_NC_at(psi, cfg.grasper)}, state, robots, camera, cfg)
+    T_hand = choose_handoff(T_C_NC_home, lift, transform_points(T_C_S, path.centre) + cfg.handoff_height * T_C_S[:3, 1],
+                            {ins: state.T_Gr_NC[ins], ext: T_Gr_NC_at(psi, cfg.grasper)}, ext, state, robots, camera, cfg)
     G1_home = T_hand @ inv_T(state.T_Gr_NC[ins])
     handoff = [Waypoint(goals=(Goal(arm=ext, T=T, carry=True),)) for T in interpolate_pose(lift, T_hand, 3)]
-    handoff += [Waypoint(goals=(Goal(arm=ins, T=G1_home @ out),)), Waypoint(goals=(Goal(arm=ins, T=G1_home, jaw="close"),)),
+    handoff += [Waypoint(goals=(Goal(arm=ins, T=G1_home @ out),)), Waypoint(goals=(Goal(arm=ins, T=G1_home),)),
+                Waypoint(goals=(Goal(arm=ins, T=G1_home, jaw="open", servo=False),)),
+                Waypoint(goals=(Goal(arm=ins, T=G1_home, jaw="close", servo=False),)),
                 Waypoint(goals=(Goal(arm=ext, jaw="open"),), holder_after=ins)]
     G2_home = T_hand @ inv_T(T_Gr_NC_at(psi, cfg.grasper))
-    handoff.append(Waypoint(goals=(Goal(arm=ext, T=G2_home @ out, servo=False),)))
+    handoff.append(Waypoint(goals=(Goal(arm=ext, T=G2_home @ out, jaw="close", servo=False),)))
     waypoints = {"enter": enter, "stitch": stitch, "regrasp": regrasp, "extract": extract, "handoff": handoff}
     # every grasper goal must be reachable through the registration (the needle as planned in each arm)
     T_Gr_NC_plan = {ins: state.T_Gr_NC[ins], ext: T_Gr_NC_at(psi, cfg.grasper)}
@@ -967,7 +991,8 @@ def throw_steps(plan: ThrowPlan) -> tuple[Step, ...]:
 def setup_steps(plan: SetupPlan) -> tuple[Step, ...]:
     d = plan.digest
     out = [Step(id="grasp-needle", name="grasp the needle with the inserting arm", kind=StepKind.ACKNOWLEDGE, digest=d,
-                description=f"{plan.inserting} closes its jaws on the needle")]
+                description=f"{plan.inserting} closes its jaws on the needle ({plan.extracting} closes its own: the "
+                            "markers on its two jaws are a grasper frame only when closed)")]
     out += [Step(id=f"register-{i + 1}", name=f"registration pose {i + 1} of {len(plan.samples)}",
                  kind=StepKind.AUTOMATIC, digest=d, description="both arms; grasper markers measured (eq. 4–10)")
             for i in range(len(plan.samples))]
@@ -1153,7 +1178,7 @@ class SuturingGesture:
             yield Refuse(reason)
             return Outcome("failed", reason)
         yield Propose(setup, setup_steps(setup))
-        r = yield from self._run("grasp-needle", JawExecutor(S, ins, "close", ins, "grasp the needle"))
+        r = yield from self._run("grasp-needle", JawExecutor(S, (ins, ext), "close", ins, "grasp the needle"))
         if not r.done:
             return Outcome("failed", f"step 'grasp-needle' failed: {r.reason}")
         Tb, Tc, grasps, tips = {a: [] for a in S.arms}, {a: [] for a in S.arms}, [], []

@@ -2,9 +2,8 @@
 render against the simulator's truth, the first plan, and how far the session gets.
 
 The whole throw (needle extracted and handed back) runs on the fake pair in
-tests/unit/test_suturing_gesture.py; on this rig the session stops in the registration today (the
-held needle's tip pushes the phantom and the grasp slips, see the stream report), which the last
-test pins as a *fault the surgeon sees* rather than a silent failure.
+tests/unit/test_suturing_gesture.py; on this rig a session gets through the registration and the
+first plan today, and the throw itself does not complete yet (see docs/suturing.md).
 """
 
 from __future__ import annotations
@@ -30,6 +29,9 @@ def rig():
 
 
 def test_tissue_and_graspers_from_the_render(rig):
+    for r in rig.robots.values():                        # the markers on the two jaws form a grasper when closed
+        r.jaw_close()
+    rig.step(100)
     frame = rig.render()
     tis, _, _ = _tissue_job(SuturingConfig())(type("Ctx", (), {"render": lambda self, state=None: frame})())
     assert not isinstance(tis, str), tis
@@ -49,31 +51,40 @@ def test_tissue_and_graspers_from_the_render(rig):
         assert np.degrees(rotation_angle(meas[a].T_C_Gr[:3, :3], T[:3, :3])) < 3.0
 
 
-def test_a_slip_in_the_registration_is_a_fault_with_a_reason(rig):
+def test_registration_on_the_rig_then_a_plan_or_a_fault_with_its_reason():
+    """Session start on the rig: both arms registered from their markers (eq. 4–7) and the needle
+    to the inserting grasper from its tip (eq. 8–10), their registration against the truth; then
+    within 12 simulated seconds the first throw's plan is proposed (or the session ended with a
+    suture fault whose reason the surgeon sees)."""
     from core.sim.world import World
 
     r = World.from_scene("suture-hard", 1)
-    sup = Supervisor(gesture=SuturingGesture(), rig=r, config=SupervisorConfig(heartbeat_timeout=None,
-                                                                                live_frame_period=None))
+    g = SuturingGesture()
+    sup = Supervisor(gesture=g, rig=r, config=SupervisorConfig(heartbeat_timeout=None, live_frame_period=None))
     events = []
     sup.add_listener(events.append)
     try:
-        for _ in range(6000):
+        for _ in range(int(12.0 / r.control_period)):
             s = sup.snapshot()
-            if s.finished:
+            if s.finished or (s.plan or {}).get("kind") == "suturing-throw":
                 break
             if s.input and not s.input["pending"]:
-                sup.submit_input("choice", "deep", "test")
+                sup.submit_input("choice", "deep" if "deep" in s.input["options"] else "1", "test")
             cur = next((st for st in s.steps if st["id"] == s.current_step), None)
             if cur and cur["state"] == "awaiting_ack" and cur["kind"] == "acknowledge":
                 sup.acknowledge(cur["id"], cur["digest"], "test")
             sup.tick()
         s = sup.snapshot()
-        assert s.finished
-        if s.outcome == "failed":
+        [reg] = [e.data for e in events if e.kind == "registration"]
+        assert all(v["samples"] >= 3 for v in reg["arms"].values()) and reg["needle_samples"] >= 3
+        T_Gr_NC_true = r.truth.T_Gr_NC("raven_left")
+        T_Gr_NC = g.state.T_Gr_NC["raven_left"]
+        assert np.linalg.norm(T_Gr_NC[:3, 3] - T_Gr_NC_true[:3, 3]) < 1.5e-3
+        assert np.degrees(rotation_angle(T_Gr_NC[:3, :3], T_Gr_NC_true[:3, :3])) < 5.0
+        if s.finished:
             faults = [e.data for e in events if e.kind == "suture_fault"]
-            assert faults and faults[-1]["reason"] in s.message
-            if faults[-1]["kind"] == "slip":
-                assert r.needle_holder() is None              # the rig agrees: nobody holds the needle
+            assert s.outcome == "failed" and faults and faults[-1]["reason"] in s.message
+        else:
+            assert s.plan["kind"] == "suturing-throw" and s.view["primitives"]
     finally:
         sup.close()
