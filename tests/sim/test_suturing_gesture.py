@@ -88,3 +88,35 @@ def test_registration_on_the_rig_then_a_plan_or_a_fault_with_its_reason():
             assert s.plan["kind"] == "suturing-throw" and s.view["primitives"]
     finally:
         sup.close()
+
+
+def test_refused_input_and_stale_ack_move_nothing_on_the_rig():
+    from core.sim.world import World
+    from core.tasks.steps import AckRefused
+
+    r = World.from_scene("suture-soft", 2)
+    sup = Supervisor(gesture=SuturingGesture(), rig=r, config=SupervisorConfig(heartbeat_timeout=None,
+                                                                                live_frame_period=None))
+    try:
+        for _ in range(200):
+            if sup.snapshot().input:
+                break
+            sup.tick()
+        q0 = {n: np.asarray(x.measured_jp()).copy() for n, x in r.robots.items()}
+        t0 = {n: r.truth.q_true(n).copy() for n in r.robots}
+        assert sup.submit_input("choice", "shallow", "test").result()[0] == "refused"
+        sup.submit_input("choice", "deep", "test")
+        for _ in range(5):
+            sup.tick()
+        digest = sup.snapshot().plan["digest"]
+        with pytest.raises(AckRefused):
+            sup.acknowledge("grasp-needle", digest[::-1], "test")
+        with pytest.raises(AckRefused):
+            sup.acknowledge("register-1", digest, "test")
+        for _ in range(40):
+            sup.tick()
+        for n, x in r.robots.items():
+            assert np.allclose(np.asarray(x.measured_jp()), q0[n], atol=1e-6), n
+            assert np.allclose(r.truth.q_true(n), t0[n], atol=1e-4), n
+    finally:
+        sup.close()
