@@ -131,7 +131,9 @@ class SuturingConfig:
     of the arm's start pose when both cameras see it (``view_margin_px``), else of a centre
     ``registration_height`` above the first stitch moved ``registration_offset`` (inserting,
     extracting arm) along x_S; the held needle is first lifted ``lift_first`` off the tissue.
-    Motion: joints stream at ``joint_speed`` (rad/s; m/s on the insertion); a waypoint is reached
+    Motion: joints stream at ``joint_speed`` (rad/s; m/s on the insertion); one eq. 13 step moves
+    no joint by more than ``max_step`` (the whole Δq* scaled down); a plan whose waypoints come within
+    ``limit_margin`` of a joint limit is refused (the correction needs room for the cable error); a waypoint is reached
     when the encoders are within ``reach_tolerance`` of the command (or ``reach_timeout`` after
     it), then ``settle`` s pass before the frame is taken. Vision servo: converged within
     ``position_tolerance`` and ``angle_tolerance``; at most ``max_iterations`` eq. 13 steps per
@@ -155,13 +157,15 @@ class SuturingConfig:
     sample_translation: float = 0.005
     sample_rotation: float = np.radians(8.0)
     joint_speed: tuple[float, ...] = (0.2, 0.2, 0.015, 1.0, 1.0, 1.0)
+    max_step: tuple[float, ...] = (0.4, 0.4, 0.02, 1.0, 1.0, 1.0)
+    limit_margin: tuple[float, ...] = (0.05, 0.05, 0.005, 0.1, 0.15, 0.1)
     reach_tolerance: float = 1e-4
     reach_timeout: float = 1.0
     settle: float = 0.05
     jaw_time: float = 0.3
     position_tolerance: float = 0.0006
     angle_tolerance: float = np.radians(1.0)
-    max_iterations: int = 12
+    max_iterations: int = 20
     diverge_factor: float = 1.5
     step_angle: float = np.radians(4.0)
     approach_angle: float = np.radians(15.0)
@@ -508,6 +512,12 @@ class ServoExecutor:
                 T_B_C = inv_T(self.S.T_C_B[g.arm])
                 T_des, T_hat = T_B_C @ T @ inv_T(T_E), T_B_C @ tr.T_C_Gr @ inv_T(T_E)
                 q = vision_servo_step(robot.arm, q_hat, T_des, T_hat)   # eq. 11–13
+                # a trust region on Δq*: near the wrist singularity (θ₅ → ±90°) eq. 13's least-squares
+                # step swings the roll by radians; scaled down, the next iteration re-linearises
+                dq = q - q_hat
+                scale = float(np.min(np.asarray(self.cfg.max_step) / np.maximum(np.abs(dq), 1e-12)))
+                if scale < 1.0:
+                    q = robot.arm.clamp(q_hat + scale * dq)
             else:
                 T_B_C = inv_T(self.S.T_C_B_nominal[g.arm] if self.cfg.controller == "kinematic" else self.S.T_C_B[g.arm])
                 try:
@@ -837,6 +847,21 @@ def choose_extract_grasp(T_C_NC: np.ndarray, phi_tip: float, phi_exit: float, ca
     return best
 
 
+def ik_with_margin(arm: Any, T_B_E: np.ndarray, q_ref: np.ndarray, margin: Any) -> np.ndarray:
+    """Closed-form IK (branch nearest ``q_ref``) that also refuses a solution within ``margin`` of a
+    joint limit: the vision correction needs room, the true joints differ from the encoders' by
+    the cable error. ValueError naming the joints."""
+    q = arm.ik(T_B_E, q_ref=q_ref)
+    m = np.asarray(margin, dtype=float)
+    near = (q < arm.lower + m) | (q > arm.upper - m)
+    if near.any():
+        from core.robots.raven import JOINT_NAMES
+
+        names = ", ".join(JOINT_NAMES[i] for i in np.flatnonzero(near))
+        raise ValueError(f"{names} within the vision correction's margin of the joint limit")
+    return q
+
+
 def graspers_in_view(T_C_Grs: dict, camera: Any, geometry: GrasperGeometry, margin: float = 20.0) -> bool:
     """Whether every grasper's four markers project inside both images (``margin`` px in) and no
     grasper's body covers another's markers in either image (so the vision loop sees them all)."""
@@ -880,7 +905,8 @@ def choose_handoff(T_C_NC_home: np.ndarray, T_lift: np.ndarray, p_above: np.ndar
                     path = interpolate_pose(T_lift, T, 3) if a == carrier else [T]
                     for P in path:
                         G = P @ inv_T(T_Gr_NCs[a])
-                        q = robots[a].arm.ik(inv_T(state.T_C_B[a]) @ G @ inv_T(state.T_E_Gr[a]), q_ref=q)
+                        q = ik_with_margin(robots[a].arm, inv_T(state.T_C_B[a]) @ G @ inv_T(state.T_E_Gr[a]), q,
+                                           cfg.limit_margin)
             except ValueError:
                 continue
             fallback = T if fallback is None else fallback
@@ -965,7 +991,7 @@ def make_throw_plan(index: int, preset: str, tis: Any, stitch_index: int, state:
                 robot = robots[g.arm]
                 T_B_E = inv_T(state.T_C_B[g.arm]) @ T @ inv_T(state.T_E_Gr[g.arm])
                 try:
-                    q_ref[g.arm] = robot.arm.ik(T_B_E, q_ref=q_ref[g.arm])
+                    q_ref[g.arm] = ik_with_margin(robot.arm, T_B_E, q_ref[g.arm], cfg.limit_margin)
                 except ValueError as e:
                     raise ValueError(f"throw {index}: target outside {g.arm}'s workspace at step '{step}' "
                                      f"(waypoint {j + 1} of {len(wps)}): {e}") from None
