@@ -34,7 +34,7 @@ function onMessage(m) {
   else if (m.type === "refused") { if (!(m.for === "estop" && !running())) note(m.reason, "bad"); }  // nothing ran: nothing to stop
   else if (m.type === "control") onControl(m);
   else if (m.type === "event") onEvent(m);
-  else if (m.type === "input_result") { if (m.result === "refused") note(`click refused: ${m.reason}`, "bad"); else note("plan ready", "ok"); }
+  else if (m.type === "input_result") { if (m.result === "refused") note(`${m.kind || "input"} refused: ${m.reason}`, "bad"); else note("plan ready", "ok"); }
   else if (m.type === "session_ended") loadSessions();
   else if (m.type === "audit" && !m.ok) setBanner("fault", "Audit log cannot be written — motion is refused", m.reason || "");
 }
@@ -332,6 +332,7 @@ function render() {
     setBanner(done ? "done" : snap.outcome === "failed" ? "stopped" : "ended", done ? `${sess.task} complete` : `Ended: ${snap.outcome}`, snap.message);
   } else if (orphan) setBanner("await", "Nobody holds control", `${vac ? vac.reason : "no page holds control of this session"} — take over to continue, or abort it`, S.role === "reviewer" ? [] : ["take", "abort"]);
   else if (snap.input && snap.input.kind === "click") setBanner("await", "Click", `${snap.input.prompt} — on the live image or in the 3D view` + (snap.input.error ? ` (last click refused: ${snap.input.error})` : "") + (you ? "" : " · take control to answer"));
+  else if (snap.input && snap.input.kind === "choice") setBanner("await", "Choose", snap.input.prompt + (snap.input.error ? ` (refused: ${snap.input.error})` : "") + (you ? "" : " · take control to answer"));
   else if (cur && cur.state === "awaiting_ack") setBanner("await", cur.kind === "hold_to_run" ? `Hold ${hk} to run: ${cur.name}` : `Acknowledge: ${cur.name}`,
     `${cur.description || ""} — ` + (you ? `press ${hk} / ${Keys.name(Keys.hold1)} or the button` : "this page is watching: take control to acknowledge"));
   else if (moving || runs) setBanner("moving", `Moving: ${cur ? cur.name : ""}`, cur && cur.kind === "hold_to_run" ? "release the key to stop · Esc: emergency stop" : `${cur.name} runs to completion — Esc stops`);
@@ -346,6 +347,7 @@ function render() {
   $("figures").innerHTML = rows.join("") || `<tr><td class="muted">${esc(snap.finished ? "the session has ended: see its measurements" : snap.message || "—")}</td></tr>`;
   const mrows = figureRows(snap.measurements || []);
   $("measurements").innerHTML = mrows.join("") || `<tr><td class="muted">—</td></tr>`;
+  renderChoice(snap);
   $("cam-hint").textContent = snap.input && snap.input.kind === "click" ? "click to answer: " + snap.input.prompt : "";
   $("cam").classList.toggle("clickable", !!(snap.input && snap.input.kind === "click"));
   const p = st.period;
@@ -448,6 +450,29 @@ function mark(g, p, c, shape, text, lw) {
 function label(g, p, text, c) {
   if (!text) return;
   g.font = "600 13px system-ui"; g.lineWidth = 3; g.strokeStyle = "rgba(0,0,0,.8)"; g.strokeText(text, p[0] + 9, p[1] - 8); g.fillStyle = c; g.fillText(text, p[0] + 9, p[1] - 8);
+}
+
+// a choice the gesture asks for (e.g. deep or point suture): one button per option, under the banner
+function renderChoice(snap) {
+  let box = $("choice");
+  if (!box) { box = document.createElement("div"); box.id = "choice"; box.dataset.testid = "choice"; $("banner").appendChild(box); }
+  const inp = snap.input && snap.input.kind === "choice" && !snap.finished ? snap.input : null;
+  const key = inp ? inp.prompt + "|" + inp.options.join("|") + "|" + inp.pending : "";
+  if (box.dataset.key === key) return;
+  box.dataset.key = key;
+  box.innerHTML = "";
+  if (!inp) return;
+  for (const o of inp.options) {
+    const b = document.createElement("button");
+    b.textContent = o; b.dataset.option = o; b.disabled = !!inp.pending;
+    b.addEventListener("click", () => {
+      if (!S.control.you) { note("this page is watching: take control first", "bad"); return; }
+      const st = S.state;
+      send({ type: "input", kind: "choice", value: o, session_id: st && st.session && st.session.id, source: "button" });
+      note(`chose ${o}`, "info");
+    });
+    box.appendChild(b);
+  }
 }
 
 // a click on the live image while the gesture asks for one: left-image pixels to the supervisor

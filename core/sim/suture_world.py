@@ -343,6 +343,7 @@ class SutureWorld(SimRig):
                                           q0=lambda T_wb_true, arm=arm, T_home=T_home: home_joints(arm, T_wb_true, T_home),
                                           jaw0=JAW_HOME, rng=rng, params=params, world=self,
                                           pot_seed=(self.seed << 4) + k)
+            self._robots[name].T_E_Gr = T_E_Gr(side)    # the grasper's CAD mount (a known geometric relationship)
         self._was_open = {n: True for n in self._robots}
         self._grasps: dict[str, tuple[int, np.ndarray]] = {}     # robot → (constraint, T_E_NC)
         self._tissue_hold: int | None = None

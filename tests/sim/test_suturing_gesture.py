@@ -1,0 +1,122 @@
+"""The suturing gesture on the pybullet Raven rig (suture-hard): its perception on the rig's own
+render against the simulator's truth, the first plan, and how far the session gets.
+
+The whole throw (needle extracted and handed back) runs on the fake pair in
+tests/unit/test_suturing_gesture.py; on this rig a session gets through the registration and the
+first plan today, and the throw itself does not complete yet (see docs/suturing.md).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from core.geometry.se3 import rotation_angle
+from core.perception.needle_pose import measure_graspers
+from core.tasks.supervisor import Supervisor, SupervisorConfig
+from core.tasks.suturing import SutureState, SuturingConfig, SuturingGesture, _tissue_job
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def rig():
+    from core.sim.world import World
+
+    r = World.from_scene("suture-hard", 1)
+    yield r
+    r.close()
+
+
+def test_tissue_and_graspers_from_the_render(rig):
+    for r in rig.robots.values():                        # the markers on the two jaws form a grasper when closed
+        r.jaw_close()
+    rig.step(100)
+    frame = rig.render()
+    tis, _, _ = _tissue_job(SuturingConfig())(type("Ctx", (), {"render": lambda self, state=None: frame})())
+    assert not isinstance(tis, str), tis
+    truth = rig.truth.tissue()
+    assert abs(np.degrees(tis.gamma - truth.gamma)) < 2.0
+    I_meas = np.array([s.I_d for s in tis.stitches])
+    for I in truth.I_d:                                  # each marked entry point found within 1 mm
+        assert np.min(np.linalg.norm(I_meas - I, axis=1)) < 1.0e-3
+    S = SutureState(rig, ("raven_left", "raven_right"), SuturingConfig())
+    pred = {a: S.predicted_T_C_Gr(rig.robots[a], a) for a in S.arms}
+    meas = measure_graspers(frame.left, frame.right, frame.camera, pred)
+    seen = [a for a in S.arms if meas[a] is not None]
+    assert seen, "no grasper measured on the rig's render"
+    for a in seen:
+        T = rig.truth.T_cam_grasper(a)
+        assert np.linalg.norm(meas[a].T_C_Gr[:3, 3] - T[:3, 3]) < 1.0e-3
+        assert np.degrees(rotation_angle(meas[a].T_C_Gr[:3, :3], T[:3, :3])) < 3.0
+
+
+def test_registration_on_the_rig_then_a_plan_or_a_fault_with_its_reason():
+    """Session start on the rig: both arms registered from their markers (eq. 4–7) and the needle
+    to the inserting grasper from its tip (eq. 8–10), their registration against the truth; then
+    within 12 simulated seconds the first throw's plan is proposed (or the session ended with a
+    suture fault whose reason the surgeon sees)."""
+    from core.sim.world import World
+
+    r = World.from_scene("suture-hard", 1)
+    g = SuturingGesture()
+    sup = Supervisor(gesture=g, rig=r, config=SupervisorConfig(heartbeat_timeout=None, live_frame_period=None))
+    events = []
+    sup.add_listener(events.append)
+    try:
+        for _ in range(int(12.0 / r.control_period)):
+            s = sup.snapshot()
+            if s.finished or (s.plan or {}).get("kind") == "suturing-throw":
+                break
+            if s.input and not s.input["pending"]:
+                sup.submit_input("choice", "deep" if "deep" in s.input["options"] else "1", "test")
+            cur = next((st for st in s.steps if st["id"] == s.current_step), None)
+            if cur and cur["state"] == "awaiting_ack" and cur["kind"] == "acknowledge":
+                sup.acknowledge(cur["id"], cur["digest"], "test")
+            sup.tick()
+        s = sup.snapshot()
+        [reg] = [e.data for e in events if e.kind == "registration"]
+        assert all(v["samples"] >= 3 for v in reg["arms"].values()) and reg["needle_samples"] >= 3
+        T_Gr_NC_true = r.truth.T_Gr_NC("raven_left")
+        T_Gr_NC = g.state.T_Gr_NC["raven_left"]
+        assert np.linalg.norm(T_Gr_NC[:3, 3] - T_Gr_NC_true[:3, 3]) < 1.5e-3
+        assert np.degrees(rotation_angle(T_Gr_NC[:3, :3], T_Gr_NC_true[:3, :3])) < 5.0
+        if s.finished:
+            faults = [e.data for e in events if e.kind == "suture_fault"]
+            assert s.outcome == "failed" and faults and faults[-1]["reason"] in s.message
+        else:
+            assert s.plan["kind"] == "suturing-throw" and s.view["primitives"]
+    finally:
+        sup.close()
+
+
+def test_refused_input_and_stale_ack_move_nothing_on_the_rig():
+    from core.sim.world import World
+    from core.tasks.steps import AckRefused
+
+    r = World.from_scene("suture-soft", 2)
+    sup = Supervisor(gesture=SuturingGesture(), rig=r, config=SupervisorConfig(heartbeat_timeout=None,
+                                                                                live_frame_period=None))
+    try:
+        for _ in range(200):
+            if sup.snapshot().input:
+                break
+            sup.tick()
+        q0 = {n: np.asarray(x.measured_jp()).copy() for n, x in r.robots.items()}
+        t0 = {n: r.truth.q_true(n).copy() for n in r.robots}
+        assert sup.submit_input("choice", "shallow", "test").result()[0] == "refused"
+        sup.submit_input("choice", "deep", "test")
+        for _ in range(5):
+            sup.tick()
+        digest = sup.snapshot().plan["digest"]
+        with pytest.raises(AckRefused):
+            sup.acknowledge("grasp-needle", digest[::-1], "test")
+        with pytest.raises(AckRefused):
+            sup.acknowledge("register-1", digest, "test")
+        for _ in range(40):
+            sup.tick()
+        for n, x in r.robots.items():
+            assert np.allclose(np.asarray(x.measured_jp()), q0[n], atol=1e-6), n
+            assert np.allclose(r.truth.q_true(n), t0[n], atol=1e-4), n
+    finally:
+        sup.close()
