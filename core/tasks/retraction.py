@@ -103,15 +103,17 @@ class RecheckConfig:
     The flap is detected again on a fresh render (what an instrument that came into view since
     hides is taken from the plan's detection, :func:`core.perception.flap.seen_past_occluders`) and
     planned again; the plan is stale when its contact tip CT, base CB or grasping point GP moved
-    more than ``shift`` (m, 3D), or the flap can no longer be planned. ``steps``: the steps guarded
+    more than ``shift`` (m: across the image, at the point's depth), or the flap can no longer be
+    planned. ``steps``: the steps guarded
     (each rechecked after its acknowledgement, before it moves) — the approach only: it ends with
     the tool on the flap, which it moves itself (its tip by up to 10–15 mm on flap-left seed 7 and
     flap-right seed 3), so the retraction, which starts from there, is not rechecked. Undisturbed,
-    the replanned points stay within 0.4 mm (same scenes); ``max_replans``: plans withdrawn in a
-    row before the session fails ("the scene keeps moving").
+    the replanned points stay within 0.05 mm (flap-left seed 7); the flap slid 3 mm moves GP by
+    2–3.7 mm in the image; ``max_replans``: plans withdrawn in a row before the session fails ("the
+    scene keeps moving").
     """
 
-    shift: float = 0.002
+    shift: float = 0.001
     steps: tuple[str, ...] = ("approach",)
     max_replans: int = 3
 
@@ -124,8 +126,10 @@ class RecheckConfig:
         planner's refusal), or None."""
         if not isinstance(again, RetractionPlan):
             return f"the flap can no longer be planned: {getattr(again, 'message', again)}"
-        moved = {k: float(np.linalg.norm(np.asarray(getattr(again, f"p_{k}")) - np.asarray(getattr(plan, f"p_{k}"))))
-                 for k in ("CT", "CB", "GP")}
+        # in the image, at the plan's depths: a border pixel's depth (GP's window straddles the flap's
+        # edge) varies by millimetres from frame to frame, where a slid flap moves the points across
+        moved = {k: float(np.linalg.norm(np.asarray(getattr(again, k)) - np.asarray(getattr(plan, k))))
+                 * float(getattr(plan, f"Z_{k}")) / float(plan.camera.fx) for k in ("CT", "CB", "GP")}
         worst = max(moved, key=moved.get)
         if moved[worst] > self.shift:
             return (f"the flap moved: {worst} is {moved[worst] * 1e3:.1f} mm from the plan's "

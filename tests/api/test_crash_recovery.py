@@ -119,7 +119,8 @@ def test_kill_9_during_hold_to_run_then_restart(tmp_path):
         evs = httpx.get(f"{base}/api/v1/sessions/{sid}/events", headers=AUTH, timeout=10).json()["data"]
         kinds = [e["kind"] for e in evs]
         assert kinds[-1] == "session_interrupted" and "session_ended" not in kinds
-        assert kinds[:2] == ["session_started", "detection"] and "ack" in kinds
+        # (the 3D view's replay_started may come first: the recording starts as the session does)
+        assert [k for k in kinds if k != "replay_started"][:2] == ["session_started", "detection"] and "ack" in kinds
         presses = [e for e in evs if e["kind"] == "pedal" and e["data"].get("pressed")]
         assert presses, "the pedal press before the kill was lost"
         traces = [e for e in evs if e["kind"] == "trace" and e["seq"] > presses[-1]["seq"]]

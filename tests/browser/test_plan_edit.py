@@ -77,53 +77,61 @@ def test_a_plan_edited_by_dragging_its_grasping_point_is_acknowledged_and_run(se
         pg.wait_for_function("S.control.you")
         st = status(server)
         sid, first = st["session"]["id"], st["snapshot"]["plan"]
-        gp = next(q for q in st["overlay"]["primitives"] if q["id"] == "GP")
-        assert gp["edit"] == "GP_px"
-        pg.wait_for_function("document.querySelector('#cam-hint').textContent.includes('drag GP')", timeout=10_000)
+        try:
+            _edit_and_run(pg, server, sid, first, st, errors)
+        finally:                                                      # never leave the session for the next test
+            post(server, f"/api/v1/sessions/{sid}/emergency-stop", {"source": "test"})
+            browser.close()
 
-        # far inside the flap: refused with the reason, the plan stays
-        drag(pg, gp["uv"], [gp["uv"][0] - 60, gp["uv"][1]])
-        pg.wait_for_function("document.body.innerText.includes('edit refused')", timeout=60_000)
-        assert "from the flap's border" in pg.inner_text("body")
-        assert status(server)["snapshot"]["plan"]["digest"] == first["digest"]
 
-        # along the border: re-planned, a new digest awaiting its acknowledgement
-        drag(pg, gp["uv"], [gp["uv"][0] - 6, gp["uv"][1] + 30])
-        for _ in range(600):
-            plan = status(server)["snapshot"]["plan"]
-            if plan and plan["digest"] != first["digest"]:
-                break
-            time.sleep(0.1)
-        assert plan["digest"] != first["digest"], "the drag did not edit the plan"
-        edited = status(server)
-        gp2 = next(q for q in edited["overlay"]["primitives"] if q["id"] == "GP")
-        assert abs(gp2["uv"][1] - (gp["uv"][1] + 30)) < 10 and edited["overlay"]["points"]["CT"] == st["overlay"]["points"]["CT"]
-        # the page shows the edited plan (an acknowledgement of the old one would be refused: withdrawn)
-        pg.wait_for_function(f"S.state.snapshot.plan && S.state.snapshot.plan.digest === '{plan['digest']}' && "
-                             "document.querySelector('[data-step=approach] .state').textContent === 'awaiting ack'",
-                             timeout=30_000)
+def _edit_and_run(pg, server, sid, first, st, errors):
+    """Drag GP inside the flap (refused), then along its border (edited); acknowledge by key."""
+    gp = next(q for q in st["overlay"]["primitives"] if q["id"] == "GP")
+    assert gp["edit"] == "GP_px"
+    pg.wait_for_function("document.querySelector('#cam-hint').textContent.includes('drag GP')", timeout=10_000)
 
-        # the key acknowledges the plan on screen: the edited one
-        pg.keyboard.down("Space")
-        pg.wait_for_function("document.querySelector('[data-step=approach] .state').textContent !== 'awaiting ack'",
-                             timeout=30_000)
-        pg.keyboard.up("Space")
-        wait_banner(pg, "hold", 120_000)                               # approach done: retract awaits
-        pg.keyboard.press("Escape")
-        wait_banner(pg, "emergency", 30_000)
-        for _ in range(200):
-            s = get_json(f"{server}/api/v1/sessions/{sid}")
-            if s["status"] == "ended":
-                break
-            time.sleep(0.1)
-        assert [a["digest"] for a in s["acknowledgements"]] == [plan["digest"]]
-        events = get_json(f"{server}/api/v1/sessions/{sid}/events?kind=plan&kind=plan_edited&kind=edit_refused")["data"]
-        kinds = [e["kind"] for e in events]
-        assert kinds.count("plan") == 2 and kinds.count("plan_edited") == 1 and kinds.count("edit_refused") == 1
-        e = next(e for e in events if e["kind"] == "plan_edited")["data"]
-        assert e["from_digest"] == first["digest"] and e["to_digest"] == plan["digest"] and e["source"] == "drag"
-        assert not errors, errors
-        browser.close()
+    # far inside the flap: refused with the reason, the plan stays
+    drag(pg, gp["uv"], [gp["uv"][0] - 60, gp["uv"][1]])
+    pg.wait_for_function("document.body.innerText.includes('edit refused')", timeout=60_000)
+    assert "from the flap's border" in pg.inner_text("body")
+    assert status(server)["snapshot"]["plan"]["digest"] == first["digest"]
+
+    # along the border: re-planned, a new digest awaiting its acknowledgement
+    drag(pg, gp["uv"], [gp["uv"][0] - 6, gp["uv"][1] + 30])
+    for _ in range(600):
+        plan = status(server)["snapshot"]["plan"]
+        if plan and plan["digest"] != first["digest"]:
+            break
+        time.sleep(0.1)
+    assert plan["digest"] != first["digest"], "the drag did not edit the plan"
+    edited = status(server)
+    gp2 = next(q for q in edited["overlay"]["primitives"] if q["id"] == "GP")
+    assert abs(gp2["uv"][1] - (gp["uv"][1] + 30)) < 10 and edited["overlay"]["points"]["CT"] == st["overlay"]["points"]["CT"]
+    # the page shows the edited plan (an acknowledgement of the old one would be refused: withdrawn)
+    pg.wait_for_function(f"S.state.snapshot.plan && S.state.snapshot.plan.digest === '{plan['digest']}' && "
+                         "document.querySelector('[data-step=approach] .state').textContent === 'awaiting ack'",
+                         timeout=30_000)
+
+    # the key acknowledges the plan on screen: the edited one
+    pg.keyboard.down("Space")
+    pg.wait_for_function("document.querySelector('[data-step=approach] .state').textContent !== 'awaiting ack'",
+                         timeout=30_000)
+    pg.keyboard.up("Space")
+    wait_banner(pg, "hold", 120_000)                               # approach done: retract awaits
+    pg.keyboard.press("Escape")
+    wait_banner(pg, "emergency", 30_000)
+    for _ in range(200):
+        s = get_json(f"{server}/api/v1/sessions/{sid}")
+        if s["status"] == "ended":
+            break
+        time.sleep(0.1)
+    assert [a["digest"] for a in s["acknowledgements"]] == [plan["digest"]]
+    events = get_json(f"{server}/api/v1/sessions/{sid}/events?kind=plan&kind=plan_edited&kind=edit_refused")["data"]
+    kinds = [e["kind"] for e in events]
+    assert kinds.count("plan") == 2 and kinds.count("plan_edited") == 1 and kinds.count("edit_refused") == 1
+    e = next(e for e in events if e["kind"] == "plan_edited")["data"]
+    assert e["from_digest"] == first["digest"] and e["to_digest"] == plan["digest"] and e["source"] == "drag"
+    assert not errors, errors
 
 
 def test_a_plan_the_moved_flap_made_stale_is_withdrawn_on_the_page_and_its_ack_refused(server):
@@ -137,6 +145,10 @@ def test_a_plan_the_moved_flap_made_stale_is_withdrawn_on_the_page_and_its_ack_r
         pg.select_option("#scene", SCENE)
         pg.fill("#seed", str(SEED))
         pg.click("#start")
+        pg.wait_for_timeout(300)
+        if pg.is_visible("#ask"):                                      # a session left running: end it
+            pg.click("#ask-yes")
+        pg.wait_for_function("S.state && S.state.snapshot && S.state.snapshot.plan", timeout=180_000)
         wait_banner(pg, "acknowledge", 180_000)
         pg.wait_for_function("S.control.you")
         st = status(server)
