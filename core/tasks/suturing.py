@@ -51,7 +51,7 @@ from typing import Any
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
-from core.geometry.registration import register_base_to_camera, register_needle_to_grasper
+from core.geometry.registration import register_needle_to_grasper
 from core.geometry.se3 import inv_T, make_T, rotation_angle, transform_points
 from core.metrics.suture import measure_suture
 from core.perception.needle_pose import (
@@ -98,6 +98,8 @@ R_FLIP = np.diag([1.0, -1.0, -1.0])
 #: turns the needle about its centre
 T_E_GR_DEFAULT = make_T(np.array([[0.0, 0.0, -1.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0]]), [0.006, 0.0, 0.0])
 CONTROLLERS = ("vision", "kinematic")
+#: the Raven large needle driver's shaft radius (8.4 mm shaft): it can hide its own grasper's markers
+SHAFT_RADIUS = 0.0042
 
 
 def preset_xi(name: Any) -> np.ndarray:
@@ -164,12 +166,12 @@ class SuturingConfig:
     settle: float = 0.05
     jaw_time: float = 0.3
     position_tolerance: float = 0.0006
-    angle_tolerance: float = np.radians(1.0)
+    angle_tolerance: float = np.radians(2.0)
     max_iterations: int = 20
     diverge_factor: float = 1.5
     step_angle: float = np.radians(4.0)
     approach_angle: float = np.radians(15.0)
-    approach_steps: int = 3
+    approach_steps: int = 6
     grasp_standoff: float = 0.008
     park_distance: float = 0.025
     handoff_height: float = 0.012
@@ -177,7 +179,12 @@ class SuturingConfig:
     lift: float = 0.01
     expose_length: float = 0.016
     clear_length: float = 0.005
+    servo_gain: float = 0.6
+    handoff_clearance: float = 0.002
+    refit: bool = True
     bridge: float = 0.35
+    blind_rotation: float = np.radians(60.0)
+    blind_translation: float = 0.015
     tip_frames: int = 3
     controller: str = "vision"
     needle: Needle = CTX
@@ -250,6 +257,79 @@ def interpolate_pose(T0: np.ndarray, T1: np.ndarray, n: int) -> list[np.ndarray]
     return out
 
 
+# ----------------------------------------------------------------------------- registration with joint offsets
+
+class OffsetArm:
+    """A robot's kinematics seen through its encoders: the joints the cables really give are the
+    encoders' q̂ plus constant ``offset`` (the cable model's encoder offset and pretension stretch,
+    estimated by :func:`register_base_and_offsets`). ``fk``/``jacobian``/``ik`` take and return
+    encoder coordinates (what ``servo_jp`` commands); ``clamp`` and the limits stay the robot's."""
+
+    def __init__(self, arm: Any, offset: np.ndarray | None = None) -> None:
+        self.base = arm
+        self.offset = np.zeros(6) if offset is None else np.asarray(offset, dtype=float).copy()
+        self.lower, self.upper, self.side = arm.lower, arm.upper, getattr(arm, "side", "left")
+
+    def fk(self, q: np.ndarray) -> np.ndarray:
+        return self.base.fk(np.asarray(q, dtype=float) + self.offset)
+
+    def jacobian(self, q: np.ndarray) -> np.ndarray:
+        return self.base.jacobian(np.asarray(q, dtype=float) + self.offset)
+
+    def frames(self, q: np.ndarray) -> list[np.ndarray]:
+        return self.base.frames(np.asarray(q, dtype=float) + self.offset)
+
+    def ik(self, T_B_E: np.ndarray, q_ref: np.ndarray | None = None) -> np.ndarray:
+        ref = None if q_ref is None else np.asarray(q_ref, dtype=float) + self.offset
+        return self.base.ik(T_B_E, q_ref=ref) - self.offset
+
+    def clamp(self, q: np.ndarray) -> np.ndarray:
+        return self.base.clamp(q)
+
+
+#: prior widths of the joint registration: the base within a few mm / degrees of the nominal
+#: registration; the positioning joints' offsets small (θ₁, θ₂: 3°), the insertion's and the
+#: cable-driven tool joints' loose (2 cm; 30°) (rad, m on the insertion); the fit's pose noise
+REG_PRIOR = {"base_rad": np.radians(2.0), "base_m": 0.006, "offset": np.array([0.05, 0.05, 0.02, 0.5, 0.5, 0.5]),
+             "meas_m": 2e-4, "meas_rad": np.radians(1.0)}
+
+
+def register_base_and_offsets(arm: Any, Q: np.ndarray, T_C_E: np.ndarray, T_C_B0: np.ndarray,
+                              prior: dict | None = None) -> tuple[np.ndarray, np.ndarray, float, float]:
+    """ᶜT_B and the joints' encoder offsets δq from m paired samples (encoders Q, m×6; markers
+    ᶜT_E, m×4×4) — eq. 4–7 extended: eq. 7's rigid fit alone must absorb a cable-driven wrist's
+    constant joint offsets (≈ 10–15° here) into the base, which then fits the samples only where
+    they were taken (its Θ residual ≈ 20 mm RMS, the base 70–90 mm / 18° off) and turns eq. 13's
+    Jacobian by as much. Here ᶜT_B·FK(q_i + δq) ≈ ᶜT_E,i in position and orientation is solved by
+    nonlinear least squares (scipy), with Gaussian priors of the base about the robot's nominal
+    registration ``T_C_B0`` and of δq about 0 (:data:`REG_PRIOR`). Returns (ᶜT_B, δq, position
+    RMS residual m, angle RMS residual rad)."""
+    from scipy.optimize import least_squares
+
+    pr = {**REG_PRIOR, **(prior or {})}
+    Q, T_C_E = np.asarray(Q, dtype=float), np.asarray(T_C_E, dtype=float)
+    R0, p0 = T_C_B0[:3, :3], T_C_B0[:3, 3]
+
+    def unpack(x):
+        return make_T(Rotation.from_rotvec(x[:3]).as_matrix() @ R0, p0 + x[3:6]), x[6:12]
+
+    def res(x):
+        T_C_B, off = unpack(x)
+        out = []
+        for q, T in zip(Q, T_C_E):
+            P = T_C_B @ arm.fk(q + off)
+            out.append((P[:3, 3] - T[:3, 3]) / pr["meas_m"])
+            out.append(Rotation.from_matrix(P[:3, :3] @ T[:3, :3].T).as_rotvec() / pr["meas_rad"])
+        out += [x[:3] / pr["base_rad"], x[3:6] / pr["base_m"], x[6:12] / pr["offset"]]
+        return np.concatenate(out)
+
+    sol = least_squares(res, np.zeros(12), x_scale=np.r_[[pr["base_rad"]] * 3, [pr["base_m"]] * 3, pr["offset"]])
+    T_C_B, off = unpack(sol.x)
+    r = res(sol.x)[:6 * len(Q)].reshape(-1, 2, 3)
+    return (T_C_B, off, float(np.sqrt(np.mean(np.sum((r[:, 0] * pr["meas_m"]) ** 2, axis=1)))),
+            float(np.sqrt(np.mean(np.sum((r[:, 1] * pr["meas_rad"]) ** 2, axis=1)))))
+
+
 # ----------------------------------------------------------------------------- shared state
 
 @dataclass
@@ -262,6 +342,7 @@ class ArmTrack:
     t_seen: float | None = None
     tip: np.ndarray | None = None
     q_seen: np.ndarray | None = None          # the encoders when the markers were last seen
+    T_C_Gr_seen: np.ndarray | None = None     # the filtered pose at that frame
 
 
 class SutureState:
@@ -270,10 +351,13 @@ class SutureState:
     def __init__(self, rig: Any, arms: tuple[str, str], cfg: SuturingConfig) -> None:
         self.cfg = cfg
         self.arms = arms
-        robots = rig.robots
+        robots = self.robots = rig.robots
         self.T_C_B_nominal = {a: np.asarray(robots[a].T_cam_base_estimate, dtype=float) for a in arms}
         self.T_C_B = dict(self.T_C_B_nominal)
         self.T_E_Gr = {a: _T_E_Gr(robots[a]) for a in arms}
+        self.kin = {a: OffsetArm(robots[a].arm) for a in arms}     # encoder offsets: registered
+        self.samples: dict[str, list] = {a: [] for a in arms}      # (q̂, ᶜT_E) of settled frames, for refits
+        self.refit_at: dict[str, int] = {a: 0 for a in arms}
         self.T_Gr_NC: dict[str, np.ndarray | None] = {a: None for a in arms}
         self.registration_source: dict[str, str] = {}
         self.tracks = {a: ArmTrack() for a in arms}
@@ -286,14 +370,65 @@ class SutureState:
 
     def predicted_T_C_Gr(self, robot: Any, arm: str) -> np.ndarray:
         """ᶜT_Gr by the encoders and the current registration."""
-        return self.T_C_B[arm] @ robot.arm.fk(_q6(robot)) @ self.T_E_Gr[arm]
+        return self.T_C_B[arm] @ self.kin[arm].fk(_q6(robot)) @ self.T_E_Gr[arm]
+
+    def current_T_C_Gr(self, arm: str) -> np.ndarray | None:
+        """ᶜT_Gr now: the last frame that saw the markers (filtered, eq. 15) carried to the encoders'
+        present reading by the registered kinematics, ᶜT_E,seen·FK(q_seen)⁻¹·FK(q̂) — a look-then-move
+        step's motion is known from the encoders, whereas the filter's constant-velocity prediction
+        through an unseen frame extrapolates the velocity between two settled poses (tens of mm).
+        None before the markers were ever seen."""
+        tr = self.tracks[arm]
+        if tr.T_C_Gr_seen is None or tr.q_seen is None:
+            return None
+        q = _q6(self.robots[arm])
+        if float(np.max(np.abs(q - tr.q_seen))) < 1e-9:
+            return tr.T_C_Gr_seen
+        kin, T_E = self.kin[arm], self.T_E_Gr[arm]
+        return tr.T_C_Gr_seen @ inv_T(T_E) @ inv_T(kin.fk(tr.q_seen)) @ kin.fk(q) @ T_E
+
+    def add_sample(self, arm: str, q: np.ndarray, T_C_Gr: np.ndarray) -> None:
+        self.samples[arm].append((np.asarray(q, dtype=float).copy(), T_C_Gr @ inv_T(self.T_E_Gr[arm])))
+
+    def refit(self, arm: str) -> bool:
+        """Re-solve ᶜT_B and the joint offsets (:func:`register_base_and_offsets`) from every settled
+        frame of this arm so far — the registration's ten poses span a few degrees, the motion since
+        (the approach and the stitch) tens, which pins the wrist offsets down — keeping the last
+        frame's pose where it was (the carried estimate starts from it). Done when the markers are
+        lost, before the encoders must carry the pose; False when there is nothing new."""
+        n = len(self.samples[arm])
+        if n < 6 or n == self.refit_at[arm]:
+            return False
+        Q = np.stack([q for q, _ in self.samples[arm]])
+        T = np.stack([t for _, t in self.samples[arm]])
+        T_C_B, off, _, _ = register_base_and_offsets(self.robots[arm].arm, Q, T, self.T_C_B_nominal[arm])
+        self.T_C_B[arm], self.kin[arm] = T_C_B, OffsetArm(self.robots[arm].arm, off)
+        self.refit_at[arm] = n
+        return True
+
+    def within_blind_budget(self, arm: str) -> bool:
+        """Whether the arm moved so little since its markers were last seen (``blind_rotation``,
+        ``blind_translation`` by the registered kinematics) that :meth:`current_T_C_Gr` still holds:
+        the end of the stitch carries the inserting grasper's markers under the tissue surface."""
+        T = self.current_T_C_Gr(arm)
+        tr = self.tracks[arm]
+        if T is None:
+            return False
+        return (rotation_angle(T[:3, :3], tr.T_C_Gr_seen[:3, :3]) <= self.cfg.blind_rotation
+                and float(np.linalg.norm(T[:3, 3] - tr.T_C_Gr_seen[:3, 3])) <= self.cfg.blind_translation)
+
+    def estimate_T_C_Gr(self, arm: str) -> np.ndarray:
+        """:meth:`current_T_C_Gr`, or the registered kinematics when the markers were never seen."""
+        T = self.current_T_C_Gr(arm)
+        return self.predicted_T_C_Gr(self.robots[arm], arm) if T is None else T
 
     def T_C_NC(self) -> np.ndarray | None:
-        """The needle-centre pose from the holding arm's filtered grasper (eq. 8)."""
+        """The needle-centre pose from the holding arm's grasper (eq. 8), as :meth:`current_T_C_Gr`."""
         a = self.holder
-        if a is None or self.T_Gr_NC.get(a) is None or self.tracks[a].T_C_Gr is None:
+        if a is None or self.T_Gr_NC.get(a) is None:
             return None
-        return self.tracks[a].T_C_Gr @ self.T_Gr_NC[a]
+        T = self.current_T_C_Gr(a)
+        return None if T is None else T @ self.T_Gr_NC[a]
 
     def update(self, arm: str, meas: Any, t: float) -> None:
         """Eq. 15 for one arm with this frame's measurement (None: predicted through the gap)."""
@@ -309,6 +444,7 @@ class SutureState:
         if meas is not None:
             tr.t_seen = t
             tr.tip = None if meas.p_C_NT is None else np.asarray(meas.p_C_NT, dtype=float)
+            tr.T_C_Gr_seen, tr.q_seen = pose.T_C_Gr, _q6(self.robots[arm])
 
     def reset_filter(self, arm: str) -> None:
         self.tracks[arm] = ArmTrack()
@@ -343,6 +479,7 @@ class Waypoint:
     goals: tuple[Goal, ...]
     record: bool = False                 # sample the needle's trajectory here
     holder_after: str | None = None      # the grasp sensor must say this after the jaws moved
+    grasped_by: str | None = None        # … or name this arm among the holders (a grasp before the other lets go)
 
 
 class SutureFault(Exception):
@@ -485,6 +622,10 @@ class ServoExecutor:
                                               f"not {wp.holder_after}")
                 if wp.holder_after is not None:
                     self.S.holder = wp.holder_after
+            holders = getattr(ctx.rig, "needle_holders", None)
+            if wp.grasped_by is not None and callable(holders) and wp.grasped_by not in holders():
+                raise SutureFault("slip", f"'{self.label}': {wp.grasped_by}'s jaws closed but did not take the needle "
+                                          "(the grasp sensor); the other arm keeps it")
             self.phase = "next"
         if self.phase == "next":
             self.i += 1
@@ -506,12 +647,16 @@ class ServoExecutor:
             # eq. 13 from a fresh measurement; a stale one (the arm moved unseen) → the registered kinematics
             # (or older, when the arm has not moved since: e.g. its jaws opened, which hides the markers)
             still = tr.q_seen is not None and float(np.max(np.abs(q_hat - tr.q_seen))) < 1e-4
-            fresh = tr.T_C_Gr is not None and tr.t_seen is not None and (ctx.t - tr.t_seen <= self.cfg.bridge or still)
+            fresh = tr.T_C_Gr_seen is not None and tr.t_seen is not None and (
+                ctx.t - tr.t_seen <= self.cfg.bridge or still or self.S.within_blind_budget(g.arm))
             vision = self.cfg.controller == "vision" and fresh
             if vision:
                 T_B_C = inv_T(self.S.T_C_B[g.arm])
-                T_des, T_hat = T_B_C @ T @ inv_T(T_E), T_B_C @ tr.T_C_Gr @ inv_T(T_E)
-                q = vision_servo_step(robot.arm, q_hat, T_des, T_hat)   # eq. 11–13
+                T_des, T_hat = T_B_C @ T @ inv_T(T_E), T_B_C @ self.S.current_T_C_Gr(g.arm) @ inv_T(T_E)
+                # eq. 11–13; after the first step at a waypoint the gain is below 1, so the iterations
+                # average the markers' pose noise (≈ 1–4° in orientation at this range) instead of chasing it
+                gain = 1.0 if first else self.cfg.servo_gain
+                q = vision_servo_step(self.S.kin[g.arm], q_hat, T_des, T_hat, gain=gain)
                 # a trust region on Δq*: near the wrist singularity (θ₅ → ±90°) eq. 13's least-squares
                 # step swings the roll by radians; scaled down, the next iteration re-linearises
                 dq = q - q_hat
@@ -519,9 +664,10 @@ class ServoExecutor:
                 if scale < 1.0:
                     q = robot.arm.clamp(q_hat + scale * dq)
             else:
-                T_B_C = inv_T(self.S.T_C_B_nominal[g.arm] if self.cfg.controller == "kinematic" else self.S.T_C_B[g.arm])
+                kin = self.cfg.controller == "kinematic"
+                T_B_C = inv_T(self.S.T_C_B_nominal[g.arm] if kin else self.S.T_C_B[g.arm])
                 try:
-                    q = robot.arm.ik(T_B_C @ T @ inv_T(T_E), q_ref=q_hat)
+                    q = (robot.arm if kin else self.S.kin[g.arm]).ik(T_B_C @ T @ inv_T(T_E), q_ref=q_hat)
                 except ValueError as e:
                     raise SutureFault("workspace", f"'{self.label}': target outside {g.arm}'s workspace ({e})") from None
             self.goal_q[g.arm] = q
@@ -543,8 +689,7 @@ class ServoExecutor:
         return done
 
     def _submit(self, ctx: ExecContext, wp: Waypoint) -> None:
-        predicted = {a: (self.S.tracks[a].T_C_Gr if self.S.tracks[a].T_C_Gr is not None
-                         else self.S.predicted_T_C_Gr(ctx.robots[a], a)) for a in self.S.arms}
+        predicted = {a: self.S.estimate_T_C_Gr(a) for a in self.S.arms}
         geometry, holder, t = self.cfg.grasper, self.S.holder, ctx.t
 
         def job(pctx: PerceiveContext):
@@ -558,15 +703,17 @@ class ServoExecutor:
     def _measured(self, ctx: ExecContext, wp: Waypoint, meas: dict, t_frame: float) -> None:
         for a in self.S.arms:
             self.S.update(a, meas.get(a), t_frame)
-            if meas.get(a) is not None:
-                self.S.tracks[a].q_seen = _q6(ctx.robots[a])
+            if meas.get(a) is not None and self.cfg.controller == "vision":
+                self.S.add_sample(a, _q6(ctx.robots[a]), meas[a].T_C_Gr)
         # the arms the vision loop needs now: those servoed at this waypoint and the needle's holder (a
         # transit move of the other arm is commanded from its last pose and need not be in view)
         watched = {g.arm for g in wp.goals if g.T is not None and g.servo} | ({self.S.holder} if self.S.holder else set())
         for a in watched:
             tr = self.S.tracks[a]
+            if meas.get(a) is None and tr.t_seen is not None and self.cfg.refit:
+                self.S.refit(a)                  # the encoders carry it from here: their kinematics at their best
             gap = t_frame - (tr.t_seen if tr.t_seen is not None else -np.inf)
-            if gap > self.cfg.bridge:
+            if gap > self.cfg.bridge and not self.S.within_blind_budget(a):
                 seen = "never seen" if tr.t_seen is None else f"unseen for {gap:.2f} s"
                 raise SutureFault("occlusion", f"'{self.label}': {a}'s grasper markers {seen}, past the Kalman "
                                                f"filter's bridge of {self.cfg.bridge:.2f} s")
@@ -576,7 +723,7 @@ class ServoExecutor:
         err_p, err_r = 0.0, 0.0
         for g in servoed:
             T = self._goal_T(g)
-            e = pose_error(T, self.S.tracks[g.arm].T_C_Gr)
+            e = pose_error(T, self.S.current_T_C_Gr(g.arm))
             err_p, err_r = max(err_p, float(np.linalg.norm(e[:3]))), max(err_r, float(np.linalg.norm(e[3:])))
         if err_p <= self.cfg.position_tolerance and err_r <= self.cfg.angle_tolerance:
             self.S.iterations.append(self.iter)
@@ -847,6 +994,22 @@ def choose_extract_grasp(T_C_NC: np.ndarray, phi_tip: float, phi_exit: float, ca
     return best
 
 
+def height_above_tissue(P_S: np.ndarray, tissue: TissueGeometry) -> np.ndarray:
+    """Signed height (m) of stitch-frame points above the planner's two tissue surfaces (Fig. 3):
+    the entry surface for x_S ≥ 0, the exit surface otherwise (the wound's gap counts as tissue)."""
+    P = np.atleast_2d(np.asarray(P_S, dtype=float))
+    th, half = tissue.theta, tissue.l_io / 2
+    h_in = np.sin(th) * (P[:, 0] - half) + np.cos(th) * P[:, 1]
+    h_out = -np.sin(th) * (P[:, 0] + half) + np.cos(th) * P[:, 1]
+    return np.where(P[:, 0] >= 0, h_in, h_out)
+
+
+def grasper_box(geometry: GrasperGeometry) -> np.ndarray:
+    """The 8 corners of the grasper body (Gr)."""
+    return np.array([[x, y, z] for x in (geometry.body_min[0], geometry.body_max[0])
+                     for y in (geometry.body_min[1], geometry.body_max[1]) for z in (geometry.body_min[2], geometry.body_max[2])])
+
+
 def ik_with_margin(arm: Any, T_B_E: np.ndarray, q_ref: np.ndarray, margin: Any) -> np.ndarray:
     """Closed-form IK (branch nearest ``q_ref``) that also refuses a solution within ``margin`` of a
     joint limit: the vision correction needs room, the true joints differ from the encoders' by
@@ -862,9 +1025,26 @@ def ik_with_margin(arm: Any, T_B_E: np.ndarray, q_ref: np.ndarray, margin: Any) 
     return q
 
 
-def graspers_in_view(T_C_Grs: dict, camera: Any, geometry: GrasperGeometry, margin: float = 20.0) -> bool:
+def shaft_hides(P_C: np.ndarray, shafts: list, camera: Any, right: bool) -> bool:
+    """Whether any of the points ``P_C`` lies behind one of the tool shafts in the image: each shaft
+    a camera-frame segment (end at the wrist, far end, radius), sampled every few mm."""
+    for a_end, b_end, radius in shafts:
+        S = np.linspace(a_end, b_end, 24)
+        uv_s = camera.project(S, right=right)
+        uv_p = camera.project(P_C, right=right)
+        rad_px = camera.fx * radius / S[:, 2] + 3.0
+        for uv, z in zip(uv_p, P_C[:, 2]):
+            d = np.linalg.norm(uv_s - uv, axis=1)
+            if np.any((d < rad_px) & (S[:, 2] < z)):
+                return True
+    return False
+
+
+def graspers_in_view(T_C_Grs: dict, camera: Any, geometry: GrasperGeometry, margin: float = 20.0,
+                     shafts: list | None = None) -> bool:
     """Whether every grasper's four markers project inside both images (``margin`` px in) and no
-    grasper's body covers another's markers in either image (so the vision loop sees them all)."""
+    grasper's body, nor a tool shaft in ``shafts`` (:func:`shaft_hides`), covers a grasper's markers
+    in either image (so the vision loop sees them all)."""
     import cv2
 
     box = np.array([[x, y, z] for x in (geometry.body_min[0], geometry.body_max[0])
@@ -882,35 +1062,55 @@ def graspers_in_view(T_C_Grs: dict, camera: Any, geometry: GrasperGeometry, marg
             for b in T_C_Grs:
                 if a != b and any(cv2.pointPolygonTest(hulls[b], (float(u), float(v)), True) > -3.0 for u, v in marks[a]):
                     return False
+            if shafts and shaft_hides(transform_points(T_C_Grs[a], markers), shafts, camera, right):
+                return False
     return True
 
 
+def shaft_segment(state: SutureState, arm: str, q: np.ndarray, length: float = 0.08) -> tuple:
+    """The tool shaft of ``arm`` at encoder joints ``q`` in the camera (registered kinematics): from
+    the wrist (DH frame 4, the rig's shaft visual ends 5 mm before it) ``length`` back along −z₄."""
+    F = state.T_C_B[arm] @ state.kin[arm].frames(q)[3]
+    return F[:3, 3] - 0.005 * F[:3, 2], F[:3, 3] - length * F[:3, 2], SHAFT_RADIUS
+
+
 def choose_handoff(T_C_NC_home: np.ndarray, T_lift: np.ndarray, p_above: np.ndarray, T_Gr_NCs: dict, carrier: str,
-                   state: SutureState, robots: dict, camera: Any, cfg: SuturingConfig) -> np.ndarray:
+                   state: SutureState, robots: dict, camera: Any, cfg: SuturingConfig,
+                   T_C_S: np.ndarray | None = None, tissue: TissueGeometry | None = None) -> np.ndarray:
     """Where the needle is handed back: candidate poses from the throw's start pose toward ``p_above``
     (above the planned centre) in position, and from the start orientation toward the extracted
     needle's (``T_lift``) in orientation; the first where both graspers are in both views and clear
-    of each other (:func:`graspers_in_view`) and that the ``carrier`` reaches along the way from
-    ``T_lift`` and the other arm at its grasp, joint limits kept continuous."""
+    of each other and of the tool shafts (:func:`graspers_in_view`), both graspers' bodies at their
+    grasps and stand-offs ``handoff_clearance`` above the tissue (``T_C_S``, ``tissue``: the rig's
+    arms pass through the phantom, which then hides their markers), and that the ``carrier``
+    reaches along the way from ``T_lift`` and the other arm at its grasp, joint limits kept continuous."""
     fallback = None
+    box = grasper_box(cfg.grasper)
+    out = make_T(np.eye(3), [cfg.grasp_standoff, 0.0, 0.0])
     sl = Slerp([0.0, 1.0], Rotation.from_matrix(np.stack([T_C_NC_home[:3, :3], T_lift[:3, :3]])))
     for beta in np.linspace(0.0, 1.0, 5):
         R = sl(beta).as_matrix()
         for lam in np.linspace(0.0, 1.0, 5):
             T = make_T(R, (1 - lam) * T_C_NC_home[:3, 3] + lam * np.asarray(p_above, dtype=float))
             Grs = {a: T @ inv_T(X) for a, X in T_Gr_NCs.items()}
+            if T_C_S is not None and tissue is not None:
+                P = np.vstack([transform_points(inv_T(T_C_S) @ G @ D, box) for G in Grs.values() for D in (np.eye(4), out)])
+                if float(np.min(height_above_tissue(P, tissue))) < cfg.handoff_clearance:
+                    continue
+            shafts = []
             try:
                 for a in T_Gr_NCs:
                     q = _q6(robots[a])
                     path = interpolate_pose(T_lift, T, 3) if a == carrier else [T]
                     for P in path:
                         G = P @ inv_T(T_Gr_NCs[a])
-                        q = ik_with_margin(robots[a].arm, inv_T(state.T_C_B[a]) @ G @ inv_T(state.T_E_Gr[a]), q,
+                        q = ik_with_margin(state.kin[a], inv_T(state.T_C_B[a]) @ G @ inv_T(state.T_E_Gr[a]), q,
                                            cfg.limit_margin)
+                    shafts.append(shaft_segment(state, a, q))
             except ValueError:
                 continue
             fallback = T if fallback is None else fallback
-            if graspers_in_view(Grs, camera, cfg.grasper):
+            if graspers_in_view(Grs, camera, cfg.grasper, shafts=shafts):
                 return T
     return T_C_NC_home if fallback is None else fallback
 
@@ -938,8 +1138,19 @@ def make_throw_plan(index: int, preset: str, tis: Any, stitch_index: int, state:
         return list(np.linspace(a, b, m + 1)[1:])
 
     phi_pre = path.phi_entry + cfg.approach_angle
-    enter = [Waypoint(goals=(Goal(arm=ins, T=T, carry=True),)) for T in
-             interpolate_pose(T_C_NC_home, nc(phi_pre), cfg.approach_steps)]
+    # the approach is a transit: its poses are spaced evenly in the joints (through the registered
+    # kinematics) from where the arm is to the pre-entry pose — a Cartesian interpolation can swing
+    # the wrist through its ±90° limit and singularity on the way (the home pose is near it)
+    kin_i = state.kin[ins]
+    T_E_NC = state.T_E_Gr[ins] @ state.T_Gr_NC[ins]
+    q_home = _q6(robots[ins])
+    try:
+        q_pre = ik_with_margin(kin_i, inv_T(state.T_C_B[ins]) @ nc(phi_pre) @ inv_T(T_E_NC), q_home, cfg.limit_margin)
+    except ValueError as e:
+        raise ValueError(f"throw {index}: target outside {ins}'s workspace at step 'enter' (the pre-entry pose): {e}") from None
+    enter = [Waypoint(goals=(Goal(arm=ins, T=state.T_C_B[ins] @ kin_i.fk(q_home + s * (q_pre - q_home)) @ T_E_NC,
+                                  carry=True),)) for s in np.linspace(0.0, 1.0, cfg.approach_steps + 1)[1:-1]]
+    enter.append(Waypoint(goals=(Goal(arm=ins, T=nc(phi_pre), carry=True),)))
     enter += [Waypoint(goals=(Goal(arm=ins, T=nc(f), carry=True),), record=True) for f in arc(phi_pre, path.phi_entry)]
     # stitch past the plan's hand-off angle (l_g out on each side) until ``expose_length`` of needle is
     # out of the exit, for a grasp that leaves the tip in view, while the inserting grasper stays
@@ -960,7 +1171,7 @@ def make_throw_plan(index: int, preset: str, tis: Any, stitch_index: int, state:
     # "staying stationary" (§III-B.2)
     regrasp = [Waypoint(goals=(Goal(arm=ext, T=G2 @ out),)), Waypoint(goals=(Goal(arm=ext, T=G2),)),
                Waypoint(goals=(Goal(arm=ext, T=G2, jaw="open", servo=False),)),
-               Waypoint(goals=(Goal(arm=ext, T=G2, jaw="close", servo=False),)),
+               Waypoint(goals=(Goal(arm=ext, T=G2, jaw="close", servo=False),), grasped_by=ext),
                Waypoint(goals=(Goal(arm=ins, jaw="open"),), holder_after=ext)]
     G1_hand = nc(phi_end) @ inv_T(state.T_Gr_NC[ins])
     phi_out = path.phi_exit - path.arc_angle - cfg.extract_margin
@@ -969,12 +1180,13 @@ def make_throw_plan(index: int, preset: str, tis: Any, stitch_index: int, state:
     lift = make_T(np.eye(3), T_C_S[:3, 1] * cfg.lift) @ nc(phi_out)
     extract.append(Waypoint(goals=(Goal(arm=ext, T=lift, carry=True),)))
     T_hand = choose_handoff(T_C_NC_home, lift, transform_points(T_C_S, path.centre) + cfg.handoff_height * T_C_S[:3, 1],
-                            {ins: state.T_Gr_NC[ins], ext: T_Gr_NC_at(psi, cfg.grasper)}, ext, state, robots, camera, cfg)
+                            {ins: state.T_Gr_NC[ins], ext: T_Gr_NC_at(psi, cfg.grasper)}, ext, state, robots, camera, cfg,
+                            T_C_S=T_C_S, tissue=tissue)
     G1_home = T_hand @ inv_T(state.T_Gr_NC[ins])
     handoff = [Waypoint(goals=(Goal(arm=ext, T=T, carry=True),)) for T in interpolate_pose(lift, T_hand, 3)]
     handoff += [Waypoint(goals=(Goal(arm=ins, T=G1_home @ out),)), Waypoint(goals=(Goal(arm=ins, T=G1_home),)),
                 Waypoint(goals=(Goal(arm=ins, T=G1_home, jaw="open", servo=False),)),
-                Waypoint(goals=(Goal(arm=ins, T=G1_home, jaw="close", servo=False),)),
+                Waypoint(goals=(Goal(arm=ins, T=G1_home, jaw="close", servo=False),), grasped_by=ins),
                 Waypoint(goals=(Goal(arm=ext, jaw="open"),), holder_after=ins)]
     G2_home = T_hand @ inv_T(T_Gr_NC_at(psi, cfg.grasper))
     handoff.append(Waypoint(goals=(Goal(arm=ext, T=G2_home @ out, jaw="close", servo=False),)))
@@ -988,10 +1200,9 @@ def make_throw_plan(index: int, preset: str, tis: Any, stitch_index: int, state:
                 if g.T is None:
                     continue
                 T = g.T @ inv_T(T_Gr_NC_plan[g.arm]) if g.carry else g.T
-                robot = robots[g.arm]
                 T_B_E = inv_T(state.T_C_B[g.arm]) @ T @ inv_T(state.T_E_Gr[g.arm])
                 try:
-                    q_ref[g.arm] = ik_with_margin(robot.arm, T_B_E, q_ref[g.arm], cfg.limit_margin)
+                    q_ref[g.arm] = ik_with_margin(state.kin[g.arm], T_B_E, q_ref[g.arm], cfg.limit_margin)
                 except ValueError as e:
                     raise ValueError(f"throw {index}: target outside {g.arm}'s workspace at step '{step}' "
                                      f"(waypoint {j + 1} of {len(wps)}): {e}") from None
@@ -1218,7 +1429,7 @@ class SuturingGesture:
             meas, frame = yield Perceive(_sample_job(pred, ins, cfg.grasper), f"registration sample {i + 1}: markers")
             for a in S.arms:
                 if meas.get(a) is not None:
-                    Tb[a].append(rig.robots[a].arm.fk(q[a]))
+                    Tb[a].append(q[a])
                     Tc[a].append(meas[a].T_C_Gr @ inv_T(S.T_E_Gr[a]))          # eq. 4
             if meas.get(ins) is not None and meas[ins].p_C_NT is not None:
                 grasps.append(meas[ins].T_C_Gr)
@@ -1229,11 +1440,17 @@ class SuturingGesture:
                 reason = f"registration of {a}: its grasper markers were seen in only {len(Tb[a])} of {len(setup.samples)} poses"
                 yield self._fault("occlusion", reason, "register")
                 return Outcome("failed", reason)
-            R = register_base_to_camera(np.stack(Tb[a]), np.stack(Tc[a]))        # eq. 5–7
-            S.T_C_B[a] = R.T
-            reg[a] = {"samples": len(Tb[a]), "rms_residual_mm": R.rms_residual * 1e3,
-                      "change_from_nominal_mm": float(np.linalg.norm(R.T[:3, 3] - S.T_C_B_nominal[a][:3, 3]) * 1e3),
-                      "change_from_nominal_deg": float(np.degrees(rotation_angle(R.T[:3, :3], S.T_C_B_nominal[a][:3, :3])))}
+            # eq. 5–7 with the joints' encoder offsets (see register_base_and_offsets)
+            T_C_B, off, rp, rr = register_base_and_offsets(rig.robots[a].arm, np.stack(Tb[a]), np.stack(Tc[a]),
+                                                           S.T_C_B_nominal[a])
+            S.T_C_B[a] = T_C_B
+            S.kin[a] = OffsetArm(rig.robots[a].arm, off)
+            S.samples[a] = [(np.asarray(q, dtype=float), T) for q, T in zip(Tb[a], Tc[a])]
+            S.refit_at[a] = len(S.samples[a])
+            reg[a] = {"samples": len(Tb[a]), "rms_residual_mm": rp * 1e3, "rms_residual_deg": float(np.degrees(rr)),
+                      "joint_offsets": np.round(off, 5).tolist(),
+                      "change_from_nominal_mm": float(np.linalg.norm(T_C_B[:3, 3] - S.T_C_B_nominal[a][:3, 3]) * 1e3),
+                      "change_from_nominal_deg": float(np.degrees(rotation_angle(T_C_B[:3, :3], S.T_C_B_nominal[a][:3, :3])))}
         if len(grasps) < 3:
             reason = f"needle-to-grasper registration: the needle tip was seen in only {len(grasps)} poses"
             yield self._fault("occlusion", reason, "register")
@@ -1295,16 +1512,19 @@ class SuturingGesture:
         the arm that held the needle until now and has not moved (its grasper and ᴳʳT_NC)."""
         grasps, tips, via = [], [], []
         for _ in range(self.config.tip_frames):
-            pred = {a: S.predicted_T_C_Gr(rig.robots[a], a) if S.tracks[a].T_C_Gr is None else S.tracks[a].T_C_Gr
-                    for a in S.arms}
+            pred = {a: S.estimate_T_C_Gr(a) for a in S.arms}
             meas, _ = yield Perceive(_sample_job(pred, arm, self.config.grasper), f"{label}: needle tip (eq. 8–10)")
             mm = meas.get(arm)
             if mm is not None and mm.p_C_NT is not None:
                 grasps.append(mm.T_C_Gr)
                 tips.append(mm.p_C_NT)
             mo = meas.get(other) if other is not None else None
+            if other is not None and mo is None and S.within_blind_budget(other):
+                mo = S.current_T_C_Gr(other)        # its markers under the tissue: the encoders' bridge
+            else:
+                mo = None if mo is None else mo.T_C_Gr
             if mm is not None and mo is not None and S.T_Gr_NC.get(other) is not None:
-                via.append(inv_T(mm.T_C_Gr) @ mo.T_C_Gr @ S.T_Gr_NC[other])          # eq. 8
+                via.append(inv_T(mm.T_C_Gr) @ mo @ S.T_Gr_NC[other])          # eq. 8
         g = self.config.grasper
         if grasps:
             S.T_Gr_NC[arm] = register_needle_to_grasper(np.stack(grasps), np.stack(tips), g.d_x, g.d_z).T
