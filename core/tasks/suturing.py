@@ -182,6 +182,7 @@ class SuturingConfig:
     servo_gain: float = 0.6
     handoff_clearance: float = 0.002
     refit: bool = True
+    grasp_wait: float = 1.0
     bridge: float = 0.35
     blind_rotation: float = np.radians(60.0)
     blind_translation: float = 0.015
@@ -624,6 +625,8 @@ class ServoExecutor:
                     self.S.holder = wp.holder_after
             holders = getattr(ctx.rig, "needle_holders", None)
             if wp.grasped_by is not None and callable(holders) and wp.grasped_by not in holders():
+                if ctx.t - self.t_phase + 1e-12 < self.cfg.jaw_time + self.cfg.grasp_wait:
+                    return "running", ""        # the jaws are still closing
                 raise SutureFault("slip", f"'{self.label}': {wp.grasped_by}'s jaws closed but did not take the needle "
                                           "(the grasp sensor); the other arm keeps it")
             self.phase = "next"

@@ -1,9 +1,7 @@
 """The suturing gesture on the pybullet Raven rig (suture-hard): its perception on the rig's own
-render against the simulator's truth, the first plan, and how far the session gets.
-
-The whole throw (needle extracted and handed back) runs on the fake pair in
-tests/unit/test_suturing_gesture.py; on this rig a session gets through the registration and the
-first plan today, and the throw itself does not complete yet (see docs/suturing.md).
+render against the simulator's truth, the registration and first plan, and one whole throw
+(needle through the tissue, extracted and handed back) with its measured needle pose against
+the truth.
 """
 
 from __future__ import annotations
@@ -118,5 +116,57 @@ def test_refused_input_and_stale_ack_move_nothing_on_the_rig():
         for n, x in r.robots.items():
             assert np.allclose(np.asarray(x.measured_jp()), q0[n], atol=1e-6), n
             assert np.allclose(r.truth.q_true(n), t0[n], atol=1e-4), n
+    finally:
+        sup.close()
+
+
+def test_one_whole_throw_on_the_rig_measured_against_the_truth():
+    """One throw on suture-hard (seed 7 000 000, the bench's first trial: deep suture): the session
+    ends ``done`` with the needle out of the tissue and back in the inserting arm (the rig's grasp
+    state); the needle centre the gesture measured (markers → filter → ᴳʳT_NC) along the stitch and
+    the extraction is within the issue's targets of the truth (RMSE ≤ 1.5 mm, the plane's normal
+    ≤ 3°), and the true centre stays near the planned fixed centre."""
+    from core.sim.world import World
+
+    r = World.from_scene("suture-hard", 7_000_000)
+    g = SuturingGesture(seed=7_000_000)
+    sup = Supervisor(gesture=g, rig=r, config=SupervisorConfig(heartbeat_timeout=None, live_frame_period=None))
+    truth: dict = {}
+    try:
+        for _ in range(int(70.0 / r.control_period)):
+            s = sup.snapshot()
+            if s.finished:
+                break
+            if s.input and not s.input["pending"]:
+                sup.submit_input("choice", "deep" if "deep" in s.input["options"] else "1", "test")
+            cur = next((st for st in s.steps if st["id"] == s.current_step), None)
+            if cur and cur["state"] == "awaiting_ack":
+                if cur["kind"] == "acknowledge":
+                    sup.acknowledge(cur["id"], cur["digest"], "test")
+                elif not s.pedal_held:
+                    sup.pedal(True, "test")
+            sup.tick()
+            truth[round(r.time, 6)] = r.truth.T_cam_needle()
+        s = sup.snapshot()
+        assert s.outcome == "done", s.message
+        assert r.needle_holder() == "raven_left" and not r.needle_embedded
+        kinds = [e.kind for e in r.needle_events]
+        assert "puncture" in kinds and "exit" in kinds
+        rows = [x for x in g.state.trajectory if x["phase"] in ("stitch", "extract")]
+        assert len(rows) >= 20
+        e_p, e_a = [], []
+        for x in rows:
+            T = truth[round(x["t"], 6)]
+            e_p.append(np.linalg.norm(x["T_C_NC"][:3, 3] - T[:3, 3]))
+            e_a.append(np.arccos(np.clip(abs(x["T_C_NC"][:3, 2] @ T[:3, 2]), 0.0, 1.0)))
+        rmse_mm, rmse_deg = np.sqrt(np.mean(np.square(e_p))) * 1e3, np.degrees(np.sqrt(np.mean(np.square(e_a))))
+        print(f"measured needle centre vs truth: {rmse_mm:.2f} mm, normal {rmse_deg:.2f}° RMSE over {len(rows)} samples")
+        assert rmse_mm <= 1.5 and rmse_deg <= 3.0
+        plan = sup.plan
+        c = plan.cam(plan.needle_plan.path.centre)
+        stitch_t = [x["t"] for x in rows if x["phase"] == "stitch"]
+        e_c = [np.linalg.norm(truth[round(t, 6)][:3, 3] - c) for t in stitch_t]
+        print(f"true centre vs planned fixed centre (stitch): {np.sqrt(np.mean(np.square(e_c))) * 1e3:.2f} mm RMSE")
+        assert np.sqrt(np.mean(np.square(e_c))) <= 2.5e-3
     finally:
         sup.close()
