@@ -148,7 +148,11 @@ class SuturingConfig:
     keeps ``clear_length`` from the entry; extraction goes ``extract_margin`` past the rear end
     leaving O_a, then lifts ``lift``; the hand-off is where the throw began, or on the way from there
     to ``handoff_height`` above the planned centre where the camera sees both graspers.
-    ``bridge``: how long the filter may carry an arm's pose without its markers (s).
+    ``bridge``: how long the filter may carry an arm's pose without its markers (s); past it, the
+    encoders may carry it while the arm turned ≤ ``blind_rotation`` and moved ≤ ``blind_translation``
+    since (``refit``: the base and joint offsets refitted on every settled frame when the markers are
+    lost). ``servo_gain``: eq. 13's gain after a waypoint's first step. ``grasp_wait``: how long a
+    grasp may take to show in the grasp sensor. ``handoff_clearance``: both graspers above the tissue.
     """
 
     registration_samples: int = 10
