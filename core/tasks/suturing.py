@@ -1171,8 +1171,19 @@ def make_throw_plan(index: int, preset: str, tis: Any, stitch_index: int, state:
     G2 = nc(phi_end) @ inv_T(T_Gr_NC_at(psi, cfg.grasper))
     out = make_T(np.eye(3), [cfg.grasp_standoff, 0.0, 0.0])
     # the extracting arm waits out of the inserting arm's way, ``park_distance`` radially out from its grasp
-    park = G2 @ make_T(np.eye(3), [cfg.park_distance, 0.0, 0.0])
-    enter.insert(0, Waypoint(goals=(Goal(arm=ext, T=park, servo=False),)))
+    # (or less far, where that pose is outside its reach; or where it is, when none is reachable)
+    park = None
+    for f in (1.0, 0.6, 0.3):
+        P = G2 @ make_T(np.eye(3), [f * cfg.park_distance, 0.0, 0.0])
+        try:
+            ik_with_margin(state.kin[ext], inv_T(state.T_C_B[ext]) @ P @ inv_T(state.T_E_Gr[ext]), _q6(robots[ext]),
+                           cfg.limit_margin)
+        except ValueError:
+            continue
+        park = P
+        break
+    if park is not None:
+        enter.insert(0, Waypoint(goals=(Goal(arm=ext, T=park, servo=False),)))
     # a grasp: servo through the pre-grasp to the grasp pose with the jaws closed (the markers on the
     # two jaws form the CAD rectangle only then; the arms touch nothing), then open and close there,
     # "staying stationary" (§III-B.2)
