@@ -30,7 +30,13 @@ function send(msg) {
 }
 function onMessage(m) {
   if (m.type === "welcome") { S.clientId = m.client_id; S.role = m.role; S.control = m.control; renderControl(); }
-  else if (m.type === "state") { S.state = m; S.control = m.control; render(); }
+  else if (m.type === "state") {
+    const wasMine = S.control.you;
+    S.state = m; S.control = m.control;
+    // the state may tell of the hand-over before the control message does: say so either way
+    if (wasMine && !S.control.you && S.control.holder) note("control was taken from this page by another page", "bad");
+    render();
+  }
   else if (m.type === "refused") { if (!(m.for === "estop" && !running())) note(m.reason, "bad"); }  // nothing ran: nothing to stop
   else if (m.type === "control") onControl(m);
   else if (m.type === "event") onEvent(m);

@@ -61,16 +61,23 @@ def test_a_flap_slid_before_the_ack_withdraws_the_plan_and_the_fresh_plan_retrac
         sup.close()
 
 
-def test_a_displaced_thread_withdraws_the_plan_and_the_surgeon_clicks_again():
+def thread_plan_awaiting_ack():
+    """A thread-grasp session on thread-110-curved seed 7 whose surgeon clicked the true tip: the plan
+    awaits its acknowledgement."""
     sup = Supervisor.for_scene("thread-grasp", "thread-110-curved", 7, config=CONFIG)
     w = sup.world
     surgeon = ScriptedSurgeon(reaction=0.3, click=lambda _s: tuple(w.camera_true.project(w.thread_points_cam()[:1])[0]))
+    for _ in range(int(30 / sup.control_period)):
+        if sup.snapshot().phase == "awaiting_ack":
+            break
+        surgeon.act(sup)
+        sup.tick()
+    return sup, surgeon
+
+
+def test_a_displaced_thread_withdraws_the_plan_and_the_surgeon_clicks_again():
+    sup, surgeon = thread_plan_awaiting_ack()
     try:
-        for _ in range(int(30 / sup.control_period)):           # the surgeon clicks; the plan awaits its ack
-            if sup.snapshot().phase == "awaiting_ack":
-                break
-            surgeon.act(sup)
-            sup.tick()
         withdrawn, end, events = withdraw_then_run(sup, (0.004, 0.0), surgeon)
         assert "the thread moved" in withdrawn["reason"]
         assert len(surgeon.answers) == 2, "the surgeon was not asked for the tip again"
@@ -119,15 +126,8 @@ def test_a_retraction_plan_edited_on_the_flap_border_is_replanned_and_the_approa
 
 
 def test_a_thread_grasp_plan_edited_to_20_mm_from_the_tip_grasps_there():
-    sup = Supervisor.for_scene("thread-grasp", "thread-110-curved", 7, config=CONFIG)
-    w = sup.world
-    surgeon = ScriptedSurgeon(reaction=0.3, click=lambda _s: tuple(w.camera_true.project(w.thread_points_cam()[:1])[0]))
+    sup, surgeon = thread_plan_awaiting_ack()
     try:
-        for _ in range(int(30 / sup.control_period)):
-            if sup.snapshot().phase == "awaiting_ack":
-                break
-            surgeon.act(sup)
-            sup.tick()
         first = sup.plan
         assert first.grasp.grasp_distance == pytest.approx(0.025)
         with pytest.raises(ValueError, match="10–40 mm"):                 # the edit's form: refused at once
@@ -138,7 +138,7 @@ def test_a_thread_grasp_plan_edited_to_20_mm_from_the_tip_grasps_there():
         assert edited.digest != first.digest and edited.grasp.grasp_distance == pytest.approx(0.020)
         # the grasp point is 20 mm along the reconstructed thread, and 20 mm from the true tip (E3)
         assert np.linalg.norm(edited.X_g - first.X_g) > 0.003
-        assert w.grasp_point_error(edited.X_g, distance=0.020) < 0.003
+        assert sup.world.grasp_point_error(edited.X_g, distance=0.020) < 0.003
         # dragged on the image back onto the first grasp point: 25 mm from the tip again
         uv = sup.rig.camera.project(first.X_g[None])[0]
         kind, plan = edit(sup, {"grasp_px": uv.tolist()})
