@@ -79,7 +79,8 @@ class FakeRaven:
         return self.cable.command(np.asarray(q, dtype=float))
 
     def hold(self) -> None:
-        pass
+        """The fake arm reaches each command at once: holding only counts (tests read it)."""
+        self.holds = getattr(self, "holds", 0) + 1
 
     def jaw_open(self) -> None:
         self.opening = 0.6
@@ -159,7 +160,7 @@ class FakeRenderer:
         return ni.StereoFrame(left=images[0], right=images[1], camera=cam, t=state.t)
 
     def close(self) -> None:
-        pass
+        self.closed = True
 
 
 def _phantom(camera, rng: np.random.Generator) -> tuple[dict, tuple[np.ndarray, np.ndarray]]:
@@ -301,4 +302,4 @@ class FakeSutureRig:
         return []
 
     def close(self) -> None:
-        pass
+        self.closed = True

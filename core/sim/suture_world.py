@@ -214,8 +214,8 @@ class SutureTruth:
             q = r.arm.ik(T_B_des, q_ref=self.q_true(name))
             h = r.move_jp(q if r.cable is None else r.cable.command_for(q))
             h.wait(5.0)
-        except ValueError:
-            pass       # unreachable exactly: the iterations below get as near as the limits allow
+        except ValueError:     # unreachable exactly: the iterations below get as near as the limits allow
+            self.truth_servo_misses = getattr(self, "truth_servo_misses", 0) + 1
         for _ in range(int(iterations)):
             T_B_hat = inv_T(self.T_cam_base(name)) @ self.T_cam_E(name)
             e = np.linalg.norm(T_B_des[:3, 3] - T_B_hat[:3, 3]), _angle(T_B_des[:3, :3] @ T_B_hat[:3, :3].T)

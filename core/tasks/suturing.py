@@ -1346,10 +1346,11 @@ class SuturingGesture:
             try:
                 q_lift = rig.robots[a].arm.ik(inv_T(S.T_C_B_nominal[a]) @ T_lift @ inv_T(S.T_E_Gr[a]),
                                               q_ref=_q6(rig.robots[a]))
+            except ValueError:                   # no lift within this arm's reach: it registers without one
+                q_lift = None
+            if q_lift is not None:
                 samples.append({a: T_lift})
                 goals.append({a: q_lift})
-            except ValueError:
-                pass
         for i in range(cfg.registration_samples):
             s, q = {}, {}
             for a in S.arms:
