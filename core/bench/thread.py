@@ -23,6 +23,14 @@ Table III) of each of curved / one-crossing / two-crossing × 110 / 190 mm:
   ``trace_plan_ms_median`` (everything but segmentation) is given either way.
 * ``fast_iou`` / ``fast_dice`` / ``fast_recall`` and ``fast_seg_mask_length_error_mm_mean``: the
   fast path's network on the same images, beside the shipped one's.
+* ``dashed_refusals`` (of ``dashed_threads``, ``--dashed``, 40 by default; issue 11 part 5's
+  ≤ 1 in 40): threads at the image's resolution limit, seeds from ``HELD_OUT_SEED_START + 400``
+  (used nowhere else), over all six classes. Two readings: ``dashed_gt_*`` cuts the ground-truth
+  masks into dashes (:func:`core.sim.thread_images.dashed_mask`: gaps of 2–8 px every 10–30 px,
+  independently in each image) and traces them; ``dashed_unet_*`` renders the same scenes grey
+  on grey with a 0.10–0.15 mm thread (1–2 px wide, ``grey=True``) and runs the whole perception
+  on the U-Net's masks. ``dashed_refusals`` is the larger of the two; every refusal's reason is
+  in the details, with the length error of the others.
 
 The report's ``env`` block names the CPU (model, the flags that decide the fast path: AVX2, FMA,
 AVX-512, AVX-512 BF16, AMX, VNNI), torch's CPU capability and threads, and whether bfloat16 runs
@@ -55,6 +63,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--fast-model", default=None,
                         help="the fast path's network (default: models/thread_unet_fast.pt when it ships, else the "
                              "shipped U-Net in the CPU's fastest precision)")
+    parser.add_argument("--dashed", type=int, default=40,
+                        help="threads at the resolution limit, segmented in dashes, for the refusal rate (default 40)")
 
 
 def _scores(pred: np.ndarray, gt: np.ndarray) -> dict[str, float]:
@@ -212,6 +222,8 @@ def run(args) -> int:
                 ratios.append(here["fast"] / here["float32"])
         load.append(os.getloadavg()[0])
 
+    dashed = _dashed_threads(args.dashed, segmenter)
+
     def mean_abs(key, sel=lambda r: True):
         v = [abs(r[key]) for r in rows if key in r and sel(r)]
         return float(np.mean(v)) if v else None
@@ -245,6 +257,7 @@ def run(args) -> int:
         "fast_seg_mask_length_error_mm_mean": mean_abs("fast_seg_error_mm"),
         "threads": len(rows),
         "failures": n_fail,
+        **dashed["summary"],
     }
     details = {
         "per_class": per_class,
@@ -266,6 +279,7 @@ def run(args) -> int:
         "seeds": f"{HELD_OUT_SEED_START + SEED_OFFSET}…{HELD_OUT_SEED_START + SEED_OFFSET + args.per_class - 1} per class",
         "click_offset_px": 7.07,
         "missing": missing,
+        "dashed": dashed["rows"],
         "threads": rows,
         "units": "mm, degrees, ms (report units)",
     }
@@ -276,3 +290,42 @@ def run(args) -> int:
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps(out, indent=2, default=float))
     return 0
+
+
+DASHED_SEED_OFFSET = 400
+
+
+def _dashed_threads(n: int, segmenter) -> dict:
+    """The refusal rate on threads segmented in dashes (see the module docstring)."""
+    from core.sim.thread_images import HELD_OUT_SEED_START, dashed_mask, render_thread_sample
+    from core.tools.thread3d import detect_and_plan
+
+    rows = []
+    for i in progress(range(n), desc="dashed threads"):
+        seed = HELD_OUT_SEED_START + DASHED_SEED_OFFSET + i
+        shape, L = CLASSES[i % len(CLASSES)]
+        diameter = 0.0001 + 0.00005 * np.random.default_rng(seed).uniform()
+        row = {"seed": seed, "shape": shape, "length_mm": L * 1e3, "diameter_mm": diameter * 1e3}
+        s = render_thread_sample(seed, shape=shape, length=L, diameter=diameter, grey=segmenter is not None)
+        click = s.tip_left + np.array([5.0, -5.0])
+        readings = {"gt": (dashed_mask(s.mask_left, s.index_left, s.curve, s.camera, rng=seed),
+                           dashed_mask(s.mask_right, s.index_right, s.curve, s.camera, right=True, rng=seed + 1))}
+        if segmenter is not None:
+            readings["unet"] = segmenter.pair(s.left, s.right)
+        for name, masks in readings.items():
+            try:
+                d = detect_and_plan(None, None, s.camera, click, masks=masks, seed=seed)
+                row[f"{name}_error_mm"] = (d.thread.length - s.length) * 1e3
+            except ValueError as e:
+                row[f"{name}_refusal"] = str(e)
+        rows.append(row)
+    summary = {"dashed_threads": n}
+    for name in ("gt", "unet"):
+        if segmenter is None and name == "unet":
+            summary["dashed_unet_refusals"] = None
+            continue
+        err = [abs(r[f"{name}_error_mm"]) for r in rows if f"{name}_error_mm" in r]
+        summary[f"dashed_{name}_refusals"] = sum(1 for r in rows if f"{name}_refusal" in r)
+        summary[f"dashed_{name}_length_error_mm_mean"] = float(np.mean(err)) if err else None
+    summary["dashed_refusals"] = max(v for k, v in summary.items() if k.endswith("_refusals") and v is not None)
+    return {"summary": summary, "rows": rows}
