@@ -959,6 +959,86 @@ def _right_trace(right_mask, left: ThreadTrace, cfg: TraceConfig, lo: float, hi:
     return best
 
 
+def guided_right_trace(right_mask: np.ndarray, left: ThreadTrace, lo: float, hi: float, *, window_px: float = 3.0,
+                       min_matched: float = 0.5, max_gap_px: float = 40.0, smooth: float = 3.0,
+                       reverse: bool = False) -> ThreadTrace:
+    """The right sequence read along the left one (a rectified pair): each left pixel (u, v) is
+    matched to the right mask on row v at the disparity d = u − u_r nearest the one tracked so far
+    (within ``window_px``), and the right sequence is the left one shifted by d(φ) — interpolated
+    over the dashes' gaps, Gaussian-smoothed over ``smooth`` steps. The walk order is the left
+    trace's, so a crossing or a gap that the right image's own walk reads another way (a thread in
+    dashes) cannot change it. The tracking starts at the disparity in [lo, hi] px that most of the
+    left tip's first 60 pixels find on their rows. ``reverse``: the other way round — the left
+    sequence read along a right one (``right_mask`` is then the left image's mask, ``left`` the
+    right sequence, and d = u_l − u is still the disparity).
+
+    Where the thread runs along the rows a row says little about d: such pixels (|dv/ds| < 0.3)
+    neither count nor steer. Refused (ValueError, with where) when fewer than ``min_matched`` of
+    the others find the right mask, or when no match at all is found over ``max_gap_px`` of the
+    left sequence (the right image lost the thread there)."""
+    m = np.asarray(right_mask).astype(bool)
+    if m.ndim != 2 or not m.any():
+        raise ValueError("the right thread mask is empty" if m.ndim == 2 else f"mask must be H×W, got {m.shape}")
+    H, W = m.shape
+    P = left.pixels
+    S = len(P)
+    if S < 2:
+        raise ValueError("the left sequence is too short to guide the right one")
+    tangent = np.gradient(P, axis=0)
+    tangent /= np.maximum(np.linalg.norm(tangent, axis=1, keepdims=True), 1e-9)
+    steer = np.abs(tangent[:, 1]) >= 0.3
+    rows = np.clip(np.round(P[:, 1]).astype(int), 0, H - 1)
+    cols_of = {}
+
+    def candidates(k: int) -> np.ndarray:
+        r = rows[k]
+        if r not in cols_of:
+            cols_of[r] = np.flatnonzero(m[r])
+        return (cols_of[r] - P[k, 0]) if reverse else (P[k, 0] - cols_of[r])   # disparities on that row
+
+    votes = np.concatenate([d[(d >= lo) & (d <= hi)] for d in (candidates(k) for k in range(min(60, S)))] or
+                           [np.zeros(0)])
+    if not len(votes):
+        raise ValueError(f"no right-image thread on the rows of the left tip ({P[0, 0]:.0f}, {P[0, 1]:.0f}) at a "
+                         f"disparity in [{lo:.0f}, {hi:.0f}] px")
+    hist = np.bincount(np.round(votes - lo).astype(int))
+    d_prev = lo + float(np.argmax(np.convolve(hist, np.ones(3), mode="same")))
+    d = np.full(S, np.nan)
+    found = np.zeros(S, bool)
+    for k in range(S):
+        c = candidates(k)
+        near = c[np.abs(c - d_prev) <= window_px]
+        if not len(near):
+            continue
+        found[k] = True
+        if steer[k]:
+            d[k] = float(np.mean(near))
+            d_prev = d[k]
+    matched = found[steer].mean() if steer.any() else float(found.mean())
+    if matched < min_matched:
+        this, other = ("left", "right") if reverse else ("right", "left")
+        raise ValueError(f"the {this} image's thread does not follow the {other} one: {100 * matched:.0f} % of the "
+                         f"{other} pixels find it on their rows (at least {100 * min_matched:.0f} % needed)")
+    step = float(np.median(np.linalg.norm(np.diff(P, axis=0), axis=1))) or 1.0
+    idx = np.flatnonzero(found)
+    gaps = np.diff(np.concatenate([[-1], idx, [S]])) - 1
+    worst = int(np.argmax(gaps))
+    if gaps[worst] * step > max_gap_px:
+        at = P[min(idx[worst - 1] + 1 if worst > 0 else 0, S - 1)]
+        this, other = ("left", "right") if reverse else ("right", "left")
+        raise ValueError(f"the {this} image loses the thread for {gaps[worst] * step:.0f} px from the {other} pixel "
+                         f"({at[0]:.0f}, {at[1]:.0f}) on (at most {max_gap_px:.0f} px bridged)")
+    ok = np.isfinite(d)
+    if ok.sum() < 2:
+        raise ValueError("too few right-image matches across the rows to read the disparity along the thread")
+    dd = np.interp(np.arange(S), np.flatnonzero(ok), d[ok])
+    if smooth > 0:
+        dd = ndimage.gaussian_filter1d(dd, smooth, mode="nearest")
+    pixels = P + np.stack([dd if reverse else -dd, np.zeros(S)], axis=1)
+    return ThreadTrace(pixels=pixels, tip=pixels[0].copy(), junction_indices=left.junction_indices.copy(),
+                       n_gaps=int(np.sum(gaps > 0)))
+
+
 def sequences_agree(S_l: int, S_r: int, max_mismatch: int = 20, max_mismatch_frac: float = 0.04) -> bool:
     """Alg. 1 line 2: |S_l − S_r| within max(max_mismatch, max_mismatch_frac·min(S_l, S_r)) px (the
     bound of :class:`~core.perception.thread3d.SSPConfig`)."""
@@ -982,8 +1062,10 @@ def trace_stereo(left_mask: np.ndarray, right_mask: np.ndarray, click_uv, *, cam
     the other — each image is read again the other ways (:func:`_fallbacks`) and, of the pairs
     that agree, the longest is kept (a wrong turn at a crossing skips a loop: the shorter reading is
     the suspect one) unless it is shorter than 85 % of the first left reading (then both images
-    were cut short: the first pair is returned, and Alg. 1 refuses it); when none agrees, the
-    closest pair (which Alg. 1 then refuses).
+    were cut short: the first pair is returned, and Alg. 1 refuses it). When none agrees and the
+    right image's own walk is the shorter (it lost the thread at a dash or a crossing), or when
+    no right walk starts at all, the right sequence is read along the longest left reading
+    (:func:`guided_right_trace`); failing that, the closest pair (which Alg. 1 then refuses).
     """
     cfg = cfg or TraceConfig()
     if left is None:
@@ -1011,11 +1093,34 @@ def trace_stereo(left_mask: np.ndarray, right_mask: np.ndarray, click_uv, *, cam
             except ValueError:
                 pass
     if not rights:
-        raise first_err
+        guided = _guided(left_mask, right_mask, lefts, [], lo, hi)
+        if guided is None:
+            raise first_err
+        return guided
     pairs = [(not sequences_agree(lt.S, rt.S), -min(lt.S, rt.S) if sequences_agree(lt.S, rt.S) else abs(lt.S - rt.S),
               i, j) for i, lt in enumerate(lefts) for j, rt in enumerate(rights)]
     _, _, i, j = min(pairs)
-    if sequences_agree(lefts[i].S, rights[j].S) and min(lefts[i].S, rights[j].S) < 0.85 * left.S and right is not None:
-        # both other readings cut the thread short of the first left one: no reading to trust
-        return left, right
+    if sequences_agree(lefts[i].S, rights[j].S) and min(lefts[i].S, rights[j].S) >= 0.85 * left.S:
+        return lefts[i], rights[j]
+    # no two readings agree, or only readings that cut the thread short of the first left one: one
+    # image's own walk lost the thread (at a dash or a crossing; a wrong turn skips a loop, so the
+    # shorter walk is the suspect), so that image is read along the other's longest reading
+    guided = _guided(left_mask, right_mask, lefts, rights, lo, hi)
+    if guided is not None:
+        return guided
+    if sequences_agree(lefts[i].S, rights[j].S) and right is not None:
+        return left, right               # no reading to trust: the first pair, which Alg. 1 refuses
     return lefts[i], rights[j]
+
+
+def _guided(left_mask, right_mask, lefts: list[ThreadTrace], rights: list[ThreadTrace], lo: float, hi: float
+            ) -> tuple[ThreadTrace, ThreadTrace] | None:
+    """The longest reading of either image with the other image read along it (:func:`guided_right_trace`)."""
+    lt = max(lefts, key=lambda t: t.S)
+    rt = max(rights, key=lambda t: t.S) if rights else None
+    try:
+        if rt is not None and rt.S > lt.S + 20:
+            return guided_right_trace(left_mask, rt, lo, hi, reverse=True), rt
+        return lt, guided_right_trace(right_mask, lt, lo, hi)
+    except ValueError:
+        return None

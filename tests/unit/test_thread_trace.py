@@ -308,3 +308,54 @@ def test_a_crossing_split_into_two_bends_one_closing_the_loop_is_walked_through(
     idx, dist = _follow(trace.pixels, truth)
     assert abs(trace.length_px - arc[-1]) < 0.03 * arc[-1]
     assert idx[-1] >= len(truth) - 40 and np.median(dist) < 0.6
+
+
+def _cut_crossing(P, right: bool, radius: float) -> np.ndarray:
+    """The thread's mask in one image with a disc of ``radius`` px erased at its crossing."""
+    truth = CAMERA.project(P, right=right)
+    _, _, i, _ = _crossing(P)
+    mask = draw_mask(P, synth_curve(1, "one_crossing", 0.11)[1], right=right)
+    yy, xx = np.mgrid[0:mask.shape[0], 0:mask.shape[1]]
+    mask[(xx - truth[i, 0]) ** 2 + (yy - truth[i, 1]) ** 2 <= radius**2] = False
+    return mask
+
+
+def test_the_right_image_is_read_along_the_left_where_its_own_walk_loses_the_crossing():
+    """A crossing the right image's mask lost (a 12 px hole: no junction, two loose ends facing
+    four ways) while the left's is whole: the right's own walk cannot pass it, so the right
+    sequence is read along the left one on the same rows (``guided_right_trace``) — the whole
+    thread, sub-pixel on its true projection, tip first."""
+    from core.perception.thread_trace import guided_right_trace
+
+    P, thick, _ = synth_curve(1, "one_crossing", 0.11)
+    ml, mr = draw_mask(P, thick), _cut_crossing(P, True, 12.0)
+    click = CAMERA.project(P[:1])[0] + np.array([6.0, -6.0])
+    left, right = trace_stereo(ml, mr, click, camera=CAMERA)
+    truth = CAMERA.project(P, right=True)
+    true_len = np.linalg.norm(np.diff(truth, axis=0), axis=1).sum()
+    idx, dist = _follow(right.pixels, truth)
+    assert idx[-1] >= len(truth) - 40 and np.all(np.diff(idx) >= 0)
+    assert abs(right.length_px - true_len) < 0.03 * true_len
+    assert np.median(dist) < 0.7
+    assert np.linalg.norm(right.pixels[0] - truth[0]) < 2.0
+    # read along the left one: the same rows, point for point
+    g = guided_right_trace(mr, left, 0.0, 200.0)
+    assert g.S == left.S and np.allclose(g.pixels[:, 1], left.pixels[:, 1])
+
+
+def test_a_right_image_that_lost_a_stretch_of_the_thread_is_refused_with_where():
+    """Read along the left sequence, a right mask missing 120 px of the thread is refused, and the
+    reason names the stretch, rather than bridging it with a guess."""
+    from core.perception.thread_trace import guided_right_trace
+
+    P, thick, _ = synth_curve(0, "curved", 0.11)
+    ml = draw_mask(P, thick)
+    left = trace_thread(ml, CAMERA.project(P[:1])[0])
+    mr = draw_mask(P, thick, right=True)
+    truth = CAMERA.project(P, right=True)
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(truth, axis=0), axis=1))])
+    lost = (arc > 150) & (arc < 270)
+    hole = draw_mask(P[lost], thick + 0.0004, right=True)
+    with pytest.raises(ValueError, match=r"right image loses the thread for \d+ px from the left pixel"):
+        guided_right_trace(mr & ~hole, left, 0.0, 200.0)
+    assert guided_right_trace(mr, left, 0.0, 200.0).S == left.S
