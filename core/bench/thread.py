@@ -295,14 +295,16 @@ def run(args) -> int:
 DASHED_SEED_OFFSET = 400
 
 
-def _dashed_threads(n: int, segmenter) -> dict:
-    """The refusal rate on threads segmented in dashes (see the module docstring)."""
+def _dashed_threads(n: int, segmenter, start: int | None = None) -> dict:
+    """The refusal rate on threads segmented in dashes (see the module docstring); seeds from
+    ``start`` (default ``HELD_OUT_SEED_START + DASHED_SEED_OFFSET``)."""
     from core.sim.thread_images import HELD_OUT_SEED_START, dashed_mask, render_thread_sample
     from core.tools.thread3d import detect_and_plan
 
+    start = HELD_OUT_SEED_START + DASHED_SEED_OFFSET if start is None else int(start)
     rows = []
     for i in progress(range(n), desc="dashed threads"):
-        seed = HELD_OUT_SEED_START + DASHED_SEED_OFFSET + i
+        seed = start + i
         shape, L = CLASSES[i % len(CLASSES)]
         diameter = 0.0001 + 0.00005 * np.random.default_rng(seed).uniform()
         row = {"seed": seed, "shape": shape, "length_mm": L * 1e3, "diameter_mm": diameter * 1e3}
