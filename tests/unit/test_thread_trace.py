@@ -359,3 +359,18 @@ def test_a_right_image_that_lost_a_stretch_of_the_thread_is_refused_with_where()
     with pytest.raises(ValueError, match=r"right image loses the thread for \d+ px from the left pixel"):
         guided_right_trace(mr & ~hole, left, 0.0, 200.0)
     assert guided_right_trace(mr, left, 0.0, 200.0).S == left.S
+
+
+def test_bench_dashed_reading_traces_rendered_threads_cut_into_dashes_and_counts_refusals():
+    """``assent bench thread --dashed``'s ground-truth reading on five rendered development threads
+    (seeds 4 000 000…004; the last, two crossings, had its right walk lose a crossing before the
+    right image was read along the left): none refused, each length within 2 mm of the truth (0.8 mm mean);
+    without a segmenter the U-Net reading is reported as not measured."""
+    from core.bench.thread import _dashed_threads
+
+    out = _dashed_threads(5, None, start=4_000_000)
+    s = out["summary"]
+    assert s["dashed_threads"] == 5 and s["dashed_gt_refusals"] == 0 and s["dashed_unet_refusals"] is None
+    assert out["rows"][4]["shape"] == "two_crossings"
+    err = [abs(r["gt_error_mm"]) for r in out["rows"]]
+    assert max(err) < 2.0 and sum(err) / len(err) < 1.0
