@@ -25,12 +25,13 @@ Table III) of each of curved / one-crossing / two-crossing × 110 / 190 mm:
   fast path's network on the same images, beside the shipped one's.
 * ``dashed_refusals`` (of ``dashed_threads``, ``--dashed``, 40 by default; issue 11 part 5's
   ≤ 1 in 40): threads at the image's resolution limit, seeds from ``HELD_OUT_SEED_START + 400``
-  (used nowhere else), over all six classes. Two readings: ``dashed_gt_*`` cuts the ground-truth
-  masks into dashes (:func:`core.sim.thread_images.dashed_mask`: gaps of 2–8 px every 10–30 px,
-  independently in each image) and traces them; ``dashed_unet_*`` renders the same scenes grey
-  on grey with a 0.10–0.15 mm thread (1–2 px wide, ``grey=True``) and runs the whole perception
-  on the U-Net's masks. ``dashed_refusals`` is the larger of the two; every refusal's reason is
-  in the details, with the length error of the others.
+  (used nowhere else; ``--dashed-seed`` for another held-out range), over all six classes. Two
+  readings: ``dashed_gt_*`` cuts the ground-truth masks into dashes
+  (:func:`core.sim.thread_images.dashed_mask`: gaps of 2–8 px every 10–30 px, independently in
+  each image) and traces them; ``dashed_unet_*`` renders the same scenes grey on grey with a
+  0.10–0.15 mm thread (1–2 px wide, ``grey=True``) and runs the whole perception on the U-Net's
+  masks. ``dashed_refusals`` is the larger of the two; every refusal's reason is in the details,
+  with the length error of the others.
 
 The report's ``env`` block names the CPU (model, the flags that decide the fast path: AVX2, FMA,
 AVX-512, AVX-512 BF16, AMX, VNNI), torch's CPU capability and threads, and whether bfloat16 runs
@@ -65,6 +66,8 @@ def add_arguments(parser) -> None:
                              "shipped U-Net in the CPU's fastest precision)")
     parser.add_argument("--dashed", type=int, default=40,
                         help="threads at the resolution limit, segmented in dashes, for the refusal rate (default 40)")
+    parser.add_argument("--dashed-seed", type=int, default=None,
+                        help="first seed of those threads (default HELD_OUT_SEED_START + 400; must be held out)")
 
 
 def _scores(pred: np.ndarray, gt: np.ndarray) -> dict[str, float]:
@@ -222,7 +225,9 @@ def run(args) -> int:
                 ratios.append(here["fast"] / here["float32"])
         load.append(os.getloadavg()[0])
 
-    dashed = _dashed_threads(args.dashed, segmenter)
+    if args.dashed_seed is not None and args.dashed_seed < HELD_OUT_SEED_START:
+        raise ValueError(f"--dashed-seed must be ≥ {HELD_OUT_SEED_START}: lower seeds are training data")
+    dashed = _dashed_threads(args.dashed, segmenter, args.dashed_seed)
 
     def mean_abs(key, sel=lambda r: True):
         v = [abs(r[key]) for r in rows if key in r and sel(r)]

@@ -961,10 +961,12 @@ def _right_trace(right_mask, left: ThreadTrace, cfg: TraceConfig, lo: float, hi:
 
 def guided_right_trace(right_mask: np.ndarray, left: ThreadTrace, lo: float, hi: float, *, window_px: float = 3.0,
                        min_matched: float = 0.5, max_gap_px: float = 40.0, smooth: float = 3.0,
-                       reverse: bool = False) -> ThreadTrace:
+                       follow: float = 0.2, reverse: bool = False) -> ThreadTrace:
     """The right sequence read along the left one (a rectified pair): each left pixel (u, v) is
     matched to the right mask on row v at the disparity d = u − u_r nearest the one tracked so far
-    (within ``window_px``), and the right sequence is the left one shifted by d(φ) — interpolated
+    (within ``window_px``; the tracked d follows each match by ``follow`` of the difference, so
+    that a stray strand in the window for a few rows cannot carry it off — the disparity of a thread
+    lying on tissue changes slowly along it), and the right sequence is the left one shifted by d(φ) — interpolated
     over the dashes' gaps, Gaussian-smoothed over ``smooth`` steps. The walk order is the left
     trace's, so a crossing or a gap that the right image's own walk reads another way (a thread in
     dashes) cannot change it. The tracking starts at the disparity in [lo, hi] px that most of the
@@ -1013,7 +1015,7 @@ def guided_right_trace(right_mask: np.ndarray, left: ThreadTrace, lo: float, hi:
         found[k] = True
         if steer[k]:
             d[k] = float(np.mean(near))
-            d_prev = d[k]
+            d_prev += follow * (d[k] - d_prev)     # low-pass: a stray strand in the window for a few rows cannot carry it off
     matched = found[steer].mean() if steer.any() else float(found.mean())
     if matched < min_matched:
         this, other = ("left", "right") if reverse else ("right", "left")
