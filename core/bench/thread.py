@@ -123,6 +123,8 @@ def run(args) -> int:
     from core.sim.thread_images import HELD_OUT_SEED_START, render_thread_sample
     from core.tools.thread3d import detect_and_plan
 
+    if args.dashed_seed is not None and args.dashed_seed < HELD_OUT_SEED_START:
+        raise ValueError(f"--dashed-seed must be ≥ {HELD_OUT_SEED_START}: lower seeds are training data")
     torch.set_num_threads(2)
     segmenter, fast, plain, missing = None, None, None, []
     from core.perception.thread_seg import DEFAULT_MODEL, FAST_MODEL, load_fast_segmenter, load_thread_segmenter
@@ -225,8 +227,6 @@ def run(args) -> int:
                 ratios.append(here["fast"] / here["float32"])
         load.append(os.getloadavg()[0])
 
-    if args.dashed_seed is not None and args.dashed_seed < HELD_OUT_SEED_START:
-        raise ValueError(f"--dashed-seed must be ≥ {HELD_OUT_SEED_START}: lower seeds are training data")
     dashed = _dashed_threads(args.dashed, segmenter, args.dashed_seed)
 
     def mean_abs(key, sel=lambda r: True):
