@@ -15,8 +15,12 @@ The pipeline of :func:`detect_flap`:
    above the plane fitted to the rest of the background's disparity
    (:func:`core.perception.background.background_plane`) must reach ``min_relief`` (issue 16:
    the U-Net alone answered "flap" on a third of flap-free views, mostly a tilted background nearer
-   the camera on one side); when none is left the answer is :class:`NothingDetected`
-   ("no tissue flap detected", with what was dropped and why).
+   the camera on one side). Where the caller knows where its instruments are (their silhouettes
+   predicted from kinematics, registration and camera model), those pixels, grown by
+   ``instrument_margin``, count neither for a region's area, nor its relief, nor the background
+   plane: the U-Net's "flap" on an instrument stands far out of the background, and an instrument
+   left in the background tilts the plane. When no region is left the answer is
+   :class:`NothingDetected` ("no tissue flap detected", with what was dropped and why).
 
 The figures returned for planning are the median disparities (px) and depths Z = f·b/d (m)
 over the flap and over the rest of the image (background), on valid disparities only.
@@ -89,7 +93,9 @@ class FlapModel:
     """The flap U-Net with what its pipeline needs: input size (w, h), stereo settings, threshold.
 
     ``min_area`` is the smallest flap region kept, as a fraction of the image; ``min_relief`` (m)
-    the least median height above the background a region needs (0: no relief rule).
+    the least median height above the background a region needs (0: no relief rule);
+    ``instrument_margin`` (px) how far the instruments' predicted silhouettes are grown before
+    those pixels are set aside (:meth:`regions`).
     """
 
     net: UNet
@@ -98,6 +104,7 @@ class FlapModel:
     threshold: float = PAPER_THRESHOLD
     min_area: float = 0.005
     min_relief: float = 0.0
+    instrument_margin: float = 0.0
     metadata: dict | None = None
 
     def __post_init__(self) -> None:
@@ -107,14 +114,16 @@ class FlapModel:
             raise ValueError(f"input size {w}×{h} must be a multiple of {m} for this U-Net")
         if not (0.0 < self.threshold < 1.0):
             raise ValueError(f"threshold must be in (0, 1), got {self.threshold}")
-        if not (0.0 <= self.min_area < 1.0 and self.min_relief >= 0.0):
-            raise ValueError(f"min_area must be in [0, 1) and min_relief ≥ 0 m, got {self.min_area}, {self.min_relief}")
+        if not (0.0 <= self.min_area < 1.0 and self.min_relief >= 0.0 and self.instrument_margin >= 0.0):
+            raise ValueError(f"min_area must be in [0, 1), min_relief ≥ 0 m and instrument_margin ≥ 0 px, got "
+                             f"{self.min_area}, {self.min_relief}, {self.instrument_margin}")
 
     @classmethod
     def load(cls, path: str | Path = DEFAULT_MODEL_PATH, *, threshold: float | None = None,
-             min_area: float | None = None, min_relief: float | None = None) -> FlapModel:
+             min_area: float | None = None, min_relief: float | None = None,
+             instrument_margin: float | None = None) -> FlapModel:
         """Read weights written by ``assent train flap`` (``save_unet`` with the pipeline in metadata);
-        ``threshold``, ``min_area``, ``min_relief`` override the metadata's."""
+        ``threshold``, ``min_area``, ``min_relief``, ``instrument_margin`` override the metadata's."""
         path = Path(path)
         if not path.is_file():
             raise ValueError(f"flap model not found: {path}")
@@ -125,7 +134,9 @@ class FlapModel:
         return cls(net=net, input_size=tuple(meta["input_size"]), stereo=stereo,
                    threshold=meta.get("threshold", PAPER_THRESHOLD) if threshold is None else threshold,
                    min_area=meta.get("min_area", 0.005) if min_area is None else min_area,
-                   min_relief=meta.get("min_relief", 0.0) if min_relief is None else min_relief, metadata=meta)
+                   min_relief=meta.get("min_relief", 0.0) if min_relief is None else min_relief,
+                   instrument_margin=(meta.get("instrument_margin_px", 0.0) if instrument_margin is None
+                                      else instrument_margin), metadata=meta)
 
     def predict(self, depth_map: np.ndarray) -> np.ndarray:
         """Per-pixel flap likelihood (H×W float32 in [0, 1]) at the DM's own resolution."""
@@ -135,26 +146,57 @@ class FlapModel:
         return np.clip(cv2.resize(p, (w, h), interpolation=cv2.INTER_LINEAR), 0.0, 1.0)
 
     def segment(self, probability: np.ndarray, disparity: np.ndarray | None = None,
-                focal_baseline: float | None = None) -> np.ndarray:
+                focal_baseline: float | None = None, instruments: np.ndarray | None = None) -> np.ndarray:
         """Binarise at the threshold, drop regions smaller than ``min_area`` and — with the
         ``disparity`` (px) and f·b (px·m) — those standing less than ``min_relief`` out of the
-        background (H×W bool). See :meth:`regions` for the reasons."""
-        return self.regions(probability, disparity, focal_baseline)[0]
+        background (H×W bool). See :meth:`regions` for the reasons and ``instruments``."""
+        return self.regions(probability, disparity, focal_baseline, instruments)[0]
+
+    def instrument_zone(self, instruments: np.ndarray | None, shape: tuple[int, int]) -> np.ndarray:
+        """The instruments' predicted silhouettes (H×W bool, or None: none) grown by
+        ``instrument_margin`` pixels (the registration's error): pixels that are neither flap nor
+        background to the area and relief tests."""
+        if instruments is None:
+            return np.zeros(shape, dtype=bool)
+        zone = np.asarray(instruments, dtype=bool)
+        if zone.shape != tuple(shape):
+            raise ValueError(f"instruments mask {zone.shape} and likelihood {tuple(shape)} differ in shape")
+        r = int(round(self.instrument_margin))
+        if r > 0 and zone.any():
+            k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+            zone = cv2.dilate(zone.astype(np.uint8), k).astype(bool)
+        return zone
 
     def regions(self, probability: np.ndarray, disparity: np.ndarray | None = None,
-                focal_baseline: float | None = None) -> tuple[np.ndarray, tuple[dict, ...]]:
-        """(mask, dropped): :meth:`segment`'s mask and the candidate regions it set aside."""
+                focal_baseline: float | None = None,
+                instruments: np.ndarray | None = None) -> tuple[np.ndarray, tuple[dict, ...]]:
+        """(mask, dropped): :meth:`segment`'s mask and the candidate regions it set aside.
+
+        ``instruments``: where the instruments are predicted in the image (H×W bool, from each arm's
+        kinematics, registration and the camera model: ``core.planning.retraction_arms.instruments_in_view``).
+        Grown by ``instrument_margin`` (:meth:`instrument_zone`), those pixels count neither for a
+        region's area nor for its relief, nor for the background plane: the U-Net's "flap" on the
+        instrument (it stands out of the background too) is not a flap. A kept region's mask is the
+        U-Net's, whole."""
         mask = (probability >= self.threshold).astype(np.uint8)
+        zone = self.instrument_zone(instruments, mask.shape)
         n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
         keep = np.zeros(n, dtype=bool)
         areas = stats[:, cv2.CC_STAT_AREA] / mask.size
-        keep[1:] = areas[1:] >= self.min_area
-        dropped = [{"area": float(areas[i]), "relief_m": None, "why": f"smaller than {self.min_area:.1%} of the image"}
+        if zone.any():
+            outside = np.bincount(labels[~zone], minlength=n) / mask.size
+        else:
+            outside = areas
+        keep[1:] = outside[1:] >= self.min_area
+        dropped = [{"area": float(areas[i]), "relief_m": None,
+                    "why": (f"smaller than {self.min_area:.1%} of the image" if areas[i] < self.min_area else
+                            f"the instrument: {outside[i]:.1%} of the image outside its predicted silhouette, "
+                            f"less than {self.min_area:.1%}")}
                    for i in range(1, n) if not keep[i] and areas[i] >= 0.001]
         if self.min_relief > 0 and disparity is not None and focal_baseline is not None and keep.any():
             candidates = keep[labels]
             for i in np.nonzero(keep)[0]:
-                h = region_relief(disparity, labels == i, ~candidates, focal_baseline)
+                h = region_relief(disparity, (labels == i) & ~zone, ~candidates & ~zone, focal_baseline)
                 if h is None or h < self.min_relief:
                     keep[i] = False
                     dropped.append({"area": float(areas[i]), "relief_m": h,
@@ -196,10 +238,13 @@ def flap_depths(mask: np.ndarray, disparity: np.ndarray, camera) -> tuple[float,
     return d_flap, d_bg, fb / d_flap, fb / d_bg
 
 
-def detect_flap(frame: StereoFrame, model: FlapModel) -> FlapDetection | NothingDetected:
+def detect_flap(frame: StereoFrame, model: FlapModel,
+                instruments: np.ndarray | None = None) -> FlapDetection | NothingDetected:
     """Paper 003 §II-A: find the tissue flap in the left image of a rectified stereo frame.
 
-    Reads only the images and the camera model (never the simulator's ground truth).
+    Reads only the images and the camera model (never the simulator's ground truth);
+    ``instruments``: the instruments' predicted silhouettes in the left image (H×W bool, see
+    :meth:`FlapModel.regions`), from the robots' kinematics and registrations.
     """
     if not isinstance(frame, StereoFrame):
         raise ValueError(f"detect_flap needs a StereoFrame, got {type(frame).__name__}")
@@ -208,7 +253,7 @@ def detect_flap(frame: StereoFrame, model: FlapModel) -> FlapDetection | Nothing
     disparity = compute_disparity(frame.left, frame.right, frame.camera, model.stereo)
     dm = colour_depth_map(disparity, frame.camera, model.stereo)
     probability = model.predict(dm)
-    mask, dropped = model.regions(probability, disparity, frame.camera.fx * frame.camera.baseline)
+    mask, dropped = model.regions(probability, disparity, frame.camera.fx * frame.camera.baseline, instruments)
     if not mask.any():
         return NothingDetected(probability=probability, disparity=disparity, depth_map=dm,
                                threshold=model.threshold, dropped=dropped)

@@ -310,6 +310,18 @@ def tool_silhouette(camera: StereoCameraModel, T_cam_base: np.ndarray, q: np.nda
     return mask.astype(bool)
 
 
+def instruments_in_view(arms, camera: StereoCameraModel, jaw: float = OPEN_JAW) -> np.ndarray:
+    """Where the arms' instruments are in the left image now (H×W bool): the union of each arm's
+    :func:`tool_silhouette` at its measured joints ``arm.q`` through its registration
+    ``arm.T_cam_base`` — the prediction the arm choice makes, at the present pose; the jaws drawn
+    ``jaw`` open (the widest the retraction opens them). What the flap detector sets aside
+    (:meth:`core.perception.flap.FlapModel.regions`)."""
+    mask = np.zeros((camera.height, camera.width), dtype=bool)
+    for arm in arms:
+        mask |= tool_silhouette(camera, arm.T_cam_base, arm.q, jaw)
+    return mask
+
+
 def predicted_flap_after(flap_mask: np.ndarray, GP: np.ndarray, final_px: np.ndarray) -> np.ndarray:
     """First-order flap at the end of the retraction: the mask translated by ``final_px − GP`` (its
     edge carried to where the tool stops), what leaves the image gone (H×W bool)."""
@@ -413,5 +425,5 @@ def choose_arm(arms: list[ArmModel] | tuple[ArmModel, ...], plan, camera: Stereo
 
 
 __all__ = ["ArmModel", "ArmPrediction", "ArmChoice", "ToolGoals", "tool_goals", "straight_wrist", "pitch_roll",
-           "reachable_alignment", "instrument_parts", "tool_silhouette", "predicted_flap_after", "predict_arm",
-           "choose_arm", "OPEN_JAW"]
+           "reachable_alignment", "instrument_parts", "tool_silhouette", "instruments_in_view", "predicted_flap_after",
+           "predict_arm", "choose_arm", "OPEN_JAW"]

@@ -549,6 +549,19 @@ class SimJaw:
                                      forces=[0.1, 0.1], positionGains=[0.8, 0.8], physicsClientId=c)
 
 
+def handeye_error(seed: int, stream: int | None = None, deg: float = 0.5,
+                  mm: tuple[float, float] = (1.0, 2.0)) -> np.ndarray:
+    """The seeded hand-eye calibration error Δ of a simulated PSM (4×4, camera frame): a rotation of
+    ``deg`` about a random axis and a translation of ``mm`` (uniform, mm) in a random direction;
+    ``T_cam_base_estimate = Δ · T_cam_base_true`` (:class:`SimPSM`; ``stream``: the second PSM's own draw)."""
+    rng = np.random.default_rng([int(seed) & 0x7FFFFFFF, 0x4E1] + ([] if stream is None else [int(stream)]))
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    tdir = rng.normal(size=3)
+    tdir /= np.linalg.norm(tdir)
+    return make_T(Rotation.from_rotvec(axis * np.radians(deg)).as_matrix(), tdir * rng.uniform(*mm) * 1e-3)
+
+
 class SimPSM(SimArm):
     """Simulated dVRK PSM with a Large Needle Driver (jaws), a workspace floor and hand-eye error.
 
@@ -585,16 +598,8 @@ class SimPSM(SimArm):
         for j in (self.n, self.n + 1):
             pb.changeDynamics(self.uid, j, lateralFriction=0.3, physicsClientId=client)
         self.jaw.update(0.0)
-        # hand-eye calibration error (seeded)
-        # (a second PSM of the same world draws its own error: ``handeye_stream``)
-        rng = np.random.default_rng([int(seed) & 0x7FFFFFFF, 0x4E1] + ([] if handeye_stream is None
-                                                                       else [int(handeye_stream)]))
-        axis = rng.normal(size=3)
-        axis /= np.linalg.norm(axis)
-        tdir = rng.normal(size=3)
-        tdir /= np.linalg.norm(tdir)
-        self.handeye_error = make_T(Rotation.from_rotvec(axis * np.radians(handeye_deg)).as_matrix(),
-                                    tdir * rng.uniform(*handeye_mm) * 1e-3)
+        # hand-eye calibration error (seeded; a second PSM of the same world draws its own: ``handeye_stream``)
+        self.handeye_error = handeye_error(seed, handeye_stream, handeye_deg, handeye_mm)
         self._T_cam_base_true = inv_T(T_world_cam) @ self.T_world_base
         self.T_cam_base_estimate = self.handeye_error @ self._T_cam_base_true
 

@@ -34,7 +34,7 @@ beside them: the HSV filter on the left image (``hsv_*``), with its agreement wi
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -43,7 +43,7 @@ from scipy.spatial.transform import Rotation
 from core.geometry.se3 import rotation_angle
 from core.metrics.visibility import VisibleBackground, gain_points, hsv_green, mask_agreement, visible_background
 from core.planning.retraction import RetractionConfig, RetractionPlan, in_bounds, plan_retraction, with_arm
-from core.planning.retraction_arms import ArmModel, tool_goals
+from core.planning.retraction_arms import ArmModel, instruments_in_view, tool_goals
 from core.robots.psm import JAW_LENGTH
 from core.tasks.gesture import (
     ExecContext,
@@ -174,8 +174,10 @@ class PerceptionResult:
 def perceive(frame, model, cfg: RetractionConfig = RetractionConfig(), references: "References | None" = None,
              arms: list[ArmModel] | tuple[ArmModel, ...] = ()) -> PerceptionResult:
     """Alg. 1 lines 1–8 on a rendered ``StereoFrame``: detect the flap, then plan (or say why not);
-    with ``arms`` (the rig's PSMs as the planner knows them) the plan names the arm that leaves
-    the most background visible at its end (:func:`~core.planning.retraction.with_arm`).
+    with ``arms`` (the rig's PSMs as the planner knows them) the detector sets their instruments'
+    predicted silhouettes aside (:func:`~core.planning.retraction_arms.instruments_in_view`) and the
+    plan names the arm that leaves the most background visible at its end
+    (:func:`~core.planning.retraction.with_arm`).
 
     ``references``: the same view rendered with nothing in front of the background and without
     the tissue (:class:`References`), for the visible-background metric; only the ground-truth
@@ -184,7 +186,7 @@ def perceive(frame, model, cfg: RetractionConfig = RetractionConfig(), reference
     from core.perception.flap import detect_flap
 
     t0 = time.perf_counter()
-    det = detect_flap(frame, model)
+    det = detect_flap(frame, model, instruments_in_view(arms, frame.camera) if arms else None)
     t1 = time.perf_counter()
     plan, message = None, ""
     if not hasattr(det, "mask"):
@@ -643,13 +645,23 @@ class RetractionGesture:
     def _measure(self, ctx: PerceiveContext):
         return ctx.render(), self._references(ctx)
 
+    def _instruments(self, ctx: PerceiveContext, camera) -> np.ndarray | None:
+        """The arms' instruments in the left image at the joints of the job's state (where the
+        snapshot has them; else as the program found them): what the detector sets aside."""
+        if not self._arms:
+            return None
+        joints = getattr(ctx.state, "joints", None) or {}
+        arms = [replace(a, q=joints[a.name]) if a.name in joints else a for a in self._arms]
+        return instruments_in_view(arms, camera)
+
     def _recheck_job(self, res: PerceptionResult, plan: RetractionPlan):
         """The plan's recheck: the flap detected and planned again (with the surgeon's edits of
         ``plan``, if any), compared with ``plan``."""
         def job(ctx: PerceiveContext) -> str | None:
             from core.perception.flap import detect_flap, seen_past_occluders
 
-            det = detect_flap(ctx.render(), self.model)
+            frame = ctx.render()
+            det = detect_flap(frame, self.model, self._instruments(ctx, frame.camera))
             if not hasattr(det, "mask"):
                 return f"the flap is no longer detected ({det.message})"
             mask, disparity, _ = seen_past_occluders(res.detection, det)

@@ -14,7 +14,9 @@ mask is the simulator's ground-truth ``frame.mask("flap")``. A *flap-free* scene
 same scene with no flap at all (:func:`scene_spec` with ``flap_free=True``; files ``free-<seed>``):
 what a detector must answer "no flap" to. Seeds 9001…9200 are the held-out evaluation scenes
 (``assent eval flap --scenes 200 --seed 9001``), 9201…9400 the held-out flap-free ones
-(``--flap-free 100 --flap-free-seed 9201``): training refuses both.
+(``--flap-free 100 --flap-free-seed 9201``); 80001…80200 and 81001…81150 the fresh held-out
+sets, mixed and flap-free, that scored the instrument cue and the relief rule chosen on
+development seeds (issue 16): training refuses all four.
 """
 
 from __future__ import annotations
@@ -37,6 +39,10 @@ IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".gif")
 #: scene seeds reserved for held-out evaluation (mixed scenes; flap-free scenes)
 HELD_OUT_SEEDS = range(9001, 9201)
 HELD_OUT_FLAP_FREE_SEEDS = range(9201, 9401)
+#: the fresh held-out sets that scored the instrument cue and the 3 mm relief rule once (issue 16;
+#: models/flap_unet.md): mixed scenes, flap-free scenes
+FRESH_HELD_OUT_SEEDS = range(80001, 80201)
+FRESH_HELD_OUT_FLAP_FREE_SEEDS = range(81001, 81151)
 #: fraction of rendered scenes whose flap is out of view
 NO_FLAP_FRACTION = 0.08
 
@@ -141,7 +147,9 @@ def render_frames(seeds: range, desc: str = "rendering flap scenes",
 
 def check_training_seeds(seeds: range) -> None:
     """Refuse training seeds that are held out (mixed or flap-free evaluation scenes)."""
-    for held, what in ((HELD_OUT_SEEDS, "held-out evaluation"), (HELD_OUT_FLAP_FREE_SEEDS, "held-out flap-free")):
+    for held, what in ((HELD_OUT_SEEDS, "held-out evaluation"), (HELD_OUT_FLAP_FREE_SEEDS, "held-out flap-free"),
+                       (FRESH_HELD_OUT_SEEDS, "fresh held-out"),
+                       (FRESH_HELD_OUT_FLAP_FREE_SEEDS, "fresh held-out flap-free")):
         overlap = set(seeds) & set(held)
         if overlap:
             raise ValueError(f"training seeds {seeds.start}…{seeds.stop - 1} overlap the {what} "

@@ -11,6 +11,13 @@ Two sources of ground truth:
 * ``--flap-free N --flap-free-seed S`` (with ``--scenes``): also N rendered scenes without any flap
   (held out: seeds 9201…9400), where any detection is a false alarm (issue 16: "no flap, no plan").
 
+On rendered scenes the detector is told where the scene's instrument is predicted
+(:func:`scene_instruments`: its kinematics, a registration with a simulated PSM's hand-eye error,
+the camera model), as the retraction gesture tells it of its arms; ``--no-instruments`` leaves
+that cue out. Any ``--seed``/``--flap-free-seed`` may be given: seeds the trainer never drew
+(it refuses 9001…9400 and uses 1… by default) are fresh held-out sets, e.g. ``--seed 80001
+--flap-free-seed 81001`` (models/flap_unet.md says which seeds chose the rule and which scored it).
+
 Pixel counts (TP, FP, FN, TN) are pooled over all images for ``iou`` = TP/(TP+FP+FN),
 ``precision`` = TP/(TP+FP) (paper 003 §II-D), ``recall`` = TP/(TP+FN) and ``pixel_accuracy``;
 ``iou_mean``/``iou_min`` are over per-image IoUs (an image with no flap and no detection counts 1);
@@ -72,9 +79,11 @@ class Confusion:
 
 def evaluate_scenes(model: FlapModel, n: int, seed: int, cache: str | Path | None = None,
                     other_thresholds: tuple[float, ...] = (), flap_free: int = 0,
-                    flap_free_seed: int | None = None) -> dict:
+                    flap_free_seed: int | None = None, instruments: bool = True) -> dict:
     """Metrics of the whole pipeline on rendered scenes ``seed … seed + n − 1`` and, with
     ``flap_free``, on that many flap-free scenes from ``flap_free_seed`` (their false alarms).
+    ``instruments``: the detector is told where the scene's instrument is predicted
+    (:func:`scene_instruments`), as the retraction gesture tells it of its arms.
 
     With ``cache`` (a datasets root), the scenes' DMs, disparities and masks are rendered once into
     ``cache_folder(cache, model.stereo)`` and read back: the same SGBM → DM → U-Net → threshold →
@@ -90,29 +99,59 @@ def evaluate_scenes(model: FlapModel, n: int, seed: int, cache: str | Path | Non
     if cache is not None:
         folder = cache_folder(cache, model.stereo)
         render_folder(folder, seeds, model.stereo)
-        out = evaluate_folder(model, folder, seed_stems(seeds), other_thresholds)
+        tools = _stem_instruments if instruments else None
+        out = evaluate_folder(model, folder, seed_stems(seeds), other_thresholds, instruments=tools)
         if flap_free:
             render_folder(folder, free, model.stereo, flap_free=True)
-            _merge_flap_free(out, evaluate_folder(model, folder, seed_stems(free, True), other_thresholds))
+            _merge_flap_free(out, evaluate_folder(model, folder, seed_stems(free, True), other_thresholds,
+                                                  instruments=tools))
         return out
-    out = _evaluate_rendered(model, seeds, other_thresholds, flap_free=False)
+    out = _evaluate_rendered(model, seeds, other_thresholds, flap_free=False, instruments=instruments)
     if flap_free:
-        _merge_flap_free(out, _evaluate_rendered(model, free, other_thresholds, flap_free=True))
+        _merge_flap_free(out, _evaluate_rendered(model, free, other_thresholds, flap_free=True,
+                                                 instruments=instruments))
     return out
 
 
-def _evaluate_rendered(model: FlapModel, seeds: range, other_thresholds, flap_free: bool) -> dict:
+def scene_instruments(seed: int, flap_free: bool = False) -> np.ndarray | None:
+    """The instrument of rendered scene ``seed`` as the detector is told of it, or None where the
+    scene does not draw it: the PSM at its home joints through the registration a simulated PSM
+    would have (the true camera ← base with :func:`core.sim.arms.handeye_error` of the scene's
+    seed: ≈0.5°, 1–2 mm), projected with the camera model
+    (:func:`core.planning.retraction_arms.instruments_in_view`, as the retraction gesture does)."""
+    from core.planning.retraction_arms import ArmModel, instruments_in_view
+    from core.sim.arms import handeye_error
+    from core.sim.render import camera_model
+    from core.training.flap_data import scene_spec
+
+    spec = scene_spec(seed, flap_free)
+    if not spec.psm.in_view:
+        return None
+    T_cam_base = handeye_error(spec.seed) @ np.linalg.inv(spec.T_world_cam()) @ spec.psm.T_world_base()
+    return instruments_in_view([ArmModel(name="psm1", T_cam_base=T_cam_base, q=np.asarray(spec.psm.q_home))],
+                               camera_model(spec))
+
+
+def _stem_instruments(stem: str) -> np.ndarray | None:
+    """:func:`scene_instruments` of a rendered scene's file stem (``05001``, ``free-09201``)."""
+    free = stem.startswith("free-")
+    return scene_instruments(int(stem.removeprefix("free-")), free)
+
+
+def _evaluate_rendered(model: FlapModel, seeds: range, other_thresholds, flap_free: bool,
+                       instruments: bool = True) -> dict:
     from core.training.flap_data import render_frames
 
     c = Confusion()
     others = {t: (replace(model, threshold=t), Confusion()) for t in other_thresholds}
-    for _, frame in render_frames(seeds, "evaluating flap U-Net", flap_free=flap_free):
-        det = detect_flap(frame, model)
+    for seed, frame in render_frames(seeds, "evaluating flap U-Net", flap_free=flap_free):
+        tools = scene_instruments(seed, flap_free) if instruments else None
+        det = detect_flap(frame, model, tools)
         gt = frame.mask("flap")
         c.add(det.mask if isinstance(det, FlapDetection) else np.zeros(gt.shape, bool), gt)
         fb = frame.camera.fx * frame.camera.baseline
         for m, ct in others.values():
-            ct.add(m.segment(det.probability, det.disparity, fb), gt)
+            ct.add(m.segment(det.probability, det.disparity, fb, tools), gt)
     return _with_thresholds(c.summary(), others)
 
 
@@ -139,9 +178,11 @@ def _merge_flap_free(out: dict, free: dict) -> None:
 
 
 def evaluate_folder(model: FlapModel, data_dir: str | Path, stems: list[str] | None = None,
-                    other_thresholds: tuple[float, ...] = ()) -> dict:
+                    other_thresholds: tuple[float, ...] = (), instruments=None) -> dict:
     """Metrics on a flap folder of DM images and masks (or the ``stems`` of it), or on every
     recording of a recordings folder (``DIR/<recording>/images`` + ``masks``), pooled.
+    ``instruments``: ``stem → H×W bool or None``, the instruments' predicted silhouettes of an image
+    (a folder of rendered scenes: :func:`scene_instruments` by stem); none by default.
 
     ``other_thresholds`` adds ``by_threshold``: IoU, precision and recall had the likelihood been
     binarised at those values instead of the model's.
@@ -158,10 +199,11 @@ def evaluate_folder(model: FlapModel, data_dir: str | Path, stems: list[str] | N
         for ip, mp in progress(find_pairs(folder, stems), f"evaluating flap U-Net on {folder.name}"):
             img, gt = read_image(ip), read_mask(mp)
             d = read_disparity(folder, ip.stem) if model.min_relief > 0 else None
+            tools = instruments(ip.stem) if instruments is not None else None
             p = model.predict(img)
-            c.add(model.segment(p, d, fb), gt)
+            c.add(model.segment(p, d, fb, tools), gt)
             for m, ct in others.values():
-                ct.add(m.segment(p, d, fb), gt)
+                ct.add(m.segment(p, d, fb, tools), gt)
     return _with_thresholds(c.summary(), others)
 
 
@@ -179,6 +221,10 @@ def add_arguments(parser) -> None:
                         help="override the model's smallest region kept (fraction of the image)")
     parser.add_argument("--min-relief", type=float, default=None,
                         help="override the model's relief rule (m above the background plane; 0: none)")
+    parser.add_argument("--instrument-margin", type=float, default=None,
+                        help="override the model's margin (px) around the instruments' predicted silhouettes")
+    parser.add_argument("--no-instruments", action="store_true",
+                        help="do not tell the detector where the scenes' instruments are (the rule without that cue)")
     parser.add_argument("--compare-thresholds", default="0.5,0.9",
                         help="also report IoU/precision/recall at these thresholds (comma-separated; '' for none)")
     parser.add_argument("--threads", type=int, default=2, help="torch CPU threads")
@@ -194,7 +240,7 @@ def run(args) -> int:
 
     torch.set_num_threads(args.threads)
     model = FlapModel.load(args.model, threshold=args.threshold, min_area=args.min_area,
-                           min_relief=args.min_relief)
+                           min_relief=args.min_relief, instrument_margin=args.instrument_margin)
     try:
         others = tuple(float(t) for t in args.compare_thresholds.split(",") if t.strip())
     except ValueError:
@@ -205,8 +251,10 @@ def run(args) -> int:
     else:
         n = 200 if args.scenes is None else args.scenes
         summary = evaluate_scenes(model, n, args.seed, cache=args.cache, other_thresholds=others,
-                                  flap_free=args.flap_free, flap_free_seed=args.flap_free_seed)
-        source = {"scenes": n, "seed": args.seed, "flap_free": args.flap_free, "flap_free_seed": args.flap_free_seed}
+                                  flap_free=args.flap_free, flap_free_seed=args.flap_free_seed,
+                                  instruments=not args.no_instruments)
+        source = {"scenes": n, "seed": args.seed, "flap_free": args.flap_free, "flap_free_seed": args.flap_free_seed,
+                  "instruments": not args.no_instruments}
     if args.card:
         if args.data:
             raise ValueError("--card reports held-out rendered scenes: use it with --scenes, not --data")
@@ -220,7 +268,8 @@ def run(args) -> int:
         print(f"wrote {args.card}")
     by_threshold = summary.pop("by_threshold", {})
     report("flap", summary, {"model": str(args.model), "threshold": model.threshold, "min_area": model.min_area,
-                             "min_relief": model.min_relief, **source,
+                             "min_relief": model.min_relief, "instrument_margin_px": model.instrument_margin,
+                             **source,
                              "by_threshold": by_threshold}, args.json)
     for t, m in by_threshold.items():
         print(f"  at threshold {t}: " + ", ".join(f"{k} {v:.4g}" for k, v in m.items()))

@@ -102,3 +102,38 @@ def test_flap_free_held_out_scenes_and_the_relief_rule(model):
         assert a <= b                                                  # the rule never adds a region
         with_rule, without = with_rule + a, without + b
     assert (with_rule, without) == (2, 5)
+
+
+@pytest.mark.parametrize("seed", [9202, 9262])
+def test_the_instrument_is_not_a_flap(model, seed):
+    """Issue 16: held-out flap-free scenes where the U-Net calls the instrument a flap, and the
+    instrument stands far out of the background, so the relief rule alone keeps it. Told where the
+    instrument is predicted (its kinematics, registration and the camera model, as the retraction
+    gesture tells it), the detector answers "no tissue flap detected" and says why."""
+    from core.training.flap_data import render_scene
+    from core.training.flap_eval import scene_instruments
+
+    frame = render_scene(seed, flap_free=True)
+    assert not frame.mask("flap").any() and frame.mask("tool").mean() > 0.01
+    assert isinstance(detect_flap(frame, model), FlapDetection)           # without the cue: a false alarm
+    det = detect_flap(frame, model, scene_instruments(seed, flap_free=True))
+    assert isinstance(det, NothingDetected) and det.message == "no tissue flap detected"
+    assert any("the instrument" in d["why"] for d in det.dropped)
+
+
+@pytest.mark.parametrize("seed", [5043, 5051])
+def test_a_flap_beside_the_instrument_is_still_found(model, seed):
+    """Development scenes where the instrument lies over the flap (its silhouette 14–16 % of the
+    U-Net's region): with the cue the flap is kept, its mask the U-Net's, against ground truth."""
+    from core.training.flap_data import render_scene
+    from core.training.flap_eval import scene_instruments
+
+    frame = render_scene(seed)
+    tools = scene_instruments(seed)
+    gt = frame.mask("flap")
+    assert tools is not None and (tools & gt).sum() > 0.01 * gt.size
+    det = detect_flap(frame, model, tools)
+    assert isinstance(det, FlapDetection)
+    assert (det.mask & gt).sum() / (det.mask | gt).sum() >= 0.85
+    plain = detect_flap(frame, model)
+    assert isinstance(plain, FlapDetection) and np.array_equal(det.mask, plain.mask)

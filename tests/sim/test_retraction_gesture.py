@@ -245,17 +245,25 @@ def test_threaded_perception_and_an_estop_while_awaiting_keep_the_outcome_throug
         pool.shutdown(wait=True)
 
 
-@pytest.mark.parametrize("scene", ["flap-none", "flap-out-of-view"])
+@pytest.mark.parametrize("scene", ["flap-none", "flap-out-of-view", "instrument-in-view"])
 def test_no_flap_no_plan_no_motion(scene):
     """Issue 16: a scene without a flap (or with the flap out of view) gives "no tissue flap
-    detected", no plan, no step, and neither PSM moves."""
+    detected", no plan, no step, and neither PSM moves — also with the instrument in the view
+    (held-out flap-free scene 9202, where the U-Net calls the instrument a flap: the detector is
+    told where the arm's instrument is, from its kinematics and registration)."""
     from core.sim.scenes import load_scene, replace
+    from core.training.flap_data import scene_spec
 
-    spec = load_scene("flap-none") if scene == "flap-none" else replace(
-        load_scene("flap-right"), name=scene, flap=replace(load_scene("flap-right").flap, root_xy=(0.3, 0.0)))
+    if scene == "instrument-in-view":
+        spec = scene_spec(9202, flap_free=True)
+    else:
+        spec = load_scene("flap-none") if scene == "flap-none" else replace(
+            load_scene("flap-right"), name=scene, flap=replace(load_scene("flap-right").flap, root_xy=(0.3, 0.0)))
     sup = Supervisor.for_scene("retraction", spec, 5, config=CONFIG)
     try:
         q0 = {k: np.array(v) for k, v in sup.world.snapshot().joints.items()}
+        if scene == "instrument-in-view":
+            assert sup.world.render().mask("tool").mean() > 0.01          # the instrument is in the view
         snap = run_session(sup, ScriptedSurgeon(), max_time=5.0)
         assert snap.finished and snap.outcome == "nothing_detected"
         assert snap.message == "no tissue flap detected"

@@ -160,6 +160,9 @@ def test_training_refuses_held_out_seeds():
     flap_data.check_training_seeds(range(1, 9001))
     with pytest.raises(ValueError, match="overlap the held-out"):
         flap_data.check_training_seeds(range(8000, 9002))
+    for fresh in (80200, 81001):                       # the fresh held-out sets of issue 16
+        with pytest.raises(ValueError, match="overlap the fresh held-out"):
+            flap_data.check_training_seeds(range(fresh, fresh + 1))
 
 
 def test_dice_loss():
@@ -249,3 +252,33 @@ def test_a_model_keeps_its_rule_in_its_metadata(tmp_path):
     m = FlapModel.load(path)
     assert (m.min_area, m.min_relief) == (0.02, 0.0025)
     assert FlapModel.load(path, min_relief=0.0).min_relief == 0.0
+
+
+def test_the_instruments_predicted_silhouette_is_not_a_flap():
+    """Issue 16: the U-Net's "flap" on the instrument stands far out of the background and passed the
+    relief rule. Told where the instrument is (its predicted silhouette, grown by the model's margin),
+    the detector counts those pixels neither for the region's area nor its relief nor the
+    background: a region that is the instrument is dropped, saying so; a flap next to it is kept,
+    its mask the U-Net's, whole; a silhouette of the wrong shape is refused."""
+    h, w = 120, 160
+    v, u = np.mgrid[0:h, 0:w].astype(float)
+    fb = 863.0 * 0.005
+    d = 0.02 * u - 0.03 * v + 36.0                            # the background plane (px)
+    Z = fb / d
+    flap, tool = u < 50, (v > 40) & (v < 56) & (u > 90)        # a shaft from the right border
+    d = np.where(flap, fb / (Z - 0.008), d)                   # the flap 8 mm out of the background
+    d = np.where(tool, fb / (Z - 0.06), d)                    # the shaft 60 mm out
+    p = np.zeros((h, w), np.float32)
+    p[flap] = p[tool] = 0.95
+    m = model(min_area=0.01, min_relief=0.0025, instrument_margin=3)
+    without, _ = m.regions(p, d, fb)
+    assert without[tool].all()                                # no cue: the instrument passes as a flap
+    predicted = (v > 42) & (v < 54) & (u > 93)                # off by ≤ 3 px (the registration's error)
+    mask, dropped = m.regions(p, d, fb, predicted)
+    assert mask[flap].all() and not mask[~flap].any()
+    assert len(dropped) == 1 and "the instrument" in dropped[0]["why"]
+    assert np.array_equal(m.segment(p, d, fb, np.zeros((h, w), bool)), without)   # none in view: as before
+    with pytest.raises(ValueError, match="differ in shape"):
+        m.regions(p, d, fb, predicted[:, :100])
+    with pytest.raises(ValueError, match="instrument_margin"):
+        model(instrument_margin=-1)
