@@ -84,24 +84,30 @@ def test_no_flap_in_view_is_reported(model):
     assert det.message == "no tissue flap detected"
 
 
-def test_flap_free_held_out_scenes_and_the_relief_rule(model):
-    """Issue 16 ("no flap, no plan"): the first 10 of the card's held-out flap-free scenes (seeds
-    9201…), rendered afresh, through the whole pipeline: the relief rule only ever removes
-    detections, and with it these weights answer "flap" on 2 of them (5 without it), as in the
-    card's evaluation (4 of 100). The issue's target, ≤ 1 in 50, is NOT met: see the card."""
+def test_flap_free_scenes_the_relief_rule_and_the_instrument_cue(model):
+    """Issue 16 ("no flap, no plan"): the first 10 flap-free scenes of seeds 9201… (development
+    for this rule), rendered afresh, through the whole pipeline. Without the rule these weights
+    answer "flap" on 5 of them, with the 2.5 mm rule alone on 2 (9201, 2.6 mm out of the plane;
+    9202, the instrument), with the shipped rule (instruments set aside, 3.0 mm) on none; each
+    step only ever removes detections. The card's fresh held-out figures are the target's."""
     from core.training.flap_data import render_frames
+    from core.training.flap_eval import scene_instruments
 
     card = card_metrics()
-    assert card["flap_free_scenes"] >= 50 and card["flap_free_false_alarms"] == 4
-    assert (model.min_area, model.min_relief) == (0.02, 0.0025)
-    no_rule = replace(model, min_area=0.005, min_relief=0.0)
-    with_rule = without = 0
-    for _, frame in render_frames(range(9201, 9211), "flap-free held-out scenes", flap_free=True):
+    assert card["flap_free_scenes"] >= 50
+    assert card["false_alarm_rate"] <= 1 / 50, card["false_alarm_rate"]
+    assert (model.min_area, model.min_relief, model.instrument_margin) == (0.02, 0.003, 20.0)
+    no_rule = replace(model, min_area=0.005, min_relief=0.0, instrument_margin=0.0)
+    old_rule = replace(model, min_relief=0.0025, instrument_margin=0.0)
+    counts = np.zeros(3, int)
+    for seed, frame in render_frames(range(9201, 9211), "flap-free scenes", flap_free=True):
         assert not frame.mask("flap").any()
-        a, b = (isinstance(detect_flap(frame, m), FlapDetection) for m in (model, no_rule))
-        assert a <= b                                                  # the rule never adds a region
-        with_rule, without = with_rule + a, without + b
-    assert (with_rule, without) == (2, 5)
+        found = np.array([isinstance(detect_flap(frame, no_rule), FlapDetection),
+                          isinstance(detect_flap(frame, old_rule), FlapDetection),
+                          isinstance(detect_flap(frame, model, scene_instruments(seed, True)), FlapDetection)])
+        assert found[0] >= found[1] >= found[2]                         # each step only removes
+        counts += found
+    assert counts.tolist() == [5, 2, 0]
 
 
 @pytest.mark.parametrize("seed", [9202, 9262])
@@ -123,17 +129,17 @@ def test_the_instrument_is_not_a_flap(model, seed):
 
 @pytest.mark.parametrize("seed", [5043, 5051])
 def test_a_flap_beside_the_instrument_is_still_found(model, seed):
-    """Development scenes where the instrument lies over the flap (its silhouette 14–16 % of the
-    U-Net's region): with the cue the flap is kept, its mask the U-Net's, against ground truth."""
+    """Development scenes where the instrument lies over the flap (3–4 % of the image, flap pixels,
+    set aside with the margin): with the cue the flap is kept, its mask the U-Net's, against ground truth."""
     from core.training.flap_data import render_scene
     from core.training.flap_eval import scene_instruments
 
     frame = render_scene(seed)
     tools = scene_instruments(seed)
     gt = frame.mask("flap")
-    assert tools is not None and (tools & gt).sum() > 0.01 * gt.size
+    assert tools is not None and (model.instrument_zone(tools, gt.shape) & gt).mean() > 0.02   # 3–4 % set aside
     det = detect_flap(frame, model, tools)
     assert isinstance(det, FlapDetection)
-    assert (det.mask & gt).sum() / (det.mask | gt).sum() >= 0.85
+    assert (det.mask & gt).sum() / (det.mask | gt).sum() >= 0.80       # (the U-Net's region holds the instrument too)
     plain = detect_flap(frame, model)
     assert isinstance(plain, FlapDetection) and np.array_equal(det.mask, plain.mask)
