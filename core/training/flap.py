@@ -157,6 +157,9 @@ def add_arguments(parser) -> None:
                         help="with --data: validation recordings, a count or comma-separated names (default: a fifth)")
     parser.add_argument("--test-recordings", default="0",
                         help="with --data: recordings held out for the final figures, a count or names (default 0)")
+    parser.add_argument("--init", metavar="PT", default=None,
+                        help="with --data: start from these weights (e.g. models/flap_unet.pt, trained on rendered "
+                             "scenes) instead of a fresh U-Net; their input size must be --input's")
     parser.add_argument("--patience", type=int, default=25,
                         help="with --data: stop after this many epochs without a better validation score")
     parser.add_argument("--out", default=None, help="weights (default models/flap_unet.pt; required with --data)")
@@ -253,6 +256,19 @@ def run_recordings(args, input_size: tuple[int, int]) -> int:
     if not args.out:
         raise ValueError("with --data, say where the weights go: --out PATH (the shipped model is not overwritten "
                          "by default)")
+    init, init_desc = None, None
+    if args.init:
+        import hashlib
+
+        from core.perception.unet import load_unet
+
+        if not Path(args.init).is_file():
+            raise ValueError(f"--init: no weights at {args.init}")
+        init, init_meta = load_unet(args.init)
+        if tuple(init_meta.get("input_size", input_size)) != tuple(input_size):
+            raise ValueError(f"--init {args.init} was trained at input {init_meta['input_size']}, not "
+                             f"{list(input_size)}: give --input to match")
+        init_desc = {"path": str(args.init), "sha256": hashlib.sha256(Path(args.init).read_bytes()).hexdigest()}
     t0 = time.perf_counter()
     data = load_recordings(args.data, input_size)
     n_rec = len(data.recordings)
@@ -261,7 +277,7 @@ def run_recordings(args, input_size: tuple[int, int]) -> int:
     res = train_on_recordings(data, train_r, val_r, test_r, epochs=200 if args.epochs is None else args.epochs,
                               patience=args.patience, seed=args.seed, base=args.base, batch_size=args.batch_size,
                               lr=args.lr, min_area=args.min_area, augment_on=not args.no_augment,
-                              pooled_dice=args.dice != "image")
+                              pooled_dice=args.dice != "image", init=init)
     train_s = time.perf_counter() - t0
     frames = {name: int(data.select(r).sum()) for name, r in (("train", train_r), ("validation", val_r),
                                                                  ("test", test_r))}
@@ -272,7 +288,8 @@ def run_recordings(args, input_size: tuple[int, int]) -> int:
             "validation": res.validation, "test": res.test, "best_epoch": res.best_epoch,
             "train": {"recipe": "core.training.flap_recipe", "epochs_run": len(res.history), "patience": args.patience,
                       "batch_size": args.batch_size, "lr": args.lr, "seed": args.seed, "augment": not args.no_augment,
-                      "base": args.base, "threads": args.threads, "wall_s": round(train_s, 1), "history": res.history},
+                      "base": init.config["base"] if init is not None else args.base, "init": init_desc,
+                      "threads": args.threads, "wall_s": round(train_s, 1), "history": res.history},
             "command": _command()}
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -306,12 +323,16 @@ def recordings_card(weights: Path, meta: dict) -> str:
                                           ("test (held out)", "test", meta["test"])))
     augmentation = "rotation ±20°, flips, zoom 80–100 %, pasted instrument" if t["augment"] else "none"
     paper_acc, paper_prec = f"{100 * PAPER_ACCURACY:.1f} %", f"{100 * PAPER_PRECISION:.1f} %"
+    i = t.get("init")
+    init = (f"fine-tuned from `{i['path']}` (sha256 `{i['sha256'][:8]}…`, `--init`)" if i
+            else f"a fresh `UNet(base={t['base']})`")
     return f"""# Tissue-flap U-Net trained on recordings (`{weights.name}`)
 
 - **sha256**: `{sha256(weights)}`
 - **size**: {weights.stat().st_size / 1e6:.2f} MB (float16 weights)
 - **data**: {meta['data']}; {meta['n_images']} frames; recordings for training: {', '.join(r['train'])}
   ({r['frames']['train']} frames).
+- **start**: {init}
 - **recipe** (`core.training.flap_recipe`): split by recording; Dice loss, Adam (lr {t['lr']}, cosine), batch
   {t['batch_size']}, augmentation {augmentation};
   threshold and early stopping (patience {t['patience']}) chosen on the validation recordings, flap-free

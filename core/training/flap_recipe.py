@@ -229,9 +229,11 @@ class RecipeResult:
 def train_on_recordings(data: Recordings, train: list[str], val: list[str], test: list[str] = (), *,
                         epochs: int = 200, patience: int = 25, seed: int = 1, base: int = 8, batch_size: int = 8,
                         lr: float = 1e-3, min_area: float = 0.005, rotate: float = 20.0, paste: float = 0.3,
-                        augment_on: bool = True, pooled_dice: bool = True) -> RecipeResult:
+                        augment_on: bool = True, pooled_dice: bool = True, init: UNet | None = None) -> RecipeResult:
     """The recipe of the module docstring. Dice loss (pooled over the batch: flap-free frames weigh
-    as pixels, see :func:`core.training.flap.dice_loss`), Adam (``lr``, cosine decay to 5 %)."""
+    as pixels, see :func:`core.training.flap.dice_loss`), Adam (``lr``, cosine decay to 5 %).
+    ``init``: a trained U-Net to start from (a copy is trained; e.g. the simulator-trained model,
+    fine-tuned on a lab's few recordings), else a fresh one of width ``base``."""
     from core.training.flap import dice_loss
 
     if set(train) & set(val) or set(train) & set(test) or set(val) & set(test):
@@ -247,7 +249,12 @@ def train_on_recordings(data: Recordings, train: list[str], val: list[str], test
     tool_x, tool_m = (None, None)
     if bank.any():
         tool_x, tool_m = _tensors(data.X[bank], (data.tools[bank] > 0.5).astype(np.float32))
-    net = UNet(in_channels=3, out_channels=1, base=base)
+    if init is not None:
+        if init.config.get("in_channels", 3) != 3 or init.config.get("out_channels", 1) != 1:
+            raise ValueError(f"the U-Net to start from must map 3 channels to 1, got {init.config}")
+        net = copy.deepcopy(init)
+    else:
+        net = UNet(in_channels=3, out_channels=1, base=base)
     opt = torch.optim.Adam(net.parameters(), lr=lr)
     steps = -(-len(x_tr) // batch_size)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=epochs * steps, eta_min=lr * 0.05)

@@ -151,3 +151,35 @@ def test_train_flap_on_data_refuses_a_frame_without_mask_and_an_unknown_recordin
     with pytest.raises(ValueError, match="no mask"):
         main(["train", "flap", "--data", str(data), "--out", str(out), "--epochs", "1"])
     assert not out.parent.exists()
+
+
+def test_train_flap_on_data_starts_from_the_weights_it_is_given_and_refuses_a_mismatched_input(tmp_path):
+    """``--init PT``: the recipe trains a copy of those weights (with a learning rate of 1e-12 they
+    come back unchanged, where a fresh U-Net's differ), the weights' sha256 in the metadata; a model
+    of another input size, or no file, is refused before anything is written."""
+    import hashlib
+
+    from core.perception.unet import load_unet
+    from server.cli import main
+
+    data = tmp_path / "data"
+    _write_recordings(data)
+    first, tuned, fresh = (tmp_path / f"{n}.pt" for n in ("first", "tuned", "fresh"))
+    common = ["--epochs", "1", "--threads", "1", "--val-recordings", "rec1,rec2", "--test-recordings", "rec3",
+              "--no-card"]
+    main(["train", "flap", "--data", str(data), "--out", str(first), "--seed", "2", *common])
+    main(["train", "flap", "--data", str(data), "--out", str(tuned), "--init", str(first), "--lr", "1e-12",
+          "--seed", "3", *common])
+    main(["train", "flap", "--data", str(data), "--out", str(fresh), "--lr", "1e-12", "--seed", "3", *common])
+    (a, _), (b, meta), (c, _) = (load_unet(p) for p in (first, tuned, fresh))
+    weights = [k for k, v in a.state_dict().items() if k.endswith("weight") and v.ndim == 4]
+    assert all(torch.equal(a.state_dict()[k], b.state_dict()[k]) for k in weights)
+    assert not all(torch.equal(a.state_dict()[k], c.state_dict()[k]) for k in weights)
+    assert meta["train"]["init"]["sha256"] == hashlib.sha256(first.read_bytes()).hexdigest()
+    with pytest.raises(ValueError, match="input"):
+        main(["train", "flap", "--data", str(data), "--out", str(tmp_path / "x.pt"), "--init", str(first),
+              "--input", "96x64", *common])
+    with pytest.raises(ValueError, match="no weights"):
+        main(["train", "flap", "--data", str(data), "--out", str(tmp_path / "x.pt"), "--init", str(tmp_path / "no.pt"),
+              *common])
+    assert not (tmp_path / "x.pt").exists()
