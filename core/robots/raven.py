@@ -153,8 +153,8 @@ class RavenArm:
                 reasons.append(str(e))
                 continue
             q[3] = q_ref[3] + (q[3] - q_ref[3] + np.pi) % (2 * np.pi) - np.pi  # roll nearest q_ref
-            if not self.lower[3] <= q[3] <= self.upper[3]:                    # … unless that leaves ±π
-                q[3] = (q[3] + np.pi) % (2 * np.pi) - np.pi
+            if not self.lower[3] <= q[3] <= self.upper[3]:                    # … unless that leaves its range
+                q[3] = self.lower[3] + (q[3] - self.lower[3]) % (2 * np.pi)
             if np.any(q < self.lower - 1e-9) or np.any(q > self.upper + 1e-9):
                 bad = [JOINT_NAMES[i] for i in np.flatnonzero((q < self.lower - 1e-9) | (q > self.upper + 1e-9))]
                 reasons.append(f"joint limits exceeded: {', '.join(bad)}")

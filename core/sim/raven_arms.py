@@ -17,6 +17,13 @@ should have put it (a blocked joint shows). ``measured_cp()`` is FK of ``measure
 (believed) base: the kinematic estimate, *not* the true pose. The true joints are
 ``true_jp()``, for ground truth only.
 
+Joint limits are on the encoder (motor) side, as on a real Raven: its control software clamps the
+joint positions it computes from the motor encoders through the cable coupling — the only joint
+values it has — and the tool's mechanical stops lie beyond those software limits. ``servo_jp``
+therefore clamps the command in encoder coordinates, and the true joints reach the limits shifted
+by the cable error (encoder offset + stretch: ≈ 10–15° on the tool joints): a controller that knows
+the offsets (the suturing gesture registers them) plans its reach in encoder coordinates.
+
 The arms have no collision shapes (they touch nothing; the needle is held by the grasp
 constraint of :mod:`core.sim.suture_world`); every link gets a small explicit inertia so that
 its joint moves. Units: m, rad, s.

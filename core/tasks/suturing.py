@@ -135,7 +135,12 @@ class SuturingConfig:
     extracting arm) along x_S; the held needle is first lifted ``lift_first`` off the tissue.
     Motion: joints stream at ``joint_speed`` (rad/s; m/s on the insertion); one eq. 13 step moves
     no joint by more than ``max_step`` (the whole Δq* scaled down); a plan whose waypoints come within
-    ``limit_margin`` of a joint limit is refused (the correction needs room for the cable error); a waypoint is reached
+    ``limit_margin`` of a joint limit (encoder coordinates, through the registered offsets) is replaced
+    or refused — the correction needs room for what the registration leaves: on the rig the fitted wrist
+    offset is within 2.5° of the truth, the backlash ±1° (wrist 4°; roll and grasp 5.7°, their offsets
+    trade against each other near the wrist's ±90°); ``min_expose_length``: the least needle out of the
+    exit a regrasp may have, ``longer_stitch_steps``: how many ``step_angle`` past the planned stitch end
+    a plan may go (see :func:`make_throw_plan`); a waypoint is reached
     when the encoders are within ``reach_tolerance`` of the command (or ``reach_timeout`` after
     it), then ``settle`` s pass before the frame is taken. Vision servo: converged within
     ``position_tolerance`` and ``angle_tolerance``; at most ``max_iterations`` eq. 13 steps per
@@ -164,7 +169,7 @@ class SuturingConfig:
     sample_rotation: float = np.radians(8.0)
     joint_speed: tuple[float, ...] = (0.2, 0.2, 0.015, 1.0, 1.0, 1.0)
     max_step: tuple[float, ...] = (0.4, 0.4, 0.02, 1.0, 1.0, 1.0)
-    limit_margin: tuple[float, ...] = (0.05, 0.05, 0.005, 0.1, 0.15, 0.1)
+    limit_margin: tuple[float, ...] = (0.05, 0.05, 0.005, 0.1, 0.07, 0.1)
     reach_tolerance: float = 1e-4
     reach_timeout: float = 1.0
     settle: float = 0.05
@@ -182,6 +187,8 @@ class SuturingConfig:
     extract_margin: float = np.radians(10.0)
     lift: float = 0.01
     expose_length: float = 0.016
+    min_expose_length: float = 0.011
+    longer_stitch_steps: int = 4
     clear_length: float = 0.005
     servo_gain: float = 0.6
     handoff_clearance: float = 0.002
@@ -268,7 +275,12 @@ class OffsetArm:
     """A robot's kinematics seen through its encoders: the joints the cables really give are the
     encoders' q̂ plus constant ``offset`` (the cable model's encoder offset and pretension stretch,
     estimated by :func:`register_base_and_offsets`). ``fk``/``jacobian``/``ik`` take and return
-    encoder coordinates (what ``servo_jp`` commands); ``clamp`` and the limits stay the robot's."""
+    encoder coordinates (what ``servo_jp`` commands); ``clamp`` and the limits stay the robot's.
+
+    The joint limits are on the encoder side, as on a real Raven (its software limits are checked
+    on the joint positions computed from the motor encoders, which is all the controller knows;
+    the tool's mechanical stops lie beyond them): ``ik`` solves for the true joints q̂ + δq within
+    the limits shifted by δq, i.e. encoder joints within the robot's limits — not within both."""
 
     def __init__(self, arm: Any, offset: np.ndarray | None = None) -> None:
         self.base = arm
@@ -286,7 +298,10 @@ class OffsetArm:
 
     def ik(self, T_B_E: np.ndarray, q_ref: np.ndarray | None = None) -> np.ndarray:
         ref = None if q_ref is None else np.asarray(q_ref, dtype=float) + self.offset
-        return self.base.ik(T_B_E, q_ref=ref) - self.offset
+        base = self.base
+        if np.any(self.offset != 0) and hasattr(base, "lower"):
+            base = replace(base, lower=base.lower + self.offset, upper=base.upper + self.offset)
+        return base.ik(T_B_E, q_ref=ref) - self.offset
 
     def clamp(self, q: np.ndarray) -> np.ndarray:
         return self.base.clamp(q)
@@ -300,7 +315,7 @@ REG_PRIOR = {"base_rad": np.radians(2.0), "base_m": 0.006, "offset": np.array([0
 
 
 def register_base_and_offsets(arm: Any, Q: np.ndarray, T_C_E: np.ndarray, T_C_B0: np.ndarray,
-                              prior: dict | None = None) -> tuple[np.ndarray, np.ndarray, float, float]:
+                              prior: dict | None = None, with_sigma: bool = False) -> tuple:
     """ᶜT_B and the joints' encoder offsets δq from m paired samples (encoders Q, m×6; markers
     ᶜT_E, m×4×4) — eq. 4–7 extended: eq. 7's rigid fit alone must absorb a cable-driven wrist's
     constant joint offsets (≈ 10–15° here) into the base, which then fits the samples only where
@@ -308,7 +323,8 @@ def register_base_and_offsets(arm: Any, Q: np.ndarray, T_C_E: np.ndarray, T_C_B0
     Jacobian by as much. Here ᶜT_B·FK(q_i + δq) ≈ ᶜT_E,i in position and orientation is solved by
     nonlinear least squares (scipy), with Gaussian priors of the base about the robot's nominal
     registration ``T_C_B0`` and of δq about 0 (:data:`REG_PRIOR`). Returns (ᶜT_B, δq, position
-    RMS residual m, angle RMS residual rad)."""
+    RMS residual m, angle RMS residual rad) and, ``with_sigma``, the offsets' standard errors σ(δq)
+    (the fit's covariance (JᵀJ)⁻¹ scaled by its residual variance per degree of freedom)."""
     from scipy.optimize import least_squares
 
     pr = {**REG_PRIOR, **(prior or {})}
@@ -331,8 +347,49 @@ def register_base_and_offsets(arm: Any, Q: np.ndarray, T_C_E: np.ndarray, T_C_B0
     sol = least_squares(res, np.zeros(12), x_scale=np.r_[[pr["base_rad"]] * 3, [pr["base_m"]] * 3, pr["offset"]])
     T_C_B, off = unpack(sol.x)
     r = res(sol.x)[:6 * len(Q)].reshape(-1, 2, 3)
-    return (T_C_B, off, float(np.sqrt(np.mean(np.sum((r[:, 0] * pr["meas_m"]) ** 2, axis=1)))),
-            float(np.sqrt(np.mean(np.sum((r[:, 1] * pr["meas_rad"]) ** 2, axis=1)))))
+    out = (T_C_B, off, float(np.sqrt(np.mean(np.sum((r[:, 0] * pr["meas_m"]) ** 2, axis=1)))),
+           float(np.sqrt(np.mean(np.sum((r[:, 1] * pr["meas_rad"]) ** 2, axis=1)))))
+    if not with_sigma:
+        return out
+    J = sol.jac
+    dof = max(6 * len(Q) - 12, 1)
+    s2 = max(float(np.sum(r ** 2)) / dof, 1.0)
+    cov = np.linalg.pinv(J.T @ J) * s2
+    return out + (np.sqrt(np.clip(np.diag(cov)[6:12], 0.0, None)),)
+
+
+def sample_residuals(arm: Any, Q: np.ndarray, T_C_E: np.ndarray, T_C_B: np.ndarray, off: np.ndarray) -> np.ndarray:
+    """Per sample: (position m, angle rad) between ᶜT_B·FK(qᵢ + δq) and the measured ᶜT_E,i."""
+    out = []
+    for q, T in zip(Q, T_C_E):
+        P = T_C_B @ arm.fk(np.asarray(q, dtype=float) + off)
+        out.append((float(np.linalg.norm(P[:3, 3] - T[:3, 3])), rotation_angle(P[:3, :3], T[:3, :3])))
+    return np.array(out)
+
+
+#: a registration sample this far off the fit (and 3× the median residual) is a mismeasurement
+OUTLIER = {"m": 0.004, "rad": np.radians(8.0)}
+
+
+def register_robust(arm: Any, Q: np.ndarray, T_C_E: np.ndarray, T_C_B0: np.ndarray, min_samples: int = 6) -> tuple:
+    """:func:`register_base_and_offsets` with the mismeasured samples left out: a sample whose pose
+    residual is over :data:`OUTLIER` and 3× the median (on the rig: a grasper measured 30° off,
+    which turned the fitted wrist offset by 36°) is dropped, the worst first, and the fit redone
+    while ``min_samples`` remain. Returns (ᶜT_B, δq, position RMS m, angle RMS rad, kept mask)."""
+    Q, T_C_E = np.asarray(Q, dtype=float), np.asarray(T_C_E, dtype=float)
+    keep = np.ones(len(Q), dtype=bool)
+    while True:
+        T_C_B, off, rp, rr = register_base_and_offsets(arm, Q[keep], T_C_E[keep], T_C_B0)
+        if keep.sum() <= min_samples:
+            return T_C_B, off, rp, rr, keep
+        e = sample_residuals(arm, Q, T_C_E, T_C_B, off)
+        med = np.median(e[keep], axis=0)
+        bad = keep & (((e[:, 0] > OUTLIER["m"]) & (e[:, 0] > 3 * med[0]))
+                      | ((e[:, 1] > OUTLIER["rad"]) & (e[:, 1] > 3 * med[1])))
+        if not bad.any():
+            return T_C_B, off, rp, rr, keep
+        score = np.where(bad, np.maximum(e[:, 0] / OUTLIER["m"], e[:, 1] / OUTLIER["rad"]), -np.inf)
+        keep[int(np.argmax(score))] = False
 
 
 # ----------------------------------------------------------------------------- shared state
@@ -406,7 +463,7 @@ class SutureState:
             return False
         Q = np.stack([q for q, _ in self.samples[arm]])
         T = np.stack([t for _, t in self.samples[arm]])
-        T_C_B, off, _, _ = register_base_and_offsets(self.robots[arm].arm, Q, T, self.T_C_B_nominal[arm])
+        T_C_B, off, _, _, _ = register_robust(self.robots[arm].arm, Q, T, self.T_C_B_nominal[arm])
         self.T_C_B[arm], self.kin[arm] = T_C_B, OffsetArm(self.robots[arm].arm, off)
         self.refit_at[arm] = n
         return True
@@ -898,6 +955,7 @@ class ThrowPlan:
     psi_extract: float
     waypoints: dict                      # step → list[Waypoint]
     plan_ms: float = 0.0
+    choices: dict = field(default_factory=dict)   # what make_throw_plan chose within the joint limits, and why
     digest: str = ""
 
     def __post_init__(self) -> None:
@@ -927,7 +985,7 @@ class ThrowPlan:
                 "planned": {k: float(v) for k, v in zip(("beta_in_rad", "e_in_m", "d_h_m", "s_n_m", "beta_out_rad",
                                                         "e_out_m"), r.as_array())},
                 "objective": p.objective, "psi_extract_rad": self.psi_extract, "plan_ms": self.plan_ms,
-                "waypoints": {k: len(v) for k, v in self.waypoints.items()}}
+                "waypoints": {k: len(v) for k, v in self.waypoints.items()}, "choices": self.choices}
 
     def view(self) -> PlanView:
         path, r = self.needle_plan.path, self.needle_plan.r_s
@@ -964,8 +1022,25 @@ class ThrowPlan:
                 Figure(label="exit offset e_out", value=r.e_out * 1e3, unit="mm", digits=2),
                 Figure(label="symmetry s_n", value=r.s_n * 1e3, unit="mm", digits=2),
                 Figure(label="needle d_c", value=self.needle_plan.needle.d_c * 1e3, unit="mm"),
-                Figure(label="throw", value=float(k), digits=0))
+                Figure(label="throw", value=float(k), digits=0)) + self.choice_figures()
         return PlanView(primitives=prims, figures=figs)
+
+    def choice_figures(self) -> tuple[Figure, ...]:
+        """What :func:`make_throw_plan` chose inside the joint limits, and why (mm, degrees)."""
+        c = self.choices
+        if not c:
+            return ()
+        figs = [Figure(label="stitch turn before the regrasp (planned amount "
+                             f"{np.degrees(c['stitch_turn_default_rad']):.0f}°)", value=np.degrees(c["stitch_turn_rad"]),
+                       unit="°", digits=0),
+                Figure(label="needle out of the exit at the regrasp", value=c["exposed_m"] * 1e3, unit="mm"),
+                Figure(label=f"extracting grasp ψ (tip-visibility rank {c['psi_extract_rank']} of {c['psi_candidates']})",
+                       value=np.degrees(self.psi_extract), unit="°", digits=0)]
+        for a, lim in c["closest_to_limit"].items():
+            figs.append(Figure(label=f"{a}: {lim['joint']} closest to its limit (encoder, registered offsets)",
+                               value=np.degrees(lim["slack_rad"]), unit="°"))
+        figs.append(Figure(label="why", value=None, unit=c["why"]))
+        return tuple(figs)
 
 
 def _stitch_tissue(tis: Any, k: int, cfg: SuturingConfig) -> TissueGeometry:
@@ -973,32 +1048,36 @@ def _stitch_tissue(tis: Any, k: int, cfg: SuturingConfig) -> TissueGeometry:
     return TissueGeometry(gamma=float(tis.gamma), l_io=float(st.l_io), w_w=float(st.w_w), h_ti=cfg.h_ti, l_ins=cfg.l_ins)
 
 
-def choose_extract_grasp(T_C_NC: np.ndarray, phi_tip: float, phi_exit: float, camera: Any, cfg: SuturingConfig,
-                         n: int = 25) -> float:
-    """ψ of the extracting arm's grasp on the needle part out of the tissue (tip angle φ_tip, exit
-    at φ_exit in S; ψ about z_NC from the tip): of the angles leaving ``h_ti`` to the exit and the
-    jaws' half width to the tip, the one whose projected grasper body lies farthest from the
-    projected tip (the tip stays visible for eq. 10). Falls back to the middle of the exposed arc."""
+def rank_extract_grasps(T_C_NC: np.ndarray, phi_tip: float, phi_exit: float, camera: Any, cfg: SuturingConfig,
+                        n: int = 25) -> list[tuple[float, float]]:
+    """Candidate ψ of the extracting arm's grasp on the needle part out of the tissue (tip angle
+    φ_tip, exit at φ_exit in S; ψ about z_NC from the tip), best first: of the angles leaving
+    ``h_ti`` to the exit and the jaws' half width to the tip, ranked by how far the projected
+    grasper body lies from the projected tip (px; the tip stays visible for eq. 10), each as
+    (ψ, distance). The middle of the exposed arc alone when the arc is too short."""
+    import cv2
+
     g = cfg.grasper
     r = g.needle_radius
     span = phi_exit - phi_tip                       # exposed arc, rad
     lo, hi = -span + (cfg.h_ti + 0.004) / r, -0.004 / r
     if hi <= lo:
-        return -span / 2
+        return [(-span / 2, 0.0)]
     tip_uv = camera.project(transform_points(T_C_NC, np.array([[r, 0.0, 0.0]])))[0]
-    box = np.array([[x, y, z] for x in (g.body_min[0], g.body_max[0]) for y in (g.body_min[1], g.body_max[1])
-                    for z in (g.body_min[2], g.body_max[2])])
-    best, best_d = (lo + hi) / 2, -np.inf
-    import cv2
-
+    box = grasper_box(g)
+    out = []
     for psi in np.linspace(lo, hi, n):
         T_C_Gr = T_C_NC @ inv_T(T_Gr_NC_at(psi, g))
         uv = camera.project(transform_points(T_C_Gr, box)).astype(np.float32)
-        hull = cv2.convexHull(uv)
-        d = cv2.pointPolygonTest(hull, (float(tip_uv[0]), float(tip_uv[1])), True)
-        if -d > best_d:                             # outside the hull: d < 0
-            best, best_d = float(psi), -d
-    return best
+        d = cv2.pointPolygonTest(cv2.convexHull(uv), (float(tip_uv[0]), float(tip_uv[1])), True)
+        out.append((float(psi), float(-d)))             # outside the hull: d < 0
+    return sorted(out, key=lambda x: -x[1])
+
+
+def choose_extract_grasp(T_C_NC: np.ndarray, phi_tip: float, phi_exit: float, camera: Any, cfg: SuturingConfig,
+                         n: int = 25) -> float:
+    """The best-ranked ψ of :func:`rank_extract_grasps` (the tip's visibility alone)."""
+    return rank_extract_grasps(T_C_NC, phi_tip, phi_exit, camera, cfg, n)[0][0]
 
 
 def height_above_tissue(P_S: np.ndarray, tissue: TissueGeometry) -> np.ndarray:
@@ -1122,10 +1201,59 @@ def choose_handoff(T_C_NC_home: np.ndarray, T_lift: np.ndarray, p_above: np.ndar
     return T_C_NC_home if fallback is None else fallback
 
 
+def joint_slack(arm: Any, q: np.ndarray) -> np.ndarray:
+    """How far encoder joints ``q`` are from the arm's limits, per joint (rad; m on the insertion)."""
+    q = np.asarray(q, dtype=float)
+    return np.minimum(q - arm.lower, arm.upper - q)
+
+
+def check_reach(state: SutureState, steps: list[tuple[str, list]], T_Gr_NC_plan: dict, q_ref: dict,
+                cfg: SuturingConfig) -> tuple[dict, dict]:
+    """Every grasper goal of ``steps`` ((name, waypoints), in execution order) by IK through the
+    registration (the fitted joint offsets: limits in encoder coordinates) with the vision
+    correction's ``limit_margin``, chained per arm from ``q_ref`` so that the roll stays continuous.
+    Returns (the last joints per arm, the least slack per arm and joint); ValueError naming the step,
+    the waypoint and the joints."""
+    q_ref = {a: np.asarray(q, dtype=float).copy() for a, q in q_ref.items()}
+    slack = {a: np.full(6, np.inf) for a in q_ref}
+    first = {a: True for a in q_ref}
+    for step, wps in steps:
+        for j, w in enumerate(wps):
+            for g in w.goals:
+                if g.T is None:
+                    continue
+                T = g.T @ inv_T(T_Gr_NC_plan[g.arm]) if g.carry else g.T
+                T_B_E = inv_T(state.T_C_B[g.arm]) @ T @ inv_T(state.T_E_Gr[g.arm])
+                where = f"at step '{step}' (waypoint {j + 1} of {len(wps)})"
+                try:
+                    q = ik_with_margin(state.kin[g.arm], T_B_E, q_ref[g.arm], cfg.limit_margin)
+                except ValueError as e:
+                    raise ValueError(f"target outside {g.arm}'s workspace {where}: {e}") from None
+                # the IK takes the roll nearest the last waypoint's (within ±π of it), wrapped by 2π where
+                # that leaves its range: the grasper would turn the long way round between two waypoints
+                # (allowed only for an arm's first goal, a transit from where it is)
+                if not first[g.arm] and abs(q[3] - q_ref[g.arm][3]) > np.pi + 1e-9:
+                    raise ValueError(f"target outside {g.arm}'s workspace {where}: the roll would turn "
+                                     f"{np.degrees(q[3] - q_ref[g.arm][3]):.0f}° between two waypoints "
+                                     "(past its ±180° limit, back the other way)")
+                q_ref[g.arm], first[g.arm] = q, False
+                slack[g.arm] = np.minimum(slack[g.arm], joint_slack(state.kin[g.arm], q_ref[g.arm]))
+    return q_ref, slack
+
+
 def make_throw_plan(index: int, preset: str, tis: Any, stitch_index: int, state: SutureState, robots: dict,
                     camera: Any, T_C_NC_home: np.ndarray, cfg: SuturingConfig) -> ThrowPlan:
-    """The plan of one throw; ValueError (the surgeon's reason) when the path is infeasible or a
-    waypoint is outside an arm's workspace."""
+    """The plan of one throw; ValueError (the surgeon's reason) when the path is infeasible or no
+    choice keeps every waypoint inside both arms' joint limits.
+
+    What the paper leaves free is chosen here with every joint checked against its limits (encoder
+    coordinates, through the registered base and joint offsets, ``limit_margin`` kept) over the whole
+    needle path before the plan is proposed: how far the stitch turns the needle before the regrasp
+    (φ_end: the planned amount first, then shorter down to ``min_expose_length`` of needle out, then
+    longer up to the plan's hand-off angle) and where on the exposed arc the extracting arm grasps
+    (ψ, ranked by how well the tip stays in view, :func:`rank_extract_grasps`). The first pair that
+    both arms reach for the approach, stitch, regrasp, extraction and hand-off is the plan; the
+    plan's ``choices`` say which, what was passed over and why."""
     t0 = time.perf_counter()
     ins, ext = state.arms
     st = tis.stitches[stitch_index]
@@ -1150,83 +1278,125 @@ def make_throw_plan(index: int, preset: str, tis: Any, stitch_index: int, state:
     # the wrist through its ±90° limit and singularity on the way (the home pose is near it)
     kin_i = state.kin[ins]
     T_E_NC = state.T_E_Gr[ins] @ state.T_Gr_NC[ins]
-    q_home = _q6(robots[ins])
+    q_home = {a: _q6(robots[a]) for a in (ins, ext)}
     try:
-        q_pre = ik_with_margin(kin_i, inv_T(state.T_C_B[ins]) @ nc(phi_pre) @ inv_T(T_E_NC), q_home, cfg.limit_margin)
+        q_pre = ik_with_margin(kin_i, inv_T(state.T_C_B[ins]) @ nc(phi_pre) @ inv_T(T_E_NC), q_home[ins], cfg.limit_margin)
     except ValueError as e:
         raise ValueError(f"throw {index}: target outside {ins}'s workspace at step 'enter' (the pre-entry pose): {e}") from None
-    enter = [Waypoint(goals=(Goal(arm=ins, T=state.T_C_B[ins] @ kin_i.fk(q_home + s * (q_pre - q_home)) @ T_E_NC,
-                                  carry=True),)) for s in np.linspace(0.0, 1.0, cfg.approach_steps + 1)[1:-1]]
-    enter.append(Waypoint(goals=(Goal(arm=ins, T=nc(phi_pre), carry=True),)))
-    enter += [Waypoint(goals=(Goal(arm=ins, T=nc(f), carry=True),), record=True) for f in arc(phi_pre, path.phi_entry)]
-    # stitch past the plan's hand-off angle (l_g out on each side) until ``expose_length`` of needle is
-    # out of the exit, for a grasp that leaves the tip in view, while the inserting grasper stays
-    # ``clear_length`` from the entry (its grasp point is at S angle φ_tip − ψ_ins)
+    approach = [Waypoint(goals=(Goal(arm=ins, T=state.T_C_B[ins] @ kin_i.fk(q_home[ins] + s * (q_pre - q_home[ins]))
+                                     @ T_E_NC, carry=True),)) for s in np.linspace(0.0, 1.0, cfg.approach_steps + 1)[1:-1]]
+    approach.append(Waypoint(goals=(Goal(arm=ins, T=nc(phi_pre), carry=True),)))
+    approach += [Waypoint(goals=(Goal(arm=ins, T=nc(f), carry=True),), record=True) for f in arc(phi_pre, path.phi_entry)]
+    # the stitch goes past the plan's hand-off angle (l_g out on each side) until ``expose_length`` of
+    # needle is out of the exit, for a grasp that leaves the tip in view, while the inserting grasper
+    # stays ``clear_length`` from the entry (its grasp point is at S angle φ_tip − ψ_ins)
     r_n = path.radius
     psi_ins = -float(np.arctan2(state.T_Gr_NC[ins][1, 0], state.T_Gr_NC[ins][0, 0]))
-    phi_end = min(path.phi_handoff, max(path.phi_exit - cfg.expose_length / r_n,
-                                        path.phi_entry + cfg.clear_length / r_n + psi_ins))
-    stitch = [Waypoint(goals=(Goal(arm=ins, T=nc(f), carry=True),), record=True) for f in arc(path.phi_entry, phi_end)]
-    psi = choose_extract_grasp(nc(phi_end), phi_end, path.phi_exit, camera, cfg)
-    G2 = nc(phi_end) @ inv_T(T_Gr_NC_at(psi, cfg.grasper))
+    phi_default = min(path.phi_handoff, max(path.phi_exit - cfg.expose_length / r_n,
+                                            path.phi_entry + cfg.clear_length / r_n + psi_ins))
+    # the tip turns toward decreasing φ (clockwise about z_S): a shorter stitch ends at a larger φ_end,
+    # at least ``min_expose_length`` of needle out; a longer one at a smaller, the inserting grasper kept
+    # ``clear_length`` from the entry
+    phi_short = path.phi_exit - cfg.min_expose_length / r_n
+    phi_long = path.phi_entry + cfg.clear_length / r_n + psi_ins
+    n_short = max(0, int(np.floor((phi_short - phi_default) / cfg.step_angle + 1e-9)))
+    n_long = min(cfg.longer_stitch_steps, max(0, int(np.floor((phi_default - phi_long) / cfg.step_angle + 1e-9))))
+    phi_ends = ([phi_default] + [phi_default + (i + 1) * cfg.step_angle for i in range(n_short)]
+                + [phi_default - (i + 1) * cfg.step_angle for i in range(n_long)])
+    T_Gr_NC_ins = state.T_Gr_NC[ins]
     out = make_T(np.eye(3), [cfg.grasp_standoff, 0.0, 0.0])
-    # the extracting arm waits out of the inserting arm's way, ``park_distance`` radially out from its grasp
-    # (or less far, where that pose is outside its reach; or where it is, when none is reachable)
-    park = None
-    for f in (1.0, 0.6, 0.3):
-        P = G2 @ make_T(np.eye(3), [f * cfg.park_distance, 0.0, 0.0])
+    passed: list[str] = []
+    chosen = None
+    for i_end, phi_end in enumerate(phi_ends):
+        stitch = [Waypoint(goals=(Goal(arm=ins, T=nc(f), carry=True),), record=True) for f in arc(path.phi_entry, phi_end)]
         try:
-            ik_with_margin(state.kin[ext], inv_T(state.T_C_B[ext]) @ P @ inv_T(state.T_E_Gr[ext]), _q6(robots[ext]),
-                           cfg.limit_margin)
-        except ValueError:
+            q_ins = check_reach(state, [("enter", approach), ("stitch", stitch)], {ins: T_Gr_NC_ins},
+                                {ins: q_home[ins]}, cfg)[0][ins]
+        except ValueError as e:
+            passed.append(f"stitch turned {np.degrees(abs(phi_end - path.phi_entry)):.0f}°: {e}")
             continue
-        park = P
-        break
-    if park is not None:
-        enter.insert(0, Waypoint(goals=(Goal(arm=ext, T=park, servo=False),)))
-    # a grasp: servo through the pre-grasp to the grasp pose with the jaws closed (the markers on the
-    # two jaws form the CAD rectangle only then; the arms touch nothing), then open and close there,
-    # "staying stationary" (§III-B.2)
-    regrasp = [Waypoint(goals=(Goal(arm=ext, T=G2 @ out),)), Waypoint(goals=(Goal(arm=ext, T=G2),)),
-               Waypoint(goals=(Goal(arm=ext, T=G2, jaw="open", servo=False),)),
-               Waypoint(goals=(Goal(arm=ext, T=G2, jaw="close", servo=False),), grasped_by=ext),
-               Waypoint(goals=(Goal(arm=ins, jaw="open"),), holder_after=ext)]
-    G1_hand = nc(phi_end) @ inv_T(state.T_Gr_NC[ins])
-    phi_out = path.phi_exit - path.arc_angle - cfg.extract_margin
-    extract = [Waypoint(goals=(Goal(arm=ins, T=G1_hand @ out, jaw="close", servo=False),))]
-    extract += [Waypoint(goals=(Goal(arm=ext, T=nc(f), carry=True),), record=True) for f in arc(phi_end, phi_out)]
-    lift = make_T(np.eye(3), T_C_S[:3, 1] * cfg.lift) @ nc(phi_out)
-    extract.append(Waypoint(goals=(Goal(arm=ext, T=lift, carry=True),)))
-    T_hand = choose_handoff(T_C_NC_home, lift, transform_points(T_C_S, path.centre) + cfg.handoff_height * T_C_S[:3, 1],
-                            {ins: state.T_Gr_NC[ins], ext: T_Gr_NC_at(psi, cfg.grasper)}, ext, state, robots, camera, cfg,
-                            T_C_S=T_C_S, tissue=tissue)
-    G1_home = T_hand @ inv_T(state.T_Gr_NC[ins])
-    handoff = [Waypoint(goals=(Goal(arm=ext, T=T, carry=True),)) for T in interpolate_pose(lift, T_hand, 3)]
-    handoff += [Waypoint(goals=(Goal(arm=ins, T=G1_home @ out),)), Waypoint(goals=(Goal(arm=ins, T=G1_home),)),
-                Waypoint(goals=(Goal(arm=ins, T=G1_home, jaw="open", servo=False),)),
-                Waypoint(goals=(Goal(arm=ins, T=G1_home, jaw="close", servo=False),), grasped_by=ins),
-                Waypoint(goals=(Goal(arm=ext, jaw="open"),), holder_after=ins)]
-    G2_home = T_hand @ inv_T(T_Gr_NC_at(psi, cfg.grasper))
-    handoff.append(Waypoint(goals=(Goal(arm=ext, T=G2_home @ out, jaw="close", servo=False),)))
-    waypoints = {"enter": enter, "stitch": stitch, "regrasp": regrasp, "extract": extract, "handoff": handoff}
-    # every grasper goal must be reachable through the registration (the needle as planned in each arm)
-    T_Gr_NC_plan = {ins: state.T_Gr_NC[ins], ext: T_Gr_NC_at(psi, cfg.grasper)}
-    q_ref = {a: _q6(robots[a]) for a in (ins, ext)}             # chained: the roll stays continuous
-    for step, wps in waypoints.items():
-        for j, w in enumerate(wps):
-            for g in w.goals:
-                if g.T is None:
-                    continue
-                T = g.T @ inv_T(T_Gr_NC_plan[g.arm]) if g.carry else g.T
-                T_B_E = inv_T(state.T_C_B[g.arm]) @ T @ inv_T(state.T_E_Gr[g.arm])
+        ranked = rank_extract_grasps(nc(phi_end), phi_end, path.phi_exit, camera, cfg)
+        for i_psi, (psi, _) in enumerate(ranked):
+            G2 = nc(phi_end) @ inv_T(T_Gr_NC_at(psi, cfg.grasper))
+            # the extracting arm waits out of the inserting arm's way, ``park_distance`` radially out
+            # from its grasp (or less far, where that pose is outside its reach; or where it is)
+            park = None
+            for f in (1.0, 0.6, 0.3):
+                P = G2 @ make_T(np.eye(3), [f * cfg.park_distance, 0.0, 0.0])
                 try:
-                    q_ref[g.arm] = ik_with_margin(state.kin[g.arm], T_B_E, q_ref[g.arm], cfg.limit_margin)
-                except ValueError as e:
-                    raise ValueError(f"throw {index}: target outside {g.arm}'s workspace at step '{step}' "
-                                     f"(waypoint {j + 1} of {len(wps)}): {e}") from None
+                    ik_with_margin(state.kin[ext], inv_T(state.T_C_B[ext]) @ P @ inv_T(state.T_E_Gr[ext]), q_home[ext],
+                                   cfg.limit_margin)
+                except ValueError:
+                    continue
+                park = P
+                break
+            parked = [Waypoint(goals=(Goal(arm=ext, T=park, servo=False),))] if park is not None else []
+            # a grasp: servo through the pre-grasp to the grasp pose with the jaws closed (the markers on
+            # the two jaws form the CAD rectangle only then; the arms touch nothing), then open and close
+            # there, "staying stationary" (§III-B.2)
+            regrasp = [Waypoint(goals=(Goal(arm=ext, T=G2 @ out),)), Waypoint(goals=(Goal(arm=ext, T=G2),)),
+                       Waypoint(goals=(Goal(arm=ext, T=G2, jaw="open", servo=False),)),
+                       Waypoint(goals=(Goal(arm=ext, T=G2, jaw="close", servo=False),), grasped_by=ext),
+                       Waypoint(goals=(Goal(arm=ins, jaw="open"),), holder_after=ext)]
+            G1_hand = nc(phi_end) @ inv_T(T_Gr_NC_ins)
+            phi_out = path.phi_exit - path.arc_angle - cfg.extract_margin
+            extract = [Waypoint(goals=(Goal(arm=ins, T=G1_hand @ out, jaw="close", servo=False),))]
+            extract += [Waypoint(goals=(Goal(arm=ext, T=nc(f), carry=True),), record=True) for f in arc(phi_end, phi_out)]
+            lift = make_T(np.eye(3), T_C_S[:3, 1] * cfg.lift) @ nc(phi_out)
+            extract.append(Waypoint(goals=(Goal(arm=ext, T=lift, carry=True),)))
+            T_plan = {ins: T_Gr_NC_ins, ext: T_Gr_NC_at(psi, cfg.grasper)}
+            try:
+                check_reach(state, [("enter", parked), ("regrasp", regrasp), ("extract", extract)], T_plan,
+                            {ins: q_ins, ext: q_home[ext]}, cfg)
+            except ValueError as e:
+                passed.append(f"stitch turned {np.degrees(abs(phi_end - path.phi_entry)):.0f}°, extracting grasp "
+                              f"ψ {np.degrees(psi):.0f}°: {e}")
+                continue
+            T_hand = choose_handoff(T_C_NC_home, lift, transform_points(T_C_S, path.centre)
+                                    + cfg.handoff_height * T_C_S[:3, 1], T_plan, ext, state, robots, camera, cfg,
+                                    T_C_S=T_C_S, tissue=tissue)
+            G1_home = T_hand @ inv_T(T_Gr_NC_ins)
+            handoff = [Waypoint(goals=(Goal(arm=ext, T=T, carry=True),)) for T in interpolate_pose(lift, T_hand, 3)]
+            handoff += [Waypoint(goals=(Goal(arm=ins, T=G1_home @ out),)), Waypoint(goals=(Goal(arm=ins, T=G1_home),)),
+                        Waypoint(goals=(Goal(arm=ins, T=G1_home, jaw="open", servo=False),)),
+                        Waypoint(goals=(Goal(arm=ins, T=G1_home, jaw="close", servo=False),), grasped_by=ins),
+                        Waypoint(goals=(Goal(arm=ext, jaw="open"),), holder_after=ins)]
+            G2_home = T_hand @ inv_T(T_Gr_NC_at(psi, cfg.grasper))
+            handoff.append(Waypoint(goals=(Goal(arm=ext, T=G2_home @ out, jaw="close", servo=False),)))
+            waypoints = {"enter": parked + approach, "stitch": stitch, "regrasp": regrasp, "extract": extract,
+                         "handoff": handoff}
+            try:                                 # the whole throw in execution order, both arms chained
+                _, slack = check_reach(state, list(waypoints.items()), T_plan, q_home, cfg)
+            except ValueError as e:
+                passed.append(f"stitch turned {np.degrees(abs(phi_end - path.phi_entry)):.0f}°, extracting grasp "
+                              f"ψ {np.degrees(psi):.0f}°: {e}")
+                continue
+            chosen = (i_end, phi_end, i_psi, len(ranked), psi, waypoints, slack)
+            break
+        if chosen is not None:
+            break
+    if chosen is None:
+        why = passed[0] if len(passed) == 1 else f"{passed[0]}; … ({len(passed)} choices tried, the last: {passed[-1]})"
+        raise ValueError(f"throw {index}: no stitch end or extracting grasp keeps both arms inside their joint limits "
+                         f"(encoder coordinates, registered offsets, margin kept): {why}")
+    i_end, phi_end, i_psi, n_psi, psi, waypoints, slack = chosen
+    from core.robots.raven import JOINT_NAMES
+
+    limit = {}
+    for a, s in slack.items():
+        j = int(np.argmin(np.where(np.arange(6) == 2, np.inf, s)))          # the revolute joints (rad)
+        limit[a] = {"joint": JOINT_NAMES[j], "slack_rad": float(s[j]), "insertion_slack_m": float(s[2])}
+    choices = {"stitch_turn_rad": float(abs(phi_end - path.phi_entry)),
+               "stitch_turn_default_rad": float(abs(phi_default - path.phi_entry)),
+               "exposed_m": float(max(path.phi_exit - phi_end, 0.0) * r_n),
+               "psi_extract_rank": i_psi + 1, "psi_candidates": n_psi, "passed_over": passed[:8],
+               "passed_over_count": len(passed), "closest_to_limit": limit,
+               "why": ("the planned stitch end and the extracting grasp that best keeps the tip in view"
+                       if not passed else f"{len(passed)} choice{'s' if len(passed) > 1 else ''} passed over "
+                       f"(a joint past its limit): {passed[0]}")}
     return ThrowPlan(index=index, preset=preset, inserting=ins, extracting=ext, tissue=tissue, needle_plan=plan,
                      T_C_S=T_C_S, I_d=np.asarray(st.I_d), O_d=np.asarray(st.O_d), E_i=np.asarray(st.E_i),
-                     E_o=np.asarray(st.E_o), psi_extract=psi, waypoints=waypoints, plan_ms=plan_ms)
+                     E_o=np.asarray(st.E_o), psi_extract=psi, waypoints=waypoints, plan_ms=plan_ms, choices=choices)
 
 
 def throw_steps(plan: ThrowPlan) -> tuple[Step, ...]:
@@ -1336,8 +1506,7 @@ class SuturingGesture:
                 if np.all((uv >= m) & (uv <= np.array([cam.width - m, cam.height - m]))):
                     continue                             # already in both views: register where it is
                 p = T_C_S[:3, 3] + cfg.registration_height * T_C_S[:3, 1] + off * T_C_S[:3, 0]
-                R = start[a][:3, :3]
-                start[a] = make_T(R, p)
+                start[a] = self._registration_centre(rig, S, a, start[a], p)
         if tis is not None and tis.stitches:          # first lift the needle straight off the tissue
             y_S = np.asarray(tis.stitches[0].T_C_S, dtype=float)[:3, 1]
             a = S.arms[0]
@@ -1379,6 +1548,47 @@ class SuturingGesture:
             goals.append(q)
         return SetupPlan(preset=preset, inserting=S.arms[0], extracting=S.arms[1], samples=tuple(samples),
                          joint_goals=tuple(goals))
+
+    def _registration_centre(self, rig: Any, S: SutureState, arm: str, T_start: np.ndarray, p: np.ndarray) -> np.ndarray:
+        """The centre of an arm's registration poses when its start pose is out of view: at ``p`` (above
+        the first stitch) in the start orientation when the arm reaches that (through its nominal
+        registration: the offsets are not known yet; the draws about it are each checked again) and the
+        cameras see its markers there; else, of the poses from ``p`` back toward the start pose in the
+        start orientation turned about the marker face's normal z_Gr and tilted up to 30° about x_Gr and
+        y_Gr (the marker face still within 60° of facing the camera), the reachable one in both views
+        whose tool joints keep farthest from their limits (the ten draws about it need room).
+        ValueError with the reason."""
+        cfg, robot, cam = self.config, rig.robots[arm], rig.camera
+        T_B_C = inv_T(S.T_C_B_nominal[arm])
+        best, best_slack, last = None, -np.inf, "no candidate"
+        tilts = np.radians([0.0, 15.0, -15.0, 30.0, -30.0])
+        for lam in (0.0, 0.25, 0.5, 0.75):
+            pos = (1 - lam) * np.asarray(p, dtype=float) + lam * T_start[:3, 3]
+            for beta in np.radians([0, 20, -20, 40, -40, 60, -60, 90, -90, 120, -120, 150, -150, 180]):
+                for tx in tilts:
+                    for ty in tilts:
+                        R = T_start[:3, :3] @ Rotation.from_euler("xyz", [tx, ty, beta]).as_matrix()
+                        if float(R[:, 2] @ -pos) < np.cos(np.radians(60.0)) * np.linalg.norm(pos):
+                            continue
+                        T = make_T(R, pos)
+                        try:
+                            q = robot.arm.ik(T_B_C @ T @ inv_T(S.T_E_Gr[arm]), q_ref=_q6(robot))
+                        except ValueError as e:
+                            last = str(e)
+                            continue
+                        if not graspers_in_view({arm: T}, cam, cfg.grasper):
+                            last = "the markers would be outside a camera's view"
+                            continue
+                        if lam == 0.0 and beta == 0.0 and tx == 0.0 and ty == 0.0:
+                            return T                   # the start orientation above the stitch: as planned
+                        slack = float(joint_slack(robot.arm, q)[3:].min())
+                        if slack > best_slack:
+                            best, best_slack = T, slack
+        if best is None:
+            raise ValueError(f"{arm}'s registration centre: no pose above the first stitch or on the way back to its "
+                             f"start pose, turned about the marker normal or tilted, is reachable and in view "
+                             f"(last: {last})")
+        return best
 
     def program(self, rig: Any):
         """Fig. 7: tissue → preset → grasp + registration → throws → per throw the five steps and the
@@ -1460,13 +1670,14 @@ class SuturingGesture:
                 yield self._fault("occlusion", reason, "register")
                 return Outcome("failed", reason)
             # eq. 5–7 with the joints' encoder offsets (see register_base_and_offsets)
-            T_C_B, off, rp, rr = register_base_and_offsets(rig.robots[a].arm, np.stack(Tb[a]), np.stack(Tc[a]),
-                                                           S.T_C_B_nominal[a])
+            T_C_B, off, rp, rr, kept = register_robust(rig.robots[a].arm, np.stack(Tb[a]), np.stack(Tc[a]),
+                                                       S.T_C_B_nominal[a])
             S.T_C_B[a] = T_C_B
             S.kin[a] = OffsetArm(rig.robots[a].arm, off)
-            S.samples[a] = [(np.asarray(q, dtype=float), T) for q, T in zip(Tb[a], Tc[a])]
+            S.samples[a] = [(np.asarray(q, dtype=float), T) for q, T, k in zip(Tb[a], Tc[a], kept) if k]
             S.refit_at[a] = len(S.samples[a])
-            reg[a] = {"samples": len(Tb[a]), "rms_residual_mm": rp * 1e3, "rms_residual_deg": float(np.degrees(rr)),
+            reg[a] = {"samples": len(Tb[a]), "left_out": int((~kept).sum()),
+                      "rms_residual_mm": rp * 1e3, "rms_residual_deg": float(np.degrees(rr)),
                       "joint_offsets": np.round(off, 5).tolist(),
                       "change_from_nominal_mm": float(np.linalg.norm(T_C_B[:3, 3] - S.T_C_B_nominal[a][:3, 3]) * 1e3),
                       "change_from_nominal_deg": float(np.degrees(rotation_angle(T_C_B[:3, :3], S.T_C_B_nominal[a][:3, :3])))}
@@ -1565,31 +1776,26 @@ class SuturingGesture:
         S.trajectory = []
         wp = plan.waypoints
         t0 = float(getattr(rig, "time", 0.0))
-        for step, hold in (("enter", False), ("stitch", True)):
-            r = yield from self._run(f"{step}-{k}", ServoExecutor(S, wp[step], label=f"{step} {k}", hold_to_run=hold,
-                                                                   record_phase=step))
+        # (step, hold to run, phase the trajectory records, whose grasp ᴳʳT_NC is registered after it and
+        # from which other arm's: eq. 8–10)
+        sequence = (("enter", False, "enter", None), ("stitch", True, "stitch", None),
+                    ("regrasp", False, "", (ext, ins, f"{ext}'s grasp: ᴳʳT_NC cannot be registered", "extracting grasp")),
+                    ("extract", False, "extract", None),
+                    ("handoff", False, "", (ins, ext, "the hand-off", "hand-off")))
+        for step, hold, phase, then in sequence:
+            label = f"{'hand-off' if step == 'handoff' else step} {k}"
+            r = yield from self._run(f"{step}-{k}", ServoExecutor(S, wp[step], label=label, hold_to_run=hold,
+                                                                   record_phase=phase))
             if not r.done:
                 return Outcome("failed", f"step '{step}-{k}' failed: {r.reason}")
-        r = yield from self._run(f"regrasp-{k}", ServoExecutor(S, wp["regrasp"], label=f"regrasp {k}"))
-        if not r.done:
-            return Outcome("failed", f"step 'regrasp-{k}' failed: {r.reason}")
-        ok = yield from self._register_tip(rig, S, ext, f"throw {k}: extracting grasp", other=ins)
-        if not ok:
-            reason = f"throw {k}: the needle tip is not visible after {ext}'s grasp: ᴳʳT_NC cannot be registered"
-            yield self._fault("occlusion", reason, f"regrasp-{k}")
-            return Outcome("failed", reason)
-        r = yield from self._run(f"extract-{k}", ServoExecutor(S, wp["extract"], label=f"extract {k}",
-                                                               record_phase="extract"))
-        if not r.done:
-            return Outcome("failed", f"step 'extract-{k}' failed: {r.reason}")
-        r = yield from self._run(f"handoff-{k}", ServoExecutor(S, wp["handoff"], label=f"hand-off {k}"))
-        if not r.done:
-            return Outcome("failed", f"step 'handoff-{k}' failed: {r.reason}")
-        ok = yield from self._register_tip(rig, S, ins, f"throw {k}: hand-off", other=ext)
-        if not ok:
-            reason = f"throw {k}: the needle tip is not visible after the hand-off"
-            yield self._fault("occlusion", reason, f"handoff-{k}")
-            return Outcome("failed", reason)
+            if then is None:
+                continue
+            arm, other, after, what = then
+            ok = yield from self._register_tip(rig, S, arm, f"throw {k}: {what}", other=other)
+            if not ok:
+                reason = f"throw {k}: the needle tip is not visible after {after}"
+                yield self._fault("occlusion", reason, f"{step}-{k}")
+                return Outcome("failed", reason)
         row = self.measure_throw(plan, S.trajectory)
         row.update(throw=k, time_s=float(getattr(rig, "time", 0.0)) - t0, plan_ms=plan.plan_ms,
                    digest=plan.digest)

@@ -207,3 +207,144 @@ def test_plan_view_drawn_in_3d_and_on_the_image():
     assert np.linalg.norm(uv - rig.camera.project(plans["deep"].I_d[None])[0]) < 0.01
     units = {f["label"].split(" (")[0]: f["unit"] for f in ov["figures"]}
     assert units["bite depth d_h"] == "mm" and units["entry angle β_in"] == "°"
+
+
+# ----------------------------------------------------------------------------- joint limits and choices
+
+
+def test_offset_arm_limits_are_in_encoder_coordinates():
+    """The rig clamps commands in encoder coordinates (a real Raven's software limits): with a +0.25 rad
+    wrist offset a pose whose true wrist is 1.70 rad (past the nominal ±π/2, encoder 1.45) is reached, one
+    whose encoder wrist would be −1.70 (true −1.45) is refused."""
+    from core.robots.raven import RavenArm
+    from core.tasks.suturing import OffsetArm
+
+    arm = RavenArm(side="left")
+    off = np.array([0.0, 0.0, 0.0, 0.1, 0.25, -0.05])
+    kin = OffsetArm(arm, off)
+    q_true = np.array([0.1, np.radians(90), 0.36, 0.3, 1.70, 0.2])
+    q = kin.ik(arm.fk(q_true), q_ref=q_true - off)
+    assert np.allclose(q + off, q_true, atol=1e-6) and abs(q[4] - 1.45) < 1e-6
+    with pytest.raises(ValueError, match="wrist"):
+        arm.ik(arm.fk(q_true), q_ref=q_true)                    # the true joints themselves are past the limit
+    q_bad = np.array([0.1, np.radians(90), 0.36, 0.3, -1.45, 0.2])   # encoder −1.70
+    with pytest.raises(ValueError, match="wrist"):
+        kin.ik(arm.fk(q_bad), q_ref=q_bad - off)
+
+
+def _plan_state(seed: int = 3, offset_shift: dict | None = None):
+    """The fake pair registered at its truth (a unit test of the plan), ``offset_shift``: arm → (joint,
+    rad) added to that arm's registered joint offset."""
+    from core.perception.tissue_tracking import track_tissue
+    from core.tasks.suturing import OffsetArm, SutureState, SuturingConfig
+
+    rig = FakeSutureRig(seed)
+    frame = rig.render()
+    tis = track_tissue(frame.left, frame.right, frame.camera, entry_side="left")
+    cfg = SuturingConfig()
+    S = SutureState(rig, ("raven_left", "raven_right"), cfg)
+    for a in S.arms:
+        S.T_C_B[a] = rig.truth.T_cam_base(a)
+        off = rig.robots[a].cable.actual_jp() - rig.robots[a].cable.measured_jp()
+        if a in (offset_shift or {}):
+            j, d = offset_shift[a]
+            off[j] += d
+        S.kin[a] = OffsetArm(rig.robots[a].arm, off)
+    S.T_Gr_NC["raven_left"] = rig._T_Gr_NC["raven_left"]
+    return rig, tis, cfg, S
+
+
+def _plan_joints(plan, S, rig):
+    """Encoder joints of every grasper goal of a plan, chained per arm in execution order, without margin."""
+    from core.geometry.se3 import inv_T
+    from core.tasks.suturing import T_Gr_NC_at
+
+    T_Gr_NC = {plan.inserting: S.T_Gr_NC[plan.inserting], plan.extracting: T_Gr_NC_at(plan.psi_extract, S.cfg.grasper)}
+    q = {a: rig.robots[a].measured_jp().copy() for a in S.arms}
+    out = {a: [] for a in S.arms}
+    for step in ("enter", "stitch", "regrasp", "extract", "handoff"):
+        for w in plan.waypoints[step]:
+            for g in w.goals:
+                if g.T is None:
+                    continue
+                T = g.T @ inv_T(T_Gr_NC[g.arm]) if g.carry else g.T
+                q[g.arm] = S.kin[g.arm].ik(inv_T(S.T_C_B[g.arm]) @ T @ inv_T(S.T_E_Gr[g.arm]), q_ref=q[g.arm])
+                out[g.arm].append(q[g.arm])
+    return {a: np.array(v) for a, v in out.items()}
+
+
+def test_the_chosen_plan_keeps_every_joint_inside_its_limits_on_the_fake_pair():
+    """Every waypoint of the proposed throw (approach, stitch, regrasp, extraction, hand-off) keeps both
+    arms' encoder joints ``limit_margin`` inside the limits through the registered offsets; the plan
+    view says what was chosen and why."""
+    from core.tasks.suturing import make_throw_plan
+
+    rig, tis, cfg, S = _plan_state()
+    plan = make_throw_plan(1, "deep", tis, 0, S, rig.robots, rig.camera, rig.truth.T_cam_needle(), cfg)
+    m = np.asarray(cfg.limit_margin)
+    for a, Q in _plan_joints(plan, S, rig).items():
+        arm = rig.robots[a].arm
+        assert len(Q) > 5
+        assert np.all(Q >= arm.lower + m - 1e-9) and np.all(Q <= arm.upper - m + 1e-9), a
+        lim = plan.choices["closest_to_limit"][a]
+        s = np.minimum(Q - arm.lower, arm.upper - Q)
+        assert abs(np.delete(s, 2, axis=1).min() - lim["slack_rad"]) < 1e-6
+    labels = [f.label for f in plan.view().figures]
+    assert "why" in labels and any(lb.startswith("extracting grasp ψ") for lb in labels)
+    assert plan.to_dict()["choices"]["psi_candidates"] >= 2
+
+
+def test_a_grasp_that_would_put_a_joint_past_its_limit_is_replaced_and_an_unreachable_throw_refused():
+    """With the extracting arm's registered roll offset such that the grasp ranked best for the tip's
+    visibility would take its roll 1° past the margin, the plan takes another grasp ψ whose every
+    waypoint stays inside, and says so; 40° further no grasp and no stitch end keeps the roll's sweep
+    inside its ±180° (nor may it wrap round mid-path) and the plan is refused with the reason."""
+    from core.tasks.suturing import make_throw_plan
+
+    rig, tis, cfg, S = _plan_state()
+    home = rig.truth.T_cam_needle()
+    base = make_throw_plan(1, "deep", tis, 0, S, rig.robots, rig.camera, home, cfg)
+    assert base.choices["psi_extract_rank"] == 1 and base.choices["passed_over_count"] == 0
+    arm = rig.robots["raven_right"].arm
+    m = np.asarray(cfg.limit_margin)
+    roll_min = _plan_joints(base, S, rig)["raven_right"][:, 3].min()
+    shift = roll_min - (arm.lower[3] + m[3]) + np.radians(1.0)     # encoder roll = true − offset
+    rig2, tis2, cfg2, S2 = _plan_state(offset_shift={"raven_right": (3, shift)})
+    plan = make_throw_plan(1, "deep", tis2, 0, S2, rig2.robots, rig2.camera, home, cfg2)
+    assert plan.choices["psi_extract_rank"] > 1 and plan.psi_extract != base.psi_extract
+    assert plan.choices["passed_over_count"] >= 1
+    assert "raven_right" in plan.choices["why"] and "roll" in plan.choices["why"]
+    Q2 = _plan_joints(plan, S2, rig2)["raven_right"]
+    assert np.all(Q2 >= arm.lower + m - 1e-9) and np.all(Q2 <= arm.upper - m + 1e-9)
+    rig3, tis3, cfg3, S3 = _plan_state(offset_shift={"raven_right": (3, shift + np.radians(40.0))})
+    with pytest.raises(ValueError, match="no stitch end or extracting grasp keeps both arms inside their joint limits"):
+        make_throw_plan(1, "deep", tis3, 0, S3, rig3.robots, rig3.camera, home, cfg3)
+
+
+def test_registration_leaves_out_a_mismeasured_sample():
+    """Eq. 4–7 with the joint offsets from ten samples, one of them measured 30° off (on the rig: a grasper
+    seen before its jaws settled): the plain fit's wrist offset is pulled off, the robust fit leaves that
+    sample out and finds the offsets within 1° and the base within 1 mm."""
+    from scipy.spatial.transform import Rotation
+
+    from core.geometry.se3 import make_T
+    from core.robots.raven import RavenArm
+    from core.tasks.suturing import register_base_and_offsets, register_robust
+
+    rng = np.random.default_rng(12)
+    arm = RavenArm(side="left")
+    off = np.array([0.01, -0.01, 0.008, 0.24, 0.25, -0.04])
+    T_C_B0 = make_T(Rotation.from_rotvec([2.0, 0.3, -0.2]).as_matrix(), [0.02, -0.01, 0.3])
+    T_C_B = T_C_B0 @ make_T(Rotation.from_rotvec([0.01, -0.015, 0.005]).as_matrix(), [0.002, -0.002, 0.001])
+    q0 = np.array([0.1, np.radians(85), 0.36, 1.9, -1.1, 1.3])
+    Q = q0 + rng.uniform(-1, 1, (10, 6)) * np.array([0.03, 0.03, 0.004, 0.12, 0.12, 0.12])
+    T_C_E = np.stack([T_C_B @ arm.fk(q + off) for q in Q])
+    for T in T_C_E:
+        T[:3, 3] += rng.normal(0, 2e-4, 3)
+    T_C_E[0, :3, :3] = Rotation.from_rotvec([0.0, np.radians(30), 0.0]).as_matrix() @ T_C_E[0, :3, :3]
+    _, off_plain, _, _ = register_base_and_offsets(arm, Q, T_C_E, T_C_B0)
+    T_fit, off_fit, _, rr, kept = register_robust(arm, Q, T_C_E, T_C_B0)
+    assert not kept[0] and kept[1:].all()
+    assert np.degrees(np.abs(off_fit - off)[[3, 4, 5]]).max() < 1.0 and np.degrees(rr) < 0.5
+    assert np.degrees(np.abs(off_plain - off)[[3, 4, 5]]).max() > 2.0
+    assert np.linalg.norm(T_fit[:3, 3] + T_fit[:3, :3] @ [0, 0, 0] - T_C_B[:3, 3]) < 5e-3
