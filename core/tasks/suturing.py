@@ -1506,7 +1506,7 @@ class SuturingGesture:
                 if np.all((uv >= m) & (uv <= np.array([cam.width - m, cam.height - m]))):
                     continue                             # already in both views: register where it is
                 p = T_C_S[:3, 3] + cfg.registration_height * T_C_S[:3, 1] + off * T_C_S[:3, 0]
-                start[a] = self._registration_centre(rig, S, a, start[a], p)
+                start[a] = self._registration_centre(rig, S, a, start[a], p, T_C_S[:3, 1])
         if tis is not None and tis.stitches:          # first lift the needle straight off the tissue
             y_S = np.asarray(tis.stitches[0].T_C_S, dtype=float)[:3, 1]
             a = S.arms[0]
@@ -1549,44 +1549,51 @@ class SuturingGesture:
         return SetupPlan(preset=preset, inserting=S.arms[0], extracting=S.arms[1], samples=tuple(samples),
                          joint_goals=tuple(goals))
 
-    def _registration_centre(self, rig: Any, S: SutureState, arm: str, T_start: np.ndarray, p: np.ndarray) -> np.ndarray:
+    def _registration_centre(self, rig: Any, S: SutureState, arm: str, T_start: np.ndarray, p: np.ndarray,
+                             up: np.ndarray) -> np.ndarray:
         """The centre of an arm's registration poses when its start pose is out of view: at ``p`` (above
         the first stitch) in the start orientation when the arm reaches that (through its nominal
         registration: the offsets are not known yet; the draws about it are each checked again) and the
-        cameras see its markers there; else, of the poses from ``p`` back toward the start pose in the
-        start orientation turned about the marker face's normal z_Gr and tilted up to 30° about x_Gr and
-        y_Gr (the marker face still within 60° of facing the camera), the reachable one in both views
-        whose tool joints keep farthest from their limits (the ten draws about it need room).
-        ValueError with the reason."""
+        cameras see its markers there (predicted inside both images). Else, of the poses at ``p`` or 10 mm
+        higher (along ``up``, the tissue normal) or moved back toward the start pose, in the start
+        orientation tilted by up to 30°
+        about x_Gr and y_Gr (the marker face toward the camera; not turned about z_Gr, which would swing
+        the held needle, whose place in the grasper is not registered yet, below the grasper: with the
+        nominal kinematics ≈ 20 mm low that put it into the tissue), reachable with half
+        ``sample_rotation`` of room on the tool joints (for the draws about it) and with the markers in
+        both views: the highest, then the one with the most room. ValueError with the reason."""
         cfg, robot, cam = self.config, rig.robots[arm], rig.camera
         T_B_C = inv_T(S.T_C_B_nominal[arm])
-        best, best_slack, last = None, -np.inf, "no candidate"
+        best, best_key, last = None, None, "no candidate"
         tilts = np.radians([0.0, 15.0, -15.0, 30.0, -30.0])
-        for lam in (0.0, 0.25, 0.5, 0.75):
-            pos = (1 - lam) * np.asarray(p, dtype=float) + lam * T_start[:3, 3]
-            for beta in np.radians([0, 20, -20, 40, -40, 60, -60, 90, -90, 120, -120, 150, -150, 180]):
+        for lam in (0.0, 0.25, 0.5):
+            for dh in (0.0, 0.01):
+                pos = (1 - lam) * np.asarray(p, dtype=float) + lam * T_start[:3, 3] + dh * np.asarray(up, dtype=float)
                 for tx in tilts:
                     for ty in tilts:
-                        R = T_start[:3, :3] @ Rotation.from_euler("xyz", [tx, ty, beta]).as_matrix()
-                        if float(R[:, 2] @ -pos) < np.cos(np.radians(60.0)) * np.linalg.norm(pos):
-                            continue
+                        R = T_start[:3, :3] @ Rotation.from_euler("xy", [tx, ty]).as_matrix()
                         T = make_T(R, pos)
                         try:
                             q = robot.arm.ik(T_B_C @ T @ inv_T(S.T_E_Gr[arm]), q_ref=_q6(robot))
                         except ValueError as e:
                             last = str(e)
                             continue
-                        if not graspers_in_view({arm: T}, cam, cfg.grasper):
+                        if not graspers_in_view({arm: T}, cam, cfg.grasper, margin=0.0):
                             last = "the markers would be outside a camera's view"
                             continue
-                        if lam == 0.0 and beta == 0.0 and tx == 0.0 and ty == 0.0:
+                        if lam == 0.0 and dh == 0.0 and tx == 0.0 and ty == 0.0:
                             return T                   # the start orientation above the stitch: as planned
                         slack = float(joint_slack(robot.arm, q)[3:].min())
-                        if slack > best_slack:
-                            best, best_slack = T, slack
+                        if slack < cfg.sample_rotation / 2:
+                            last = (f"{np.degrees(slack):.1f}° of room on a tool joint, the draws need "
+                                    f"{np.degrees(cfg.sample_rotation / 2):.0f}°")
+                            continue
+                        key = (dh, -lam, slack)
+                        if best_key is None or key > best_key:
+                            best, best_key = T, key
         if best is None:
-            raise ValueError(f"{arm}'s registration centre: no pose above the first stitch or on the way back to its "
-                             f"start pose, turned about the marker normal or tilted, is reachable and in view "
+            raise ValueError(f"{arm}'s registration centre: no pose above the first stitch, 10 mm higher or on the way "
+                             f"back to its start pose, tilted up to 30°, is reachable with room and in view "
                              f"(last: {last})")
         return best
 
