@@ -16,6 +16,14 @@ are the gesture's own measurement (eq. 16–17, from the marker-measured traject
 absolute errors against the plan are averaged (``e_in_mm_mean`` …). ``success_count``: sessions
 ending ``done`` with the needle back in the inserting arm (the rig's grasp state).
 ``vision_iterations_median``: eq. 13 steps per waypoint; ``plan_ms_median``: the planner.
+
+The kinematic controller's runs fault before the stitch on the rig (26 mm off, the needle meets the
+tissue or the tray in the approach and slips), so ``kinematic_rmse_*`` stays empty; the error a
+kinematic-only controller would make along the *same* trajectories is measured on the vision runs:
+per tick of the stitch and extraction, the needle centre as the encoders and the robot's nominal
+registration put it (ᶜT_B,nominal·FK(q̂)·ᴱT_Gr·ᴳʳT_NC, the gesture's registered needle grasp) against
+the truth, ``kinematic_estimate_rmse_mm`` / ``…_deg`` (a kinematic controller commands joints that put
+this estimate on the plan, so this is its error there).
 """
 
 from __future__ import annotations
@@ -50,6 +58,14 @@ def trial_design(n: int, seed0: int) -> list[tuple[str, str, int]]:
     return out
 
 
+def kinematic_needle_estimate(robot, T_E_Gr: np.ndarray, T_Gr_NC: np.ndarray) -> np.ndarray:
+    """ᶜT_NC as a kinematic-only controller sees it: the encoders' joints through the robot's
+    nominal registration and its kinematics (no offsets), the grasper mount and the needle grasp."""
+    from core.tasks.suturing import _q6
+
+    return np.asarray(robot.T_cam_base_estimate, dtype=float) @ robot.arm.fk(_q6(robot)) @ T_E_Gr @ T_Gr_NC
+
+
 def run_session(scene: str, preset: str, seed: int, *, controller: str = "vision", max_time: float = 120.0) -> dict:
     """One scripted session; returns its outcome, truth errors and the gesture's measurements."""
     from core.sim.world import World
@@ -62,7 +78,7 @@ def run_session(scene: str, preset: str, seed: int, *, controller: str = "vision
     sup = Supervisor(gesture=gesture, rig=rig, config=SupervisorConfig(heartbeat_timeout=None, live_frame_period=None))
     events: list = []
     sup.add_listener(events.append)
-    truth = []
+    truth, kin_est = [], []
     try:
         for _ in range(int(max_time / rig.control_period)):
             s = sup.snapshot()
@@ -78,6 +94,13 @@ def run_session(scene: str, preset: str, seed: int, *, controller: str = "vision
                     sup.pedal(True, "bench")
             if cur and cur["state"] == "executing" and cur["id"].split("-")[0] in ("stitch", "extract"):
                 truth.append(rig.truth.T_cam_needle())
+                S = gesture.state
+                h = rig.needle_holder()
+                if controller == "vision" and S is not None and h is not None and S.T_Gr_NC.get(h) is not None:
+                    est = kinematic_needle_estimate(rig.robots[h], S.T_E_Gr[h], S.T_Gr_NC[h])
+                    T = truth[-1]
+                    kin_est.append((np.linalg.norm(est[:3, 3] - T[:3, 3]),
+                                    np.arccos(np.clip(abs(est[:3, 2] @ T[:3, 2]), 0.0, 1.0))))
             sup.tick()
         s = sup.snapshot()
         plan = sup.plan
@@ -92,6 +115,10 @@ def run_session(scene: str, preset: str, seed: int, *, controller: str = "vision
             a = np.array([np.arccos(np.clip(abs(T[:3, 2] @ z), 0, 1)) for T in truth])
             row.update(centre_rmse_mm=float(np.sqrt(np.mean(e ** 2)) * 1e3),
                        normal_rmse_deg=float(np.degrees(np.sqrt(np.mean(a ** 2)))), plan_ms=plan.plan_ms)
+        if kin_est:
+            e = np.array(kin_est)
+            row.update(kinematic_estimate_rmse_mm=float(np.sqrt(np.mean(e[:, 0] ** 2)) * 1e3),
+                       kinematic_estimate_rmse_deg=float(np.degrees(np.sqrt(np.mean(e[:, 1] ** 2)))))
         throws = [e.data for e in events if e.kind == "throw"]
         if throws and throws[0].get("errors"):
             row["errors"] = {k: abs(float(throws[0]["errors"][k])) for k in KEYS}
@@ -132,6 +159,8 @@ def run(args) -> int:
         "needle_centre_rmse_deg": rms([r.get("normal_rmse_deg") for r in v]),
         "kinematic_rmse_mm": rms([r.get("centre_rmse_mm") for r in k]),
         "kinematic_rmse_deg": rms([r.get("normal_rmse_deg") for r in k]),
+        "kinematic_estimate_rmse_mm": rms([r.get("kinematic_estimate_rmse_mm") for r in v]),
+        "kinematic_estimate_rmse_deg": rms([r.get("kinematic_estimate_rmse_deg") for r in v]),
         "e_in_mm_mean": mean_err("e_in"), "e_out_mm_mean": mean_err("e_out"),
         "beta_in_deg_mean": mean_err("beta_in"), "beta_out_deg_mean": mean_err("beta_out"),
         "d_h_mm_mean": mean_err("d_h"), "s_n_mm_mean": mean_err("s_n"),

@@ -348,3 +348,22 @@ def test_registration_leaves_out_a_mismeasured_sample():
     assert np.degrees(np.abs(off_fit - off)[[3, 4, 5]]).max() < 1.0 and np.degrees(rr) < 0.5
     assert np.degrees(np.abs(off_plain - off)[[3, 4, 5]]).max() > 2.0
     assert np.linalg.norm(T_fit[:3, 3] + T_fit[:3, :3] @ [0, 0, 0] - T_C_B[:3, 3]) < 5e-3
+
+
+def test_bench_kinematic_estimate_of_the_needle_is_the_cable_error():
+    """The bench's kinematic-only needle estimate (encoders + nominal registration + the grasp): on the
+    cable-driven fake pair it misses the true needle centre by more than 10 mm (the error is real); fed
+    the true base and the true joints it is the truth (the formula is right)."""
+    from types import SimpleNamespace
+
+    from core.bench.suture import kinematic_needle_estimate
+
+    rig = FakeSutureRig(3)
+    r = rig.robots["raven_left"]
+    T_true = rig.truth.T_cam_needle()
+    est = kinematic_needle_estimate(r, r.T_E_Gr, rig._T_Gr_NC["raven_left"])
+    assert np.linalg.norm(est[:3, 3] - T_true[:3, 3]) > 0.010
+    perfect = SimpleNamespace(T_cam_base_estimate=rig.truth.T_cam_base("raven_left"), arm=r.arm,
+                              measured_jp=lambda: rig.truth.q_true("raven_left"))
+    est = kinematic_needle_estimate(perfect, r.T_E_Gr, rig._T_Gr_NC["raven_left"])
+    assert np.allclose(est, T_true, atol=1e-9)
