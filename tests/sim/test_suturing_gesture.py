@@ -170,3 +170,59 @@ def test_one_whole_throw_on_the_rig_measured_against_the_truth():
         assert np.sqrt(np.mean(np.square(e_c))) <= 2.5e-3
     finally:
         sup.close()
+
+
+def test_registration_centre_and_throw_plan_inside_the_true_joint_limits():
+    """suture-hard seed 7 000 010 (a dev seed): the arm's start orientation is out of reach above the
+    stitch, so the registration centre is chosen elsewhere — the ten poses run without the needle
+    touching the tissue and both arms are registered; the first throw's plan is proposed, and every
+    grasper goal of it, solved with the TRUE base and joint offsets of the rig, keeps both arms'
+    encoder joints inside their limits (the check made with the fitted offsets holds for the truth)."""
+    from dataclasses import replace
+
+    from core.geometry.se3 import inv_T
+    from core.sim.world import World
+    from core.tasks.suturing import T_Gr_NC_at, _q6
+
+    r = World.from_scene("suture-hard", 7_000_010)
+    g = SuturingGesture(seed=7_000_010)
+    sup = Supervisor(gesture=g, rig=r, config=SupervisorConfig(heartbeat_timeout=None, live_frame_period=None))
+    events = []
+    sup.add_listener(events.append)
+    try:
+        for _ in range(int(20.0 / r.control_period)):
+            s = sup.snapshot()
+            if s.finished or (s.plan or {}).get("kind") == "suturing-throw":
+                break
+            if s.input and not s.input["pending"]:
+                sup.submit_input("choice", "point" if "point" in s.input["options"] else "1", "test")
+            cur = next((st for st in s.steps if st["id"] == s.current_step), None)
+            if cur and cur["state"] == "awaiting_ack" and cur["kind"] == "acknowledge":
+                sup.acknowledge(cur["id"], cur["digest"], "test")
+            sup.tick()
+        s = sup.snapshot()
+        assert (s.plan or {}).get("kind") == "suturing-throw", s.message
+        assert not [e for e in r.needle_events if e.kind == "puncture"]
+        [reg] = [e.data for e in events if e.kind == "registration"]
+        assert all(v["samples"] >= 8 for v in reg["arms"].values()), reg
+        plan = sup.plan
+        T_Gr_NC = {plan.inserting: g.state.T_Gr_NC[plan.inserting],
+                   plan.extracting: T_Gr_NC_at(plan.psi_extract, g.config.grasper)}
+        for a in (plan.inserting, plan.extracting):
+            robot = r.robots[a]
+            off = r.truth.q_true(a) - _q6(robot)                 # the cable error now (offset + stretch)
+            T_B_C = inv_T(r.truth.T_cam_base(a))
+            q = r.truth.q_true(a)
+            shifted = replace(robot.arm, lower=robot.arm.lower + off, upper=robot.arm.upper + off)
+            n = 0
+            for step in ("enter", "stitch", "regrasp", "extract", "handoff"):
+                for w in plan.waypoints[step]:
+                    for goal in w.goals:
+                        if goal.arm != a or goal.T is None:
+                            continue
+                        T = goal.T @ inv_T(T_Gr_NC[a]) if goal.carry else goal.T
+                        q = shifted.ik(T_B_C @ T @ inv_T(g.state.T_E_Gr[a]), q_ref=q)   # raises past a limit
+                        n += 1
+            assert n > 5, a
+    finally:
+        sup.close()
