@@ -1188,10 +1188,13 @@ def choose_handoff(T_C_NC_home: np.ndarray, T_lift: np.ndarray, p_above: np.ndar
                 for a in T_Gr_NCs:
                     q = _q6(robots[a])
                     path = interpolate_pose(T_lift, T, 3) if a == carrier else [T]
-                    for P in path:
+                    for j, P in enumerate(path):
                         G = P @ inv_T(T_Gr_NCs[a])
-                        q = ik_with_margin(state.kin[a], inv_T(state.T_C_B[a]) @ G @ inv_T(state.T_E_Gr[a]), q,
-                                           cfg.limit_margin)
+                        q_next = ik_with_margin(state.kin[a], inv_T(state.T_C_B[a]) @ G @ inv_T(state.T_E_Gr[a]), q,
+                                                cfg.limit_margin)
+                        if a == carrier and j > 0 and abs(q_next[3] - q[3]) > np.pi + 1e-9:
+                            raise ValueError("the carrier's roll would wrap round on the way")   # see check_reach
+                        q = q_next
                     shafts.append(shaft_segment(state, a, q))
             except ValueError:
                 continue
@@ -1211,9 +1214,10 @@ def check_reach(state: SutureState, steps: list[tuple[str, list]], T_Gr_NC_plan:
                 cfg: SuturingConfig) -> tuple[dict, dict]:
     """Every grasper goal of ``steps`` ((name, waypoints), in execution order) by IK through the
     registration (the fitted joint offsets: limits in encoder coordinates) with the vision
-    correction's ``limit_margin``, chained per arm from ``q_ref`` so that the roll stays continuous.
-    Returns (the last joints per arm, the least slack per arm and joint); ValueError naming the step,
-    the waypoint and the joints."""
+    correction's ``limit_margin``, chained per arm from ``q_ref`` so that the roll stays continuous
+    (a roll wrapped round by 2π between two goals that carry the needle is refused). Returns (the
+    last joints per arm, the least slack per arm and joint); ValueError naming the step, the waypoint
+    and the joints."""
     q_ref = {a: np.asarray(q, dtype=float).copy() for a, q in q_ref.items()}
     slack = {a: np.full(6, np.inf) for a in q_ref}
     first = {a: True for a in q_ref}
@@ -1230,9 +1234,9 @@ def check_reach(state: SutureState, steps: list[tuple[str, list]], T_Gr_NC_plan:
                 except ValueError as e:
                     raise ValueError(f"target outside {g.arm}'s workspace {where}: {e}") from None
                 # the IK takes the roll nearest the last waypoint's (within ±π of it), wrapped by 2π where
-                # that leaves its range: the grasper would turn the long way round between two waypoints
-                # (allowed only for an arm's first goal, a transit from where it is)
-                if not first[g.arm] and abs(q[3] - q_ref[g.arm][3]) > np.pi + 1e-9:
+                # that leaves its range: the grasper would turn the long way round between two waypoints —
+                # refused where it carries the needle (a free arm's transit may turn either way)
+                if g.carry and not first[g.arm] and abs(q[3] - q_ref[g.arm][3]) > np.pi + 1e-9:
                     raise ValueError(f"target outside {g.arm}'s workspace {where}: the roll would turn "
                                      f"{np.degrees(q[3] - q_ref[g.arm][3]):.0f}° between two waypoints "
                                      "(past its ±180° limit, back the other way)")
