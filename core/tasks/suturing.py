@@ -315,7 +315,7 @@ REG_PRIOR = {"base_rad": np.radians(2.0), "base_m": 0.006, "offset": np.array([0
 
 
 def register_base_and_offsets(arm: Any, Q: np.ndarray, T_C_E: np.ndarray, T_C_B0: np.ndarray,
-                              prior: dict | None = None, with_sigma: bool = False) -> tuple:
+                              prior: dict | None = None) -> tuple[np.ndarray, np.ndarray, float, float]:
     """ᶜT_B and the joints' encoder offsets δq from m paired samples (encoders Q, m×6; markers
     ᶜT_E, m×4×4) — eq. 4–7 extended: eq. 7's rigid fit alone must absorb a cable-driven wrist's
     constant joint offsets (≈ 10–15° here) into the base, which then fits the samples only where
@@ -323,8 +323,7 @@ def register_base_and_offsets(arm: Any, Q: np.ndarray, T_C_E: np.ndarray, T_C_B0
     Jacobian by as much. Here ᶜT_B·FK(q_i + δq) ≈ ᶜT_E,i in position and orientation is solved by
     nonlinear least squares (scipy), with Gaussian priors of the base about the robot's nominal
     registration ``T_C_B0`` and of δq about 0 (:data:`REG_PRIOR`). Returns (ᶜT_B, δq, position
-    RMS residual m, angle RMS residual rad) and, ``with_sigma``, the offsets' standard errors σ(δq)
-    (the fit's covariance (JᵀJ)⁻¹ scaled by its residual variance per degree of freedom)."""
+    RMS residual m, angle RMS residual rad)."""
     from scipy.optimize import least_squares
 
     pr = {**REG_PRIOR, **(prior or {})}
@@ -347,15 +346,8 @@ def register_base_and_offsets(arm: Any, Q: np.ndarray, T_C_E: np.ndarray, T_C_B0
     sol = least_squares(res, np.zeros(12), x_scale=np.r_[[pr["base_rad"]] * 3, [pr["base_m"]] * 3, pr["offset"]])
     T_C_B, off = unpack(sol.x)
     r = res(sol.x)[:6 * len(Q)].reshape(-1, 2, 3)
-    out = (T_C_B, off, float(np.sqrt(np.mean(np.sum((r[:, 0] * pr["meas_m"]) ** 2, axis=1)))),
-           float(np.sqrt(np.mean(np.sum((r[:, 1] * pr["meas_rad"]) ** 2, axis=1)))))
-    if not with_sigma:
-        return out
-    J = sol.jac
-    dof = max(6 * len(Q) - 12, 1)
-    s2 = max(float(np.sum(r ** 2)) / dof, 1.0)
-    cov = np.linalg.pinv(J.T @ J) * s2
-    return out + (np.sqrt(np.clip(np.diag(cov)[6:12], 0.0, None)),)
+    return (T_C_B, off, float(np.sqrt(np.mean(np.sum((r[:, 0] * pr["meas_m"]) ** 2, axis=1)))),
+            float(np.sqrt(np.mean(np.sum((r[:, 1] * pr["meas_rad"]) ** 2, axis=1)))))
 
 
 def sample_residuals(arm: Any, Q: np.ndarray, T_C_E: np.ndarray, T_C_B: np.ndarray, off: np.ndarray) -> np.ndarray:
@@ -1311,7 +1303,7 @@ def make_throw_plan(index: int, preset: str, tis: Any, stitch_index: int, state:
     out = make_T(np.eye(3), [cfg.grasp_standoff, 0.0, 0.0])
     passed: list[str] = []
     chosen = None
-    for i_end, phi_end in enumerate(phi_ends):
+    for phi_end in phi_ends:
         stitch = [Waypoint(goals=(Goal(arm=ins, T=nc(f), carry=True),), record=True) for f in arc(path.phi_entry, phi_end)]
         try:
             q_ins = check_reach(state, [("enter", approach), ("stitch", stitch)], {ins: T_Gr_NC_ins},
@@ -1375,7 +1367,7 @@ def make_throw_plan(index: int, preset: str, tis: Any, stitch_index: int, state:
                 passed.append(f"stitch turned {np.degrees(abs(phi_end - path.phi_entry)):.0f}°, extracting grasp "
                               f"ψ {np.degrees(psi):.0f}°: {e}")
                 continue
-            chosen = (i_end, phi_end, i_psi, len(ranked), psi, waypoints, slack)
+            chosen = (phi_end, i_psi, len(ranked), psi, waypoints, slack)
             break
         if chosen is not None:
             break
@@ -1383,7 +1375,7 @@ def make_throw_plan(index: int, preset: str, tis: Any, stitch_index: int, state:
         why = passed[0] if len(passed) == 1 else f"{passed[0]}; … ({len(passed)} choices tried, the last: {passed[-1]})"
         raise ValueError(f"throw {index}: no stitch end or extracting grasp keeps both arms inside their joint limits "
                          f"(encoder coordinates, registered offsets, margin kept): {why}")
-    i_end, phi_end, i_psi, n_psi, psi, waypoints, slack = chosen
+    phi_end, i_psi, n_psi, psi, waypoints, slack = chosen
     from core.robots.raven import JOINT_NAMES
 
     limit = {}
