@@ -298,8 +298,11 @@ class Hub:
 
     # ------------------------------------------------------------ control lease
     def control_info(self, cid: str | None) -> dict:
+        return self._control_info(cid is not None and cid == self.controller)
+
+    def _control_info(self, you: bool) -> dict:
         gaps = list(self.heartbeat_gaps)
-        return {"holder": self.controller, "you": cid is not None and cid == self.controller,
+        return {"holder": self.controller, "you": you,
                 "holder_who": self._who(self.controller), "vacated": self.vacated if self.controller is None else None,
                 "clients": len(self.clients),
                 "heartbeat_gap_ms_max": round(1e3 * max(gaps), 1) if gaps else None}
@@ -332,9 +335,26 @@ class Hub:
         for c in list(self.clients.values()):
             self._offer(c, item, kind)
 
-    def _state_text(self, base: str, c: Client) -> str:
-        """The state message for one client: the shared part serialised once, its control added."""
-        return base[:-1] + ', "control": ' + json.dumps(self.control_info(c.id)) + "}"
+    def _state_texts(self, base: str) -> tuple[str, str]:
+        """The state message for the control holder and for every other page: the shared part
+        serialised once per tick, the two control views added (nothing is encoded per client)."""
+        def text(you: bool) -> str:
+            return base[:-1] + ', "control": ' + json.dumps(self._control_info(you)) + "}"
+
+        return text(True), text(False)
+
+    def _encode_state(self) -> str:
+        """The shared part of this tick's state message (on a worker thread: off the event loop)."""
+        return json.dumps({"type": "state", **self.console.live_state(), "audit": self.audit_view()})
+
+    def _by_priority(self) -> list[Client]:
+        """Every client, the control holder first: its sender task is woken first."""
+        cs = list(self.clients.values())
+        holder = self.clients.get(self.controller) if self.controller is not None else None
+        if holder is not None:
+            cs.remove(holder)
+            cs.insert(0, holder)
+        return cs
 
     async def _broadcast_loop(self) -> None:
         period = 1.0 / self.rate_hz
@@ -361,16 +381,20 @@ class Hub:
                     continue
                 self._tick += 1
                 crowd = len(self.clients) > CROWD
-                state = await asyncio.to_thread(self.console.live_state)
-                base = json.dumps({"type": "state", **state, "audit": self.audit_view()})
-                for c in list(self.clients.values()):
-                    if not crowd or c.id == self.controller or self._tick % CROWD_STATE_EVERY == 0:
-                        self._offer(c, self._state_text(base, c), "state")
+                # encoded once per tick, on a worker thread (the event loop only queues the result)
+                base = await asyncio.to_thread(self._encode_state)
+                mine, theirs = self._state_texts(base)
+                for c in self._by_priority():
+                    if c.id == self.controller:
+                        self._offer(c, mine, "state")
+                    elif not crowd or self._tick % CROWD_STATE_EVERY == 0:
+                        self._offer(c, theirs, "state")
+                # JPEG-encoded once per new frame, on a worker thread (cv2 releases the GIL)
                 jpeg = await asyncio.to_thread(self.console.live_jpeg, self._last_frame_id)
                 if jpeg is not None:
                     self._last_frame_id, data = jpeg
                     self._last_jpeg = data
-                    for c in list(self.clients.values()):
+                    for c in self._by_priority():
                         if not crowd or c.id == self.controller or self._tick % CROWD_FRAME_EVERY == 0:
                             self._offer(c, data, "frame")
             except asyncio.CancelledError:

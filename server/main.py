@@ -119,8 +119,12 @@ def run(args: argparse.Namespace, configure=None) -> int:
         print(f"Assent console on {base}/  (sign in with the operator token)", flush=True)
     print(f"  API docs: {base}/docs · store: {args.data_dir} · allowed hosts: {', '.join(settings.allowed_hosts)}",
           flush=True)
+    # no permessage-deflate on the websockets: the live channel's frames are JPEG (incompressible)
+    # and deflating every message once per client, on the event loop, was what starved the
+    # controller's release, heartbeats and e-stop behind 100 watchers (py-spy: 65 % of the loop)
     config = uvicorn.Config(app, host=args.host, port=args.port, log_level="info", ws="websockets",
-                            ws_max_size=1 << 20, server_header=False, proxy_headers=False)
+                            ws_max_size=1 << 20, ws_per_message_deflate=False, server_header=False,
+                            proxy_headers=False)
     install_log_redaction()  # after uvicorn configured its loggers: the access log prints query strings
     try:
         sock = listen_socket(args.host, args.port)

@@ -273,6 +273,14 @@ async def _run(args, base: str, op_token: str, rv_token: str, port: int) -> dict
             r = await http.get(f"/api/v1/sessions/{s['id']}/events",
                                params=[("kind", k) for k in ("halt", "estop", "heartbeat_lost", "connection_lost")])
             events[s["id"]] = r.json()["data"]
+        # the never-reading client is found out MAX_STALL_S after its buffers filled, which a short
+        # run may not have reached: wait for the console to count one client less (without reading it)
+        end = time.monotonic() + 40.0
+        while time.monotonic() < end:
+            r = await http.get("/api/v1/live/status")
+            if (r.json().get("control") or {}).get("clients", 0) <= args.ws_watchers + 1:
+                break
+            await asyncio.sleep(0.5)
     finally:
         stop_watchers.set()
         stuck_closed = _stuck_closed(stuck)

@@ -165,6 +165,14 @@ def test_serve_generates_a_token_and_prints_the_login_url(tmp_path):
         r = httpx.get(f"{base}/?token={token}", timeout=5)
         assert r.status_code == 303 and r.headers["location"] == "/"
         assert httpx.get(base + "/", headers={"Host": "evil.example"}, timeout=5).status_code == 400
+        # the live websocket declines permessage-deflate (offered by this client as by browsers):
+        # deflating every message once per page on the event loop starved the controller's release
+        from websockets.sync.client import connect
+
+        with connect(f"ws://127.0.0.1:{port}/api/v1/live", additional_headers={"Authorization": f"Bearer {token}"},
+                     compression="deflate") as ws:
+            assert json.loads(ws.recv(timeout=10))["type"] == "welcome"
+            assert ws.response.headers.get("Sec-WebSocket-Extensions") is None, ws.response.headers
     finally:
         proc.terminate()
         proc.wait(30)
