@@ -9,6 +9,8 @@ Threads (design notes, The supervisory loop):
   period does not drift; when a tick overruns by more than a period the schedule restarts from
   now (counted in ``overruns``). The measured periods are kept for ``/api/v1/live/status`` and
   the session's metrics.
+- the control thread runs at a higher scheduling priority (:data:`core.tasks.priority.CONTROL_NICE`)
+  where the process may raise it (``nice`` records what it got);
 - a single-worker ``ThreadPoolExecutor`` runs perception and rendering (its pybullet renderer is
   owned by that one worker thread); it is handed to the Supervisor.
 - supervisor listeners run on the thread that emitted the event and only enqueue: to the store's
@@ -29,6 +31,8 @@ from dataclasses import dataclass
 from typing import Any, Callable
 
 import numpy as np
+
+from core.tasks import priority
 
 from .store import SessionStore, jsonable
 
@@ -81,7 +85,10 @@ class LiveSession:
         self.session_id, self.task, self.scene, self.seed = session_id, task, scene, seed
         self.store, self._notify, self.gesture = store, notify, gesture
         self.notify = notify  # to every page (thread-safe): e.g. the answer to a click in the 3D view
-        self.executor = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="perception")
+        # the worker may be started from the control thread: it must not inherit its priority
+        self.executor = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="perception",
+                                                              initializer=priority.set_thread_nice,
+                                                              initargs=(priority.CONSOLE_NICE, "perception"))
         self._factory, self._clock = factory, clock
         self._on_ready, self._config = on_ready, config
         self._stop = threading.Event()
@@ -90,6 +97,7 @@ class LiveSession:
         self._periods: collections.deque[float] = collections.deque(maxlen=4000)
         self._ticks = 0
         self._overruns = 0
+        self.nice: int | None = None  # the control thread's nice value
         self._lock = threading.Lock()
         self.supervisor: Any = None
         self.ended = threading.Event()
@@ -124,6 +132,11 @@ class LiveSession:
             self._ready.set()
             self.executor.shutdown(wait=False)
             return
+        # the control loop before everything else on a busy machine (after the helpers above were
+        # started: threads inherit the priority of the thread that starts them)
+        self.nice = priority.thread_nice()
+        if priority.set_thread_nice(priority.CONTROL_NICE, "control"):
+            self.nice = priority.CONTROL_NICE
         self._ready.set()
         period = float(sup.control_period)
         deadline = time.perf_counter()

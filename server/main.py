@@ -79,7 +79,12 @@ def run(args: argparse.Namespace, configure=None) -> int:
     # hand the GIL over every 1 ms (default 5 ms) so the control thread wakes on time while
     # perception and rendering threads compute
     sys.setswitchinterval(0.001)
+    # the console before other work on the machine (here, before any thread starts: they inherit
+    # it); its control thread above that (server.live); refused without CAP_SYS_NICE (logged)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    from core.tasks import priority
+
+    priority.set_thread_nice(priority.CONSOLE_NICE, "console")
     operator = args.operator_token or os.environ.get("ASSENT_OPERATOR_TOKEN") or None
     reviewer = args.reviewer_token or os.environ.get("ASSENT_REVIEWER_TOKEN") or None
     generated = operator is None

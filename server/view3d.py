@@ -112,6 +112,11 @@ class View3D:
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._nodes: dict[str, Any] = {}
+        self._sent: dict[str, np.ndarray] = {}  # the pose last sent per node
+        self._state: Any = None
+        self._frame_id: int | None = None
+        self._plan_digest: str | None = None
+        self._T_plan: np.ndarray | None = None
         self._plan_handles: list[Any] = []
         self._live: Any = None
         self._clicks_on = False
@@ -139,6 +144,7 @@ class View3D:
             self.server.scene.reset()
             self._light()
             self._nodes = {}
+            self._sent = {}
             self._plan_handles = []
             self._live = live
             self._plan_digest = None
@@ -266,10 +272,17 @@ class View3D:
         poses = getattr(state, "link_poses", {})
         if state is not self._state:
             self._state = state
-            for key, frame in self._nodes.items():
-                T = poses.get(key)
-                if T is not None:
-                    frame.wxyz, frame.position = _wxyz_pos(T)
+            # only the links that moved since they were last sent, their quaternions in one call:
+            # at 30 Hz this thread competes for the GIL with the control thread
+            keys = [k for k in self._nodes if poses.get(k) is not None
+                    and not np.array_equal(self._sent.get(k), poses[k])]
+            if keys:
+                Ts = np.asarray([poses[k] for k in keys], dtype=float)
+                quats = quat_wxyz_from_R(Ts[:, :3, :3])
+                for k, T, q in zip(keys, Ts, quats):
+                    frame = self._nodes[k]
+                    frame.wxyz, frame.position = q, T[:3, 3].copy()
+                    self._sent[k] = T
         frame_ = sup.latest_frame()
         if frame_ is not None and id(frame_) != self._frame_id:
             self._frame_id = id(frame_)

@@ -19,6 +19,7 @@ added for the tool to stop within that tick. Figures:
 - ``ws_release_halt_ms_p99``  (target ≤ 2 control periods + 20 ms)
 - ``ws_close_halt_ms_p99``
 - ``ws_heartbeat_halt_ms_max`` (target ≤ heartbeat timeout + 1 period), from the last heartbeat sent
+  (``_server``: from the last one the server received, i.e. without its delivery)
 - ``ws_estop_halt_ms_p99``    (target ≤ 50 ms)
 - ``ws_state_gap_ms_p99``     (target ≤ 250 ms): gaps between state messages at the controller
 - ``ws_watchers_connected`` / ``ws_stuck_client_disconnected``: the load held.
@@ -281,6 +282,10 @@ async def _run(args, base: str, op_token: str, rv_token: str, port: int) -> dict
             if (r.json().get("control") or {}).get("clients", 0) <= args.ws_watchers + 1:
                 break
             await asyncio.sleep(0.5)
+        # then its connection is closed (after the server's close handshake times out)
+        end = time.monotonic() + 20.0
+        while not _stuck_closed(stuck) and time.monotonic() < end:
+            await asyncio.sleep(0.5)
     finally:
         stop_watchers.set()
         stuck_closed = _stuck_closed(stuck)
@@ -300,6 +305,10 @@ async def _run(args, base: str, op_token: str, rv_token: str, port: int) -> dict
         cands = [e["t"] for e in events.get(t["session"], []) if e["kind"] in kinds
                  and t["t_stop"] - 0.05 <= e["t"] <= t["t_stop"] + 3.0]
         t["halt_ms"] = (min(cands) - t["t_stop"] + period_s) * 1e3 if cands else None
+        if t["kind"] == "heartbeat":  # the server's side: the age of the last heartbeat it had received
+            lost = [e for e in events.get(t["session"], []) if e["kind"] == "heartbeat_lost"
+                    and t["t_stop"] - 0.05 <= e["t"] <= t["t_stop"] + 3.0 and (e.get("data") or {}).get("age_s") is not None]
+            t["server_halt_ms"] = (lost[0]["data"]["age_s"] + period_s) * 1e3 if lost else None
     for e in estops:
         cands = [x["t"] for x in events.get(e["session"], []) if x["kind"] == "estop" and x["t"] >= e["t_stop"] - 0.05]
         e["halt_ms"] = (min(cands) - e["t_stop"] + period_s) * 1e3 if cands else None
@@ -315,6 +324,9 @@ async def _run(args, base: str, op_token: str, rv_token: str, port: int) -> dict
         "ws_release_halt_ms_p99": stat("release", lambda v: np.percentile(v, 99)),
         "ws_close_halt_ms_p99": stat("close", lambda v: np.percentile(v, 99)),
         "ws_heartbeat_halt_ms_max": stat("heartbeat", np.max),
+        # from the last heartbeat the server received (the above less its delivery through the socket)
+        "ws_heartbeat_halt_ms_max_server": float(max((t["server_halt_ms"] for t in trials if t.get("server_halt_ms")
+                                                      is not None), default=float("nan"))),
         "ws_estop_halt_ms_p99": float(np.percentile(est, 99)) if est else float("nan"),
         "ws_state_gap_ms_p99": float(np.nanpercentile(gaps, 99)),
         "ws_state_gap_ms_max": float(np.nanmax(gaps)),

@@ -38,8 +38,7 @@ def transform_points(T_a_b: np.ndarray, points_b: np.ndarray) -> np.ndarray:
 
 def quat_xyzw_to_wxyz(q_xyzw) -> np.ndarray:
     """pybullet/scipy ``xyzw`` → Assent/viser ``wxyz``."""
-    x, y, z, w = np.asarray(q_xyzw, dtype=float)
-    return np.array([w, x, y, z])
+    return np.asarray(q_xyzw, dtype=float)[..., [3, 0, 1, 2]]  # one (4,) or many (N, 4)
 
 
 def quat_wxyz_to_xyzw(q_wxyz) -> np.ndarray:
@@ -49,7 +48,7 @@ def quat_wxyz_to_xyzw(q_wxyz) -> np.ndarray:
 
 
 def quat_wxyz_from_R(R: np.ndarray) -> np.ndarray:
-    """Unit quaternion ``wxyz`` of a rotation matrix."""
+    """Unit quaternion ``wxyz`` of a rotation matrix (3×3; or N×3×3 → N×4 in one call)."""
     return quat_xyzw_to_wxyz(Rotation.from_matrix(np.asarray(R, dtype=float)).as_quat())
 
 

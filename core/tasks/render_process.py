@@ -12,6 +12,7 @@ as ``StereoFrame``s.
 from __future__ import annotations
 
 import contextlib
+import os
 import socket
 import subprocess
 import sys
@@ -114,6 +115,13 @@ class RenderProcess:
 
 
 def main(argv: list[str]) -> int:
+    from core.tasks import priority
+
+    # its own priority, not that of the thread that started it (and before the GL driver starts
+    # its rasteriser threads, which inherit it)
+    if priority.enabled():
+        with contextlib.suppress(OSError):
+            os.setpriority(os.PRIO_PROCESS, 0, priority.RENDER_NICE)
     conn = Connection(int(argv[0]))
     spec, visuals, backend = conn.recv()
     _serve(conn, spec, visuals, backend)

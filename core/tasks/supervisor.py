@@ -32,9 +32,10 @@ Safety rules enforced here:
 - only the step awaiting acknowledgement can be acknowledged, only with the digest of its plan;
   an automatic step runs only when the step run before it in the same plan is done;
 - a hold-to-run step moves only while the pedal is held after a press made while that step was
-  current; release, :meth:`connection_lost`, or a heartbeat older than
-  ``config.heartbeat_timeout`` halts it (``executor.halt``) within one control period and a new
-  press is needed to resume;
+  current; release or :meth:`connection_lost` halts it (``executor.halt``) within one control
+  period, and so does a missed heartbeat: a tick that would move the tool past
+  ``config.heartbeat_timeout`` after the last heartbeat halts it instead (so it has stopped within
+  one period of the timeout); a new press is needed to resume;
 - :meth:`emergency_stop` works in every state: every robot holds, the current and remaining steps
   are aborted, the session ends; :meth:`abort` does the same without the emergency flag;
 - while an interlock is set (:meth:`set_interlock`) nothing moves: hold-to-run halts, an executing
@@ -1090,7 +1091,7 @@ class Supervisor:
         timeout = self.config.heartbeat_timeout
         if timeout is None or not self._pedal_held:
             return
-        if self._last_heartbeat is None or t - self._last_heartbeat > timeout:
+        if self._heartbeat_stale(t):
             age = None if self._last_heartbeat is None else t - self._last_heartbeat
             self._emit("heartbeat_lost", t, None, {"age_s": age, "timeout_s": timeout})
             self._release("heartbeat missed", t, "supervisor", cause="heartbeat_lost")
@@ -1247,8 +1248,16 @@ class Supervisor:
         if (self._ended or self._estopped or self._interlocks or self._faults
                 or not (self._pedal_held and self._pedal_armed)):
             return False
-        timeout = self.config.heartbeat_timeout
-        return timeout is None or (self._last_heartbeat is not None and t - self._last_heartbeat <= timeout)
+        return self.config.heartbeat_timeout is None or not self._heartbeat_stale(t)
+
+    def _heartbeat_stale(self, t: float) -> bool:
+        """Whether the last heartbeat would be older than ``heartbeat_timeout`` before the next tick:
+        the tick at ``t`` moves the tool until ``t + control_period``, so it must not start on a
+        heartbeat that expires meanwhile — the tool has stopped no later than one control period
+        after the timeout (the tick that halts, ending at most at ``last + timeout + period``)."""
+        if self._last_heartbeat is None:
+            return True
+        return t - self._last_heartbeat > max(self.config.heartbeat_timeout - self.control_period, 0.0)
 
     def _trace(self, t: float) -> None:
         step = self._running_step()

@@ -111,3 +111,59 @@ def test_the_recordings_time_zero_is_an_event_on_the_sessions_clock(viewed):
     assert started <= r["t"] < started + 5.0
     assert all(e["t"] >= r["t"] for e in evs if e["kind"] not in ("session_started", "replay_started"))
     assert len(evs) > 2
+
+
+@dataclass(frozen=True)
+class _State:
+    link_poses: dict
+    T_world_cam: np.ndarray
+
+
+@dataclass(frozen=True)
+class _Snap:
+    plan: dict | None = None
+    view: dict | None = None
+    input: dict | None = None
+
+
+class _Sup:
+    """What the 3D view's updater reads of a Supervisor: the world state, the frame, the snapshot."""
+
+    def __init__(self, state):
+        self.state = state
+
+    def world_state(self):
+        return self.state
+
+    def latest_frame(self):
+        return None
+
+    def snapshot(self):
+        return _Snap()
+
+
+def test_link_nodes_follow_the_world_state_and_unmoved_links_are_not_sent_again():
+    from scipy.spatial.transform import Rotation
+
+    from core.geometry.se3 import make_T, quat_wxyz_from_R
+
+    view = View3D()
+    try:
+        scene = view.server.scene
+        view._nodes = {k: scene.add_frame(f"/world/{k}", show_axes=False) for k in ("arm/l0", "arm/l1", "flap/l0")}
+        view._plan_root = scene.add_frame("/plan", show_axes=False, visible=False)
+        rot = Rotation.from_rotvec([[0.3, -0.2, 0.9], [1.2, 0.4, -0.1], [0.0, 2.5, 0.3]]).as_matrix()
+        poses = {k: make_T(R, np.array([0.01 * i, -0.02, 0.1 + i])) for i, (k, R) in enumerate(zip(view._nodes, rot))}
+        view._update(_Sup(_State(dict(poses), np.eye(4))))
+        for k, T in poses.items():                 # the batched conversion: each node's own quaternion
+            np.testing.assert_allclose(view._nodes[k].wxyz, quat_wxyz_from_R(T[:3, :3]), atol=1e-12)
+            np.testing.assert_allclose(view._nodes[k].position, T[:3, 3], atol=1e-12)
+        sent = dict(view._sent)
+        moved = dict(poses, **{"arm/l1": make_T(rot[0], np.array([0.0, 0.05, 0.2]))})
+        view._update(_Sup(_State(moved, np.eye(4))))
+        np.testing.assert_allclose(view._nodes["arm/l1"].position, [0.0, 0.05, 0.2])
+        np.testing.assert_allclose(view._nodes["arm/l1"].wxyz, quat_wxyz_from_R(rot[0]), atol=1e-12)
+        assert view._sent["arm/l1"] is not sent["arm/l1"]
+        assert all(view._sent[k] is sent[k] for k in ("arm/l0", "flap/l0"))  # not sent again
+    finally:
+        view.close()

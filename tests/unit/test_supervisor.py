@@ -161,12 +161,15 @@ def test_release_lost_connection_and_stale_heartbeat_halt_within_one_control_per
         sup.pedal(False, "test")
     elif stop == "connection_lost":
         sup.connection_lost("test")
-    else:                                     # heartbeats stop: halted in the tick after the timeout
+    else:                                     # heartbeats stop: no tick carries the tool past the timeout
+        sup.heartbeat("test")                 # the last one
         t_last = sup.now()
-        while sup.now() <= t_last + CFG.heartbeat_timeout + 1e-9:
-            sup.tick()
-    sup.tick()                                # the one control period
+        while sup.now() + sup.control_period <= t_last + CFG.heartbeat_timeout + 1e-9:
+            sup.tick()                        # the ticks that end by the timeout move the tool
+    p0 = tip(rig)
+    sup.tick()                                # the one control period (starts at the timeout at the latest)
     p = tip(rig)
+    assert np.linalg.norm(p - p0) < STILL, stop  # held from the start of that tick: it did not move the tool
     ticks(sup, 30, heartbeat=stop != "heartbeat")
     assert np.linalg.norm(tip(rig) - p) < STILL, stop
     assert not sup.snapshot().moving and step_of(sup, "retract")["state"] == "executing"
