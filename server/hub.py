@@ -49,7 +49,12 @@ JPEG (~10 Hz, only when a new frame exists).
 
 Fairness: every client has its own bounded send queue (:class:`Client`: urgent messages first,
 then only the latest state and the latest frame) drained by its own sender task, so the broadcast
-never waits on a client and a slow client gets fewer frames, not older ones. A client that stops
+never waits on a client and a slow client gets fewer frames, not older ones. The event loop that
+sends to every page is also the one that reads the controller's release, heartbeats and e-stop,
+so it does no per-client work: a tick's state is encoded once (on a worker thread), in two
+variants (the holder's and everyone else's), each camera frame is JPEG-encoded once, the holder's
+queue is filled first, and the websocket runs without permessage-deflate (``assent serve``):
+deflating each message once per page is what had starved the controller behind 100 watchers. A client that stops
 reading loses states and frames; after :data:`MAX_STALL_S` without a completed send it is
 disconnected (the controller's connection loss stops the tool). Taking/releasing control and pedal presses are serialised by one
 lock (``Hub.control_lock``), so a release can never be lost to a race with a press or a take.

@@ -7,8 +7,8 @@ Linux schedules threads, not processes, by their nice value (−20 … 19; weigh
 each thread of the console can be given its own: :data:`CONSOLE_NICE` for the server as a whole
 (set on its main thread before it starts any other: the event loop that reads the controlling
 page, the 3D view, the store's writer), :data:`CONTROL_NICE` for the control thread above it, and
-:data:`RENDER_NICE` for the render process (the live image: the surgeon supervises what he sees).
-Other programs on the machine (a browser, a batch job) keep the default 0. Threads inherit the nice
+:data:`RENDER_NICE` for the render process (the live image). Other programs on the machine (the
+surgeon's browser, a batch job) keep the default 0. Threads inherit the nice
 value of the thread that starts them: the control thread takes its priority only after it has
 started its helpers, and the perception worker sets its own.
 
@@ -30,8 +30,10 @@ log = logging.getLogger(__name__)
 CONSOLE_NICE = -5
 #: the control thread (Supervisor.tick at the control period): above everything else
 CONTROL_NICE = -10
-#: the render process (live view, perception images): with the console, below the control loop
-RENDER_NICE = CONSOLE_NICE
+#: the render process (live view, perception images): the heaviest part of the console, it shares
+#: the cores with the surgeon's page on the same machine as an equal (at −5 it starved chromium
+#: enough on a loaded 2-core machine for the page to release a hold it could no longer watch)
+RENDER_NICE = 0
 
 _warned: set[str] = set()
 
