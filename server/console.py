@@ -117,6 +117,7 @@ class Console:
                 self.store.end_session(sid, outcome=f"failed to start: {e}", metrics={})
                 raise
             self.live = live
+            self.hub.forget_frame()
         self.hub.notify({"type": "session_started", "session_id": sid, "scene": scene, "seed": seed, "task": task})
         return self.store.get_session(sid)
 

@@ -268,6 +268,10 @@ class Hub:
         for c in list(self.clients.values()):
             c.kicked.set()
 
+    def forget_frame(self) -> None:
+        """A new session: the last camera frame (sent to a page when it connects) is the old one's."""
+        self._last_jpeg = None
+
     def notify(self, msg: dict) -> None:
         """Thread-safe: queue a message for every page."""
         loop, q = self._loop, self._queue

@@ -358,7 +358,9 @@ function render() {
   $("cam").classList.toggle("clickable", !!(snap.input && snap.input.kind === "click"));
   const p = st.period;
   $("period").textContent = p && p.ticks ? `control ${p.target_ms.toFixed(1)} ms · measured mean ${p.mean_ms.toFixed(2)} ms, p99 ${p.p99_ms.toFixed(2)} ms` : "";
-  if (sess.id !== S.lastSession) { S.lastSession = sess.id; S.frame = null; S.masks = {}; }
+  // another session: its image is not the old one's (the first state only names the session of
+  // the image the console sent with its welcome, which may already be here: keep that one)
+  if (sess.id !== S.lastSession) { if (S.lastSession !== null) S.frame = null; S.lastSession = sess.id; S.masks = {}; }
   showNote();
   renderLegend(ov);
   draw();
