@@ -79,7 +79,12 @@ def run(args: argparse.Namespace, configure=None) -> int:
     # hand the GIL over every 1 ms (default 5 ms) so the control thread wakes on time while
     # perception and rendering threads compute
     sys.setswitchinterval(0.001)
+    # the console before other work on the machine (here, before any thread starts: they inherit
+    # it); its control thread above that (server.live); refused without CAP_SYS_NICE (logged)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    from core.tasks import priority
+
+    priority.set_thread_nice(priority.CONSOLE_NICE, "console")
     operator = args.operator_token or os.environ.get("ASSENT_OPERATOR_TOKEN") or None
     reviewer = args.reviewer_token or os.environ.get("ASSENT_REVIEWER_TOKEN") or None
     generated = operator is None
@@ -119,8 +124,12 @@ def run(args: argparse.Namespace, configure=None) -> int:
         print(f"Assent console on {base}/  (sign in with the operator token)", flush=True)
     print(f"  API docs: {base}/docs · store: {args.data_dir} · allowed hosts: {', '.join(settings.allowed_hosts)}",
           flush=True)
+    # no permessage-deflate on the websockets: the live channel's frames are JPEG (incompressible)
+    # and deflating every message once per client, on the event loop, was what starved the
+    # controller's release, heartbeats and e-stop behind 100 watchers (py-spy: 65 % of the loop)
     config = uvicorn.Config(app, host=args.host, port=args.port, log_level="info", ws="websockets",
-                            ws_max_size=1 << 20, server_header=False, proxy_headers=False)
+                            ws_max_size=1 << 20, ws_per_message_deflate=False, server_header=False,
+                            proxy_headers=False)
     install_log_redaction()  # after uvicorn configured its loggers: the access log prints query strings
     try:
         sock = listen_socket(args.host, args.port)
