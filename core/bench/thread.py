@@ -32,6 +32,9 @@ Table III) of each of curved / one-crossing / two-crossing × 110 / 190 mm:
   0.10–0.15 mm thread (1–2 px wide, ``grey=True``) and runs the whole perception on the U-Net's
   masks. ``dashed_refusals`` is the larger of the two; every refusal's reason is in the details,
   with the length error of the others.
+* ``segment_gflop_per_image``: what one 640×480 pass of the float32 network costs (GFLOP,
+  torch's FlopCounterMode): with the CPU's FMA throughput, the floor of the segmentation time
+  (docs/thread_grasp.md).
 
 The report's ``env`` block names the CPU (model, the flags that decide the fast path: AVX2, FMA,
 AVX-512, AVX-512 BF16, AMX, VNNI), torch's CPU capability and threads, and whether bfloat16 runs
@@ -255,6 +258,7 @@ def run(args) -> int:
         "fast_over_float32": median(ratios) if ratios else None,
         "trace_plan_ms_median": median(lat_noseg) if lat_noseg else None,
         "cpu_load_1min": float(np.median(load)),
+        "segment_gflop_per_image": _gflop(plain) if plain is not None else None,
         "fast_iou": float(np.mean([x["iou"] for x in fast_scores])) if fast_scores else None,
         "fast_dice": float(np.mean([x["dice"] for x in fast_scores])) if fast_scores else None,
         "fast_recall": float(np.mean([x["recall"] for x in fast_scores])) if fast_scores else None,
@@ -298,6 +302,18 @@ def run(args) -> int:
 
 
 DASHED_SEED_OFFSET = 400
+
+
+def _gflop(segmenter, shape: tuple[int, int] = (480, 640)) -> float:
+    """Floating-point operations (10⁹) of one forward pass of ``segmenter``'s network on an image
+    of ``shape`` (torch's FlopCounterMode: 2 per multiply-add of the convolutions)."""
+    import torch
+    from torch.utils.flop_counter import FlopCounterMode
+
+    x = torch.zeros((1, 3, *shape), dtype=segmenter.dtype).contiguous(memory_format=torch.channels_last)
+    with FlopCounterMode(display=False) as counter, torch.inference_mode():
+        segmenter.model(x)
+    return counter.get_total_flops() / 1e9
 
 
 def _dashed_threads(n: int, segmenter, start: int | None = None) -> dict:
