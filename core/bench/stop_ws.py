@@ -16,7 +16,8 @@ from the session's events: its time is the server's clock (``time.monotonic``, t
 this process on one machine) at the control tick that commanded the hold; one control period is
 added for the tool to stop within that tick. Figures:
 
-- ``ws_release_halt_ms_p99``  (target ≤ 2 control periods + 20 ms)
+- ``ws_release_halt_ms_p99``  (target ≤ 2 control periods + 20 ms); ``ws_release_delivery_ms_p99``:
+  its part in the socket, to the server's receipt (the ``pedal`` event's ``t_command``)
 - ``ws_close_halt_ms_p99``
 - ``ws_heartbeat_halt_ms_max`` (target ≤ heartbeat timeout + 1 period), from the last heartbeat sent
   (``_server``: from the last one the server received, i.e. without its delivery)
@@ -272,7 +273,7 @@ async def _run(args, base: str, op_token: str, rv_token: str, port: int) -> dict
         events: dict[str, list] = {}
         for s in sessions:
             r = await http.get(f"/api/v1/sessions/{s['id']}/events",
-                               params=[("kind", k) for k in ("halt", "estop", "heartbeat_lost", "connection_lost")])
+                               params=[("kind", k) for k in ("halt", "estop", "heartbeat_lost", "connection_lost", "pedal")])
             events[s["id"]] = r.json()["data"]
         # the never-reading client is found out MAX_STALL_S after its buffers filled, which a short
         # run may not have reached: wait for the console to count one client less (without reading it)
@@ -305,6 +306,12 @@ async def _run(args, base: str, op_token: str, rv_token: str, port: int) -> dict
         cands = [e["t"] for e in events.get(t["session"], []) if e["kind"] in kinds
                  and t["t_stop"] - 0.05 <= e["t"] <= t["t_stop"] + 3.0]
         t["halt_ms"] = (min(cands) - t["t_stop"] + period_s) * 1e3 if cands else None
+        if t["kind"] == "release":  # where the time went: the socket (to the server's receipt), then the tick
+            rel = [e for e in events.get(t["session"], []) if e["kind"] == "pedal" and not (e.get("data") or {}).get("pressed")
+                   and (e.get("data") or {}).get("t_command") is not None and t["t_stop"] - 0.05 <= e["data"]["t_command"]]
+            if rel:
+                first = min(rel, key=lambda e: e["data"]["t_command"])
+                t["delivery_ms"] = (first["data"]["t_command"] - t["t_stop"]) * 1e3
         if t["kind"] == "heartbeat":  # the server's side: the age of the last heartbeat it had received
             lost = [e for e in events.get(t["session"], []) if e["kind"] == "heartbeat_lost"
                     and t["t_stop"] - 0.05 <= e["t"] <= t["t_stop"] + 3.0 and (e.get("data") or {}).get("age_s") is not None]
@@ -318,10 +325,13 @@ async def _run(args, base: str, op_token: str, rv_token: str, port: int) -> dict
         return float(fn(v)) if v else float("nan")
 
     gaps = np.array(ctl.gaps) * 1e3 if ctl.gaps else np.array([np.nan])
+    dl = [t["delivery_ms"] for t in trials if t.get("delivery_ms") is not None]
     est = [e["halt_ms"] for e in estops if e["halt_ms"] is not None]
     missing = sum(1 for t in trials if t["halt_ms"] is None) + sum(1 for e in estops if e["halt_ms"] is None)
     return {
         "ws_release_halt_ms_p99": stat("release", lambda v: np.percentile(v, 99)),
+        # the release's delivery through the socket, to the server's receipt (the rest is the tick)
+        "ws_release_delivery_ms_p99": float(np.percentile(dl, 99)) if dl else float("nan"),
         "ws_close_halt_ms_p99": stat("close", lambda v: np.percentile(v, 99)),
         "ws_heartbeat_halt_ms_max": stat("heartbeat", np.max),
         # from the last heartbeat the server received (the above less its delivery through the socket)

@@ -34,8 +34,8 @@ Safety rules enforced here:
 - a hold-to-run step moves only while the pedal is held after a press made while that step was
   current; release or :meth:`connection_lost` halts it (``executor.halt``) within one control
   period, and so does a missed heartbeat: a tick that would move the tool past
-  ``config.heartbeat_timeout`` after the last heartbeat halts it instead (so it has stopped within
-  one period of the timeout); a new press is needed to resume;
+  ``config.heartbeat_timeout`` (less ``heartbeat_margin``) after the last heartbeat halts it
+  instead (so it has stopped within one period of the timeout); a new press is needed to resume;
 - :meth:`emergency_stop` works in every state: every robot holds, the current and remaining steps
   are aborted, the session ends; :meth:`abort` does the same without the emergency flag;
 - while an interlock is set (:meth:`set_interlock`) nothing moves: hold-to-run halts, an executing
@@ -120,6 +120,10 @@ class SupervisorConfig:
         executor is given, in the calling thread when inline (tests).
     recheck_period: how often a plan's recheck job (``Propose.recheck``) runs while a guarded step
         awaits its acknowledgement (``None``: only once, after the acknowledgement, before it moves).
+    heartbeat_margin: how much earlier than the timeout a tick already counts the heartbeat as
+        lost (s): the last heartbeat's delivery through the socket and a late control tick, which
+        the server cannot see, come out of it. 20 ms: ``assent bench stop --ws`` measured 5.5 ms of
+        delivery and a tick 3.3 ms late with 100 watching clients (2026-12-18, 2-core machine).
     """
 
     heartbeat_timeout: float | None = 0.5
@@ -128,12 +132,15 @@ class SupervisorConfig:
     state_period: float = 1.0 / 30.0
     render_process: bool | None = None
     recheck_period: float | None = 1.0
+    heartbeat_margin: float = 0.02
 
     def __post_init__(self) -> None:
         if self.recheck_period is not None and self.recheck_period <= 0:
             raise ValueError(f"recheck_period must be positive or None, got {self.recheck_period}")
         if self.heartbeat_timeout is not None and self.heartbeat_timeout <= 0:
             raise ValueError(f"heartbeat_timeout must be positive or None, got {self.heartbeat_timeout}")
+        if not 0.0 <= self.heartbeat_margin < (self.heartbeat_timeout or float("inf")):
+            raise ValueError(f"heartbeat_margin must be ≥ 0 and below heartbeat_timeout, got {self.heartbeat_margin}")
         if self.trace_period <= 0 or self.state_period <= 0:
             raise ValueError("trace_period and state_period must be positive")
         if self.live_frame_period is not None and self.live_frame_period <= 0:
@@ -1254,10 +1261,13 @@ class Supervisor:
         """Whether the last heartbeat would be older than ``heartbeat_timeout`` before the next tick:
         the tick at ``t`` moves the tool until ``t + control_period``, so it must not start on a
         heartbeat that expires meanwhile — the tool has stopped no later than one control period
-        after the timeout (the tick that halts, ending at most at ``last + timeout + period``)."""
+        after the timeout (the tick that halts, ending at most at ``last + timeout + period``).
+        ``heartbeat_margin`` earlier still, for what the server cannot see: the last heartbeat's
+        delivery and a tick that runs late."""
         if self._last_heartbeat is None:
             return True
-        return t - self._last_heartbeat > max(self.config.heartbeat_timeout - self.control_period, 0.0)
+        limit = self.config.heartbeat_timeout - self.control_period - self.config.heartbeat_margin
+        return t - self._last_heartbeat > max(limit, 0.0)
 
     def _trace(self, t: float) -> None:
         step = self._running_step()

@@ -192,6 +192,32 @@ def test_release_lost_connection_and_stale_heartbeat_halt_within_one_control_per
                                    "source": "key:Escape@page-b", "t": sup.snapshot().halt["t"]}
 
 
+def test_a_heartbeat_counts_as_lost_heartbeat_margin_before_the_timeout():
+    """The tick whose heartbeat age passes timeout − period − margin holds the tool; the ticks
+    before it move it (the margin covers the last heartbeat's delivery and a late tick)."""
+    cfg = SupervisorConfig(live_frame_period=None, heartbeat_timeout=0.2, heartbeat_margin=0.03)
+    sup, rig, events = session(config=cfg)
+    to_retract(sup, rig)
+    sup.pedal(True, "test")
+    ticks(sup, 20)
+    sup.heartbeat("test")
+    t_last = sup.now()
+    limit = cfg.heartbeat_timeout - sup.control_period - cfg.heartbeat_margin
+    moved_at = []
+    while sup.now() - t_last <= limit + 1e-9:
+        p0 = tip(rig)
+        sup.tick()
+        moved_at.append(np.linalg.norm(tip(rig) - p0) > STILL)
+    assert all(moved_at) and len(moved_at) >= 30        # it moved until the limit …
+    p0 = tip(rig)
+    sup.tick()                                          # … and the first tick past it holds
+    assert np.linalg.norm(tip(rig) - p0) < STILL and not sup.snapshot().moving
+    lost = next(e for e in events if e.kind == "heartbeat_lost")
+    assert limit < lost.data["age_s"] <= limit + sup.control_period + 1e-9
+    with pytest.raises(ValueError, match="heartbeat_margin"):
+        SupervisorConfig(heartbeat_timeout=0.2, heartbeat_margin=0.2)
+
+
 # ----------------------------------------------------------------------------- e-stop, abort
 
 PHASES = ["perceiving", "awaiting_input", "awaiting_ack", "executing_ack", "executing_automatic",
