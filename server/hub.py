@@ -100,6 +100,10 @@ MAX_STALL_S = 10.0
 CROWD = 8
 CROWD_STATE_EVERY = 2
 CROWD_FRAME_EVERY = 5
+#: the broadcast offers a state or frame to this many pages, then lets the event loop poll its
+#: sockets before the next ones: 100 pages woken at once were a 15–25 ms burst of sends that the
+#: controller's release and heartbeats waited behind
+SEND_SLICE = 8
 #: longest refusal reason sent back (characters)
 MAX_REASON = 300
 
@@ -393,24 +397,31 @@ class Hub:
                 # encoded once per tick, on a worker thread (the event loop only queues the result)
                 base = await asyncio.to_thread(self._encode_state)
                 mine, theirs = self._state_texts(base)
-                for c in self._by_priority():
-                    if c.id == self.controller:
-                        self._offer(c, mine, "state")
-                    elif not crowd or self._tick % CROWD_STATE_EVERY == 0:
-                        self._offer(c, theirs, "state")
+                await self._offer_sliced([(c, mine if c.id == self.controller else theirs)
+                                          for c in self._by_priority() if c.id == self.controller
+                                          or not crowd or self._tick % CROWD_STATE_EVERY == 0], "state")
                 # JPEG-encoded once per new frame, on a worker thread (cv2 releases the GIL)
                 jpeg = await asyncio.to_thread(self.console.live_jpeg, self._last_frame_id)
                 if jpeg is not None:
                     self._last_frame_id, data = jpeg
                     self._last_jpeg = data
-                    for c in self._by_priority():
-                        if not crowd or c.id == self.controller or self._tick % CROWD_FRAME_EVERY == 0:
-                            self._offer(c, data, "frame")
+                    await self._offer_sliced([(c, data) for c in self._by_priority() if not crowd
+                                              or c.id == self.controller or self._tick % CROWD_FRAME_EVERY == 0], "frame")
             except asyncio.CancelledError:
                 raise
             except Exception:
                 log.exception("broadcast loop")
                 await asyncio.sleep(period)
+
+    async def _offer_sliced(self, items: list[tuple[Client, str | bytes]], kind: str) -> None:
+        """Offer each page its item, :data:`SEND_SLICE` pages per event-loop turn (the holder, first
+        in ``items``, in the first): the loop reads the sockets between slices."""
+        for i in range(0, len(items), SEND_SLICE):
+            if i:
+                await asyncio.sleep(0)
+            for c, item in items[i:i + SEND_SLICE]:
+                if c.id in self.clients:
+                    self._offer(c, item, kind)
 
     def audit_view(self) -> dict:
         h = self.console.store.health()

@@ -11,10 +11,12 @@ ways, chosen at random: **release** (a ``pedal`` release), **close** (the websoc
 **heartbeat** (heartbeats stop; the stop instant is the last heartbeat sent). Each session ends
 with an emergency stop.
 
-The halt instant is the supervisor's ``halt`` event (``estop`` for the emergency stop), read back
-from the session's events: its time is the server's clock (``time.monotonic``, the same clock as
-this process on one machine) at the control tick that commanded the hold; one control period is
-added for the tool to stop within that tick. Figures:
+The halt instant is read back from the session's ``halt`` event (server clock, ``time.monotonic``,
+the same clock as this process on one machine): the tool has halted one control period after the
+last tick that moved it (``t_last_motion``; each tick streams one period's motion, and nothing moves
+between ticks). ``…_hold_ms_…``: the tick that commanded the hold plus one period instead, an upper
+bound that also counts a late tick's lateness while the tool already stood still. The emergency
+stop: its ``estop`` event plus one period. Figures:
 
 - ``ws_release_halt_ms_p99``  (target ≤ 2 control periods + 20 ms); ``ws_release_delivery_ms_p99``:
   its part in the socket, to the server's receipt (the ``pedal`` event's ``t_command``)
@@ -303,9 +305,15 @@ async def _run(args, base: str, op_token: str, rv_token: str, port: int) -> dict
     period_s = period_s or 0.005
     for t in trials:
         kinds = ("halt",) if t["kind"] != "close" else ("halt", "connection_lost")
-        cands = [e["t"] for e in events.get(t["session"], []) if e["kind"] in kinds
+        cands = [e for e in events.get(t["session"], []) if e["kind"] in kinds
                  and t["t_stop"] - 0.05 <= e["t"] <= t["t_stop"] + 3.0]
-        t["halt_ms"] = (min(cands) - t["t_stop"] + period_s) * 1e3 if cands else None
+        # the tick that commanded the hold, plus one period: an upper bound of the halt
+        t["hold_ms"] = (min(e["t"] for e in cands) - t["t_stop"] + period_s) * 1e3 if cands else None
+        # the tool halted: the end of the last tick that moved it (a late tick that holds has not
+        # moved it since); not before the stop itself
+        moved = [e["data"]["t_last_motion"] for e in cands if e["kind"] == "halt"
+                 and (e.get("data") or {}).get("t_last_motion") is not None]
+        t["halt_ms"] = max(min(moved) + period_s - t["t_stop"], 0.0) * 1e3 if moved else t["hold_ms"]
         if t["kind"] == "release":  # where the time went: the socket (to the server's receipt), then the tick
             rel = [e for e in events.get(t["session"], []) if e["kind"] == "pedal" and not (e.get("data") or {}).get("pressed")
                    and (e.get("data") or {}).get("t_command") is not None and t["t_stop"] - 0.05 <= e["data"]["t_command"]]
@@ -320,8 +328,8 @@ async def _run(args, base: str, op_token: str, rv_token: str, port: int) -> dict
         cands = [x["t"] for x in events.get(e["session"], []) if x["kind"] == "estop" and x["t"] >= e["t_stop"] - 0.05]
         e["halt_ms"] = (min(cands) - e["t_stop"] + period_s) * 1e3 if cands else None
 
-    def stat(kind, fn):
-        v = [t["halt_ms"] for t in trials if t["kind"] == kind and t["halt_ms"] is not None]
+    def stat(kind, fn, key="halt_ms"):
+        v = [t[key] for t in trials if t["kind"] == kind and t.get(key) is not None]
         return float(fn(v)) if v else float("nan")
 
     gaps = np.array(ctl.gaps) * 1e3 if ctl.gaps else np.array([np.nan])
@@ -337,6 +345,10 @@ async def _run(args, base: str, op_token: str, rv_token: str, port: int) -> dict
         # from the last heartbeat the server received (the above less its delivery through the socket)
         "ws_heartbeat_halt_ms_max_server": float(max((t["server_halt_ms"] for t in trials if t.get("server_halt_ms")
                                                       is not None), default=float("nan"))),
+        # the same, to the tick that commanded the hold plus one period (an upper bound: a tick
+        # that runs late adds its lateness, while the tool already stood still)
+        "ws_release_hold_ms_p99": stat("release", lambda v: np.percentile(v, 99), "hold_ms"),
+        "ws_heartbeat_hold_ms_max": stat("heartbeat", np.max, "hold_ms"),
         "ws_estop_halt_ms_p99": float(np.percentile(est, 99)) if est else float("nan"),
         "ws_state_gap_ms_p99": float(np.nanpercentile(gaps, 99)),
         "ws_state_gap_ms_max": float(np.nanmax(gaps)),

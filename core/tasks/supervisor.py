@@ -317,6 +317,7 @@ class Supervisor:
         self._last_heartbeat: float | None = None
         self._moving = False
         self._halt: dict | None = None
+        self._t_moved: float | None = None   # the last tick that moved the hold-to-run tool
         # what the console sees
         self._phase = "perceiving"
         self._message = "starting"
@@ -832,6 +833,7 @@ class Supervisor:
         self._moving = bool(getattr(ex, "moving", False))
         if self._moving:
             self._halt = None                 # moving again: the last halt is history (its event stays)
+            self._t_moved = t                 # its motion ends one control period later
         if status == "running":
             return None
         self._moving = False
@@ -1092,7 +1094,9 @@ class Supervisor:
             self._moving = False
             if event or was_moving:
                 self._set_halt(cause, reason, source, t)
-                self._emit("halt", t, step.id, {"reason": reason, "source": source, "cause": cause})
+                # t_last_motion: the tick whose motion was the last (the tool stopped one period after it)
+                self._emit("halt", t, step.id, {"reason": reason, "source": source, "cause": cause,
+                                                "t_last_motion": self._t_moved if was_moving else None})
 
     def _check_heartbeat(self, t: float) -> None:
         timeout = self.config.heartbeat_timeout

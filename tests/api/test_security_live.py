@@ -18,7 +18,7 @@ from fastapi.testclient import TestClient
 
 from server.app import create_app
 from server.auth import Principal
-from server.hub import MAX_STALL_S, SEND_QUEUE, Client, Hub, Refusal
+from server.hub import MAX_STALL_S, SEND_QUEUE, SEND_SLICE, Client, Hub, Refusal
 from server.main import listen_socket
 from server.routers import api
 from tests.api.conftest import OPERATOR, OPERATOR_TOKEN, REVIEWER, fake_settings, wait_for
@@ -338,3 +338,31 @@ def _race_rounds(rng, n):
         for pressed, src, ctl in con.sup.log:
             if pressed:
                 assert src.endswith("@" + ctl), f"a press by {src} applied while {ctl} held control"
+
+
+def test_the_broadcast_lets_the_loop_read_between_slices_of_pages():
+    """A state for 40 pages is offered SEND_SLICE pages per event-loop turn, the controller in the
+    first: what the loop reads meanwhile (the controller's release) waits for one slice, not 40 sends."""
+    async def go():
+        con = _Console()
+        hub = con.hub
+        for i in range(40):
+            hub.clients[f"c{i}"] = Client(id=f"c{i}", ws=None, principal=None)
+        hub.controller = "c39"
+        seen = []
+
+        async def probe():            # another callback of the loop: how many pages got the state before it ran
+            while not seen or seen[-1] < 40:
+                seen.append(sum(c.state is not None for c in hub.clients.values()))
+                if hub.clients["c39"].state is None:
+                    seen.append(-1)
+                await asyncio.sleep(0)
+
+        task = asyncio.create_task(probe())
+        await hub._offer_sliced([(c, "state") for c in hub._by_priority()], "state")
+        await task
+        return seen
+
+    seen = asyncio.run(go())
+    assert 0 < seen[0] <= SEND_SLICE and -1 not in seen      # the first slice, with the controller
+    assert seen[-1] == 40 and len(seen) >= 40 // SEND_SLICE

@@ -206,6 +206,7 @@ def test_a_heartbeat_counts_as_lost_heartbeat_margin_before_the_timeout():
     moved_at = []
     while sup.now() - t_last <= limit + 1e-9:
         p0 = tip(rig)
+        t_tick = sup.now()
         sup.tick()
         moved_at.append(np.linalg.norm(tip(rig) - p0) > STILL)
     assert all(moved_at) and len(moved_at) >= 30        # it moved until the limit …
@@ -214,6 +215,8 @@ def test_a_heartbeat_counts_as_lost_heartbeat_margin_before_the_timeout():
     assert np.linalg.norm(tip(rig) - p0) < STILL and not sup.snapshot().moving
     lost = next(e for e in events if e.kind == "heartbeat_lost")
     assert limit < lost.data["age_s"] <= limit + sup.control_period + 1e-9
+    halt = next(e for e in events if e.kind == "halt")   # when the tool's last motion began (ends a period later)
+    assert halt.data["cause"] == "heartbeat_lost" and halt.data["t_last_motion"] == pytest.approx(t_tick, abs=1e-9)
     with pytest.raises(ValueError, match="heartbeat_margin"):
         SupervisorConfig(heartbeat_timeout=0.2, heartbeat_margin=0.2)
 
