@@ -163,9 +163,10 @@ class FakeRenderer:
         self.closed = True
 
 
-def _phantom(camera, rng: np.random.Generator) -> tuple[dict, tuple[np.ndarray, np.ndarray]]:
+def _phantom(camera, rng: np.random.Generator, shift=(0.0, 0.0)) -> tuple[dict, tuple[np.ndarray, np.ndarray]]:
     """A crest phantom 0.15 m away seen at 45° along its wound (entry side on the image's left),
-    its nine red dots and wound drawn in both views (tissue_tracking's conventions)."""
+    its nine red dots and wound drawn in both views (tissue_tracking's conventions); ``shift``: slid
+    by (across, along) the wound (m)."""
     gamma, w_w, b = np.radians(rng.uniform(150, 170)), rng.uniform(0.004, 0.005), rng.uniform(0.004, 0.005)
     beta = (np.pi - gamma) / 2
     u_in, u_out = np.array([np.cos(beta), -np.sin(beta), 0.0]), np.array([-np.cos(beta), -np.sin(beta), 0.0])
@@ -175,6 +176,7 @@ def _phantom(camera, rng: np.random.Generator) -> tuple[dict, tuple[np.ndarray, 
     Z = np.array([0.0, -np.cos(a), np.sin(a)])
     T_C_T = make_T(np.column_stack([np.cross(Y, Z), Y, Z]), [camera.baseline / 2 + rng.uniform(-0.003, 0.003),
                                                                0.01 + rng.uniform(-0.003, 0.003), 0.15])
+    T_C_T[:3, 3] += shift[0] * T_C_T[:3, 0] + shift[1] * T_C_T[:3, 2]
     s_edge = w_w / (2 * np.cos(beta))
     half_len, z_edge, zs, s_max = 0.015, -0.021, np.array([-0.006, 0.006]), 0.024
 
@@ -257,6 +259,11 @@ class FakeSutureRig:
 
     def needle_holder(self) -> str | None:
         return self._holders[0] if self._holders else None
+
+    def disturb(self, offset) -> None:
+        """Slide the phantom by ``offset`` (m: across, along the wound), redrawn with the same seed."""
+        self._shift = np.asarray(getattr(self, "_shift", np.zeros(2)), dtype=float) + np.asarray(offset, dtype=float)
+        self.phantom, self.tissue_images = _phantom(self.camera, np.random.default_rng([self.seed, 0x5A7]), self._shift)
 
     def slip(self) -> None:
         self._T_C_NC_free = self.needle_T_C_NC()

@@ -437,6 +437,65 @@ def make_plan(s0: float, l0: float, needle: Needle, tissue: TissueGeometry, xi, 
                       objective=J, upsilon=ups, xi=xi, tissue=tissue, path=path, evaluations=evaluations)
 
 
+def through_points_centre(e_in: float, e_out: float, needle: Needle, tissue: TissueGeometry) -> tuple[float, float]:
+    """The needle centre (s0, l0) whose circle passes through I_a = I_d + e_in t_i and
+    O_a = O_d + e_out t_o (m; e signed along each surface from the desired point, positive toward
+    the wound, as eq. 1's e_in, e_out): of the two centres at r from both, the one on the tissue's
+    outer side of the chord (the stitched arc is the lower one). ValueError when the chord is longer
+    than d_c."""
+    th = tissue.theta
+    c, s, h = np.cos(th), np.sin(th), tissue.l_io / 2
+    I_a = np.array([h - e_in * c, e_in * s])
+    O_a = np.array([-h + e_out * c, e_out * s])
+    d = O_a - I_a
+    L = float(np.linalg.norm(d))
+    r = needle.r
+    if not L < 2 * r:
+        raise ValueError(f"entry and exit are {L * 1e3:.1f} mm apart: more than the needle diameter "
+                         f"d_c = {needle.d_c * 1e3:.1f} mm, no needle circle passes through both")
+    n = np.array([-d[1], d[0]]) / L
+    if n[1] < 0:
+        n = -n
+    C0 = (I_a + O_a) / 2 + np.sqrt(r * r - L * L / 4) * n
+    return float(C0[0]), float(C0[1])
+
+
+def plan_through(tissue: TissueGeometry, needle: Needle, xi, e_in: float, e_out: float) -> NeedlePlan | InfeasiblePlan:
+    """The path through given entry and exit points (the surgeon's edit of a plan): the needle circle
+    through I_a = I_d + e_in t_i and O_a = O_d + e_out t_o (:func:`through_points_centre`; two points
+    and the radius fix the centre, nothing is left to optimise), held to the same constraints Υ ≤ 0
+    (eq. 3) and Φ's domain as :func:`plan_fixed`'s optimum; J (eq. 2) with ``xi`` is reported for
+    comparison. Each point must be the circle's *outer* intersection with its surface (the
+    needle enters there from above, as eq. 1 defines I_a, O_a). :class:`InfeasiblePlan` naming the
+    violated constraints and by how much otherwise."""
+    xi = check_xi(xi)
+    for name, v in (("e_in", e_in), ("e_out", e_out)):
+        if not np.isfinite(v):
+            raise ValueError(f"{name} must be finite, got {v!r}")
+    label = needle.name or f"d_c = {needle.d_c * 1e3:.1f} mm"
+    try:
+        s0, l0 = through_points_centre(e_in, e_out, needle, tissue)
+    except ValueError as e:
+        return InfeasiblePlan(reason=str(e), violated=("wound_span",), tissue=tissue, needles=(needle,))
+    ev = _evaluate(s0, l0, needle.r, needle.a_n, tissue)
+    names = CONSTRAINT_NAMES + ("reach_entry", "reach_exit", "arc")
+    viol = np.concatenate([ev["upsilon"], ev["domain"] + 1e-12])
+    bad = [(names[k], float(viol[k])) for k in range(len(names)) if viol[k] > 0]
+    if not bad:
+        for name, want, got in (("entry", e_in, float(ev["r_s"][1])), ("exit", e_out, float(ev["r_s"][5]))):
+            if abs(got - want) > 1e-7:
+                return InfeasiblePlan(reason=f"the needle circle through these points meets the {name} surface "
+                                             f"{(want - got) * 1e3:.1f} mm farther out: the {name} point would be "
+                                             "where the needle comes back up, not where it goes in",
+                                      violated=(f"{name}_point",), tissue=tissue, needles=(needle,))
+        return make_plan(s0, l0, needle, tissue, xi)
+    parts = "; ".join(f"{_CONSTRAINT_TEXT[k]} (by {x * 1e3:.2f} mm)" for k, x in bad)
+    return InfeasiblePlan(reason=f"the path of {label} through entry e_in = {e_in * 1e3:.2f} mm and exit "
+                                 f"e_out = {e_out * 1e3:.2f} mm (centre s0 = {s0 * 1e3:.2f} mm, l0 = {l0 * 1e3:.2f} mm) "
+                                 f"breaks eq. 3: {parts}",
+                          violated=tuple(k for k, _ in bad), tissue=tissue, needles=(needle,))
+
+
 # --------------------------------------------------------------------------------------------
 # the optimiser
 # --------------------------------------------------------------------------------------------

@@ -466,6 +466,21 @@ class SutureWorld(SimRig):
         """The phantom's displacement along its outward normal (m; negative = pushed in)."""
         return float(pb.getJointState(self.phantom_uid, 0, physicsClientId=self._c)[0])
 
+    def disturb(self, offset) -> None:
+        """Slide the phantom on its tray by ``offset`` (world x, y; m), its wound and marks with it:
+        the disturbance a throw plan's recheck must catch (issue 14, docs/plans.md). Refused while
+        the needle is in the tissue (it would be torn out with it)."""
+        self._claim()
+        dx, dy = (float(v) for v in offset)
+        if not (np.isfinite(dx) and np.isfinite(dy)):
+            raise ValueError(f"a disturbance is two finite offsets (m), got {offset!r}")
+        if self._embedded:
+            raise ValueError("the needle is in the tissue: the phantom cannot slide now")
+        p, q = pb.getBasePositionAndOrientation(self.phantom_uid, physicsClientId=self._c)
+        pb.resetBasePositionAndOrientation(self.phantom_uid, [p[0] + dx, p[1] + dy, p[2]], q, physicsClientId=self._c)
+        self._T_world_phantom0 = self._T_world_phantom0.copy()
+        self._T_world_phantom0[:2, 3] += (dx, dy)
+
     # ---------------------------------------------------------------------------- needle
     def needle_holders(self) -> tuple[str, ...]:
         """The arms holding the needle, earliest grasp first."""

@@ -70,6 +70,7 @@ from core.planning.needle_path import (
     NeedlePlan,
     TissueGeometry,
     plan_fixed,
+    plan_through,
 )
 from core.robots.raven import pose_error, vision_servo_step
 from core.tasks.gesture import (
@@ -80,6 +81,7 @@ from core.tasks.gesture import (
     Outcome,
     Perceive,
     PerceiveContext,
+    PlanWithdrawn,
     Propose,
     Record,
     Refuse,
@@ -996,8 +998,10 @@ class ThrowPlan:
             Point(id=f"centre-{k}", label="needle centre (fixed)", xyz_cam=c, color=(255, 255, 255), marker="cross"),
             Point(id=f"I_d-{k}", label="I_d desired entry", xyz_cam=self.I_d, color=(255, 60, 60), marker="ring"),
             Point(id=f"O_d-{k}", label="O_d desired exit", xyz_cam=self.O_d, color=(255, 60, 60), marker="ring"),
-            Point(id=f"I_a-{k}", label="planned entry", xyz_cam=self.cam(path.entry), color=(80, 255, 120)),
-            Point(id=f"O_a-{k}", label="planned exit", xyz_cam=self.cam(path.exit), color=(80, 255, 120)),
+            Point(id=f"I_a-{k}", label="planned entry", xyz_cam=self.cam(path.entry), color=(80, 255, 120),
+                  edit="entry_px"),
+            Point(id=f"O_a-{k}", label="planned exit", xyz_cam=self.cam(path.exit), color=(80, 255, 120),
+                  edit="exit_px"),
             Point(id=f"M-{k}", label=f"deepest point, bite depth {r.d_h * 1e3:.1f} mm", xyz_cam=self.cam(path.deepest),
                   color=(80, 200, 255), marker="diamond"),
             Polyline(id=f"wound-{k}", label="wound edges", xyz_cam=np.stack([self.E_i, self.E_o]), color=(140, 40, 60)),
@@ -1238,7 +1242,8 @@ def check_reach(state: SutureState, steps: list[tuple[str, list]], T_Gr_NC_plan:
 
 
 def make_throw_plan(index: int, preset: str, tis: Any, stitch_index: int, state: SutureState, robots: dict,
-                    camera: Any, T_C_NC_home: np.ndarray, cfg: SuturingConfig) -> ThrowPlan:
+                    camera: Any, T_C_NC_home: np.ndarray, cfg: SuturingConfig,
+                    needle_plan: NeedlePlan | None = None) -> ThrowPlan:
     """The plan of one throw; ValueError (the surgeon's reason) when the path is infeasible or no
     choice keeps every waypoint inside both arms' joint limits.
 
@@ -1249,12 +1254,13 @@ def make_throw_plan(index: int, preset: str, tis: Any, stitch_index: int, state:
     longer up to the plan's hand-off angle) and where on the exposed arc the extracting arm grasps
     (ψ, ranked by how well the tip stays in view, :func:`rank_extract_grasps`). The first pair that
     both arms reach for the approach, stitch, regrasp, extraction and hand-off is the plan; the
-    plan's ``choices`` say which, what was passed over and why."""
+    plan's ``choices`` say which, what was passed over and why. ``needle_plan``: the needle path
+    to use instead of eq. 2's optimum (the surgeon's edit, :func:`edit_needle_plan`)."""
     t0 = time.perf_counter()
     ins, ext = state.arms
     st = tis.stitches[stitch_index]
     tissue = _stitch_tissue(tis, stitch_index, cfg)
-    plan = plan_fixed(tissue, cfg.needle, preset_xi(preset))
+    plan = plan_fixed(tissue, cfg.needle, preset_xi(preset)) if needle_plan is None else needle_plan
     if isinstance(plan, InfeasiblePlan):
         raise ValueError(f"no needle path for throw {index}: {plan.reason}")
     plan_ms = (time.perf_counter() - t0) * 1e3
@@ -1420,6 +1426,159 @@ def setup_steps(plan: SetupPlan) -> tuple[Step, ...]:
     return tuple(out)
 
 
+# ----------------------------------------------------------------------------- edited and stale throw plans
+
+#: what a surgeon's edit of a throw plan may name (``Supervisor.edit_plan``; docs/plans.md)
+THROW_EDIT_FIELDS = ("entry_px", "exit_px", "e_in_mm", "e_out_mm")
+
+
+@dataclass(frozen=True, kw_only=True)
+class ThrowReplanConfig:
+    """The surgeon's edits of a throw plan and when a throw plan is stale (issue 14; docs/plans.md).
+
+    Edit: a pixel dropped within ``edit_px`` of the image of a tissue surface's line in the needle
+    plane (the plane normal to the wound through the stitch's marks, where the needle moves) is
+    placed on that line; the planned entry and exit points must lie inside the left image cropped by
+    ``image_crop`` on each side (the workspace the camera sees). Recheck: the tissue tracked again on a
+    fresh render; the plan is stale when its entry I_a or exit O_a, carried by the stitch frame S seen
+    now, is more than ``shift`` (m) from where it was planned, or the stitch's marks are no longer
+    found. Undisturbed the re-tracked points stay within 0.01 mm on suture-hard seed 7 000 000 (the
+    render is deterministic and the phantom at rest), a 3 mm slide of the phantom moves them by
+    3 mm: 1 mm separates the two and is well inside the planner's clearances (h_ti = 2 mm).
+    ``steps``: the guarded steps (``<step>-<throw>``): the approach and entry only (see docs/plans.md).
+    ``max_replans``: plans withdrawn in a row before the session fails ("the tissue keeps moving").
+    """
+
+    edit_px: float = 15.0
+    image_crop: float = 0.05
+    shift: float = 0.001
+    steps: tuple[str, ...] = ("enter",)
+    max_replans: int = 3
+
+    def __post_init__(self) -> None:
+        if not (self.edit_px > 0 and 0 <= self.image_crop < 0.5 and self.shift > 0 and self.max_replans >= 0):
+            raise ValueError(f"ThrowReplanConfig: edit_px and shift must be positive, image_crop in [0, 0.5), "
+                             f"max_replans ≥ 0; got {self!r}")
+
+
+def _surface_line(tissue: TissueGeometry, side: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(desired point, unit direction toward the wound, outward normal) of the entry or exit surface
+    in S (Fig. 3): I_d, t_i, n_i or O_d, t_o, n_o."""
+    c, s, h = np.cos(tissue.theta), np.sin(tissue.theta), tissue.l_io / 2
+    if side == "entry":
+        return np.array([h, 0.0, 0.0]), np.array([-c, s, 0.0]), np.array([s, c, 0.0])
+    return np.array([-h, 0.0, 0.0]), np.array([c, s, 0.0]), np.array([-s, c, 0.0])
+
+
+def surface_offset_from_pixel(uv: Any, side: str, plan: ThrowPlan, camera: Any, max_px: float) -> float:
+    """e (m, along the ``side`` ("entry"/"exit") surface from I_d or O_d, positive toward the wound, as
+    eq. 1's e_in, e_out) of the left-image pixel ``uv``: its ray meets the surface plane (through
+    the line and the wound's direction z_S), and the point is taken onto the line in the needle plane
+    (z_S = 0). ValueError when the ray misses the surface or the pixel is more than ``max_px`` from
+    the line's image."""
+    uv = np.asarray(uv, dtype=float).reshape(2)
+    P0, t, n = _surface_line(plan.tissue, side)
+    T_S_C = inv_T(plan.T_C_S)
+    ray = T_S_C[:3, :3] @ camera.backproject(uv[None], 1.0)[0]
+    o = T_S_C[:3, 3]
+    den = float(n @ ray)
+    lam = float(n @ (P0 - o)) / den if abs(den) > 1e-9 else -1.0
+    if not lam > 0:
+        raise ValueError(f"{side}_px ({uv[0]:.0f}, {uv[1]:.0f}) does not look at the {side} side's tissue surface")
+    e = float(t @ (o + lam * ray - P0))
+    on = camera.project(plan.cam(P0 + e * t)[None])[0]
+    d = float(np.linalg.norm(on - uv))
+    if d > max_px:
+        raise ValueError(f"{side}_px ({uv[0]:.0f}, {uv[1]:.0f}) is {d:.0f} px from the {side} surface's line in the "
+                         f"needle plane (at most {max_px:.0f} px): the needle moves in the plane normal to the wound "
+                         "through the stitch's marks I_d, O_d")
+    return e
+
+
+def throw_edit_form(value: Any) -> dict:
+    """A throw plan edit of the right form (:data:`THROW_EDIT_FIELDS`: ``entry_px`` or ``e_in_mm``, and/or
+    ``exit_px`` or ``e_out_mm``; pixels as two finite numbers, mm as one) as {field: array or float};
+    ValueError saying what is wrong."""
+    if not isinstance(value, dict) or not value or set(value) - set(THROW_EDIT_FIELDS) or (
+            {"entry_px", "e_in_mm"} <= set(value)) or ({"exit_px", "e_out_mm"} <= set(value)):
+        raise ValueError(f"a suture plan edit names entry_px or e_in_mm and/or exit_px or e_out_mm; got {value!r}")
+    out: dict = {}
+    for name, x in value.items():
+        try:
+            a = np.asarray(x, dtype=float).reshape(-1)
+        except (TypeError, ValueError):
+            a = np.array([np.nan])
+        want = 2 if name.endswith("_px") else 1
+        if a.shape != (want,) or not np.all(np.isfinite(a)):
+            raise ValueError(f"{name} must be {'two finite pixel coordinates [u, v]' if want == 2 else 'a finite number (mm)'}, "
+                             f"got {x!r}")
+        out[name] = a if want == 2 else float(a[0])
+    return out
+
+
+def edit_needle_plan(plan: ThrowPlan, value: Any, camera: Any, needle: Needle,
+                     cfg: ThrowReplanConfig = ThrowReplanConfig()) -> NeedlePlan:
+    """The needle path of ``plan`` with the surgeon's entry and/or exit point: ``{"entry_px": [u, v]}``
+    / ``{"exit_px": [u, v]}`` (left-image pixels, placed on the surface's line in the needle plane,
+    :func:`surface_offset_from_pixel`) or ``{"e_in_mm": e}`` / ``{"e_out_mm": e}`` (eq. 1's offsets from
+    the marked I_d, O_d along the surface, positive toward the wound; mm). The point not named stays
+    where ``plan`` has it. The path through both (:func:`core.planning.needle_path.plan_through`) must
+    keep the constraints of eq. 3, and both points the image bounds (``image_crop``). ValueError with
+    the reason otherwise (the edit's form, or the rule it breaks)."""
+    form = throw_edit_form(value)
+    r_s = plan.needle_plan.r_s
+    e = {"entry": r_s.e_in, "exit": r_s.e_out}
+    for side, px, mm in (("entry", "entry_px", "e_in_mm"), ("exit", "exit_px", "e_out_mm")):
+        if px in form:
+            e[side] = surface_offset_from_pixel(form[px], side, plan, camera, cfg.edit_px)
+        elif mm in form:
+            e[side] = form[mm] * 1e-3
+    out = plan_through(plan.tissue, needle, plan.needle_plan.xi, e["entry"], e["exit"])
+    if isinstance(out, InfeasiblePlan):
+        raise ValueError(f"throw {plan.index}: {out.reason}")
+    m = cfg.image_crop
+    lo, hi = np.array([m * camera.width, m * camera.height]), np.array([(1 - m) * camera.width, (1 - m) * camera.height])
+    for side, P in (("entry", out.path.entry), ("exit", out.path.exit)):
+        uv = camera.project(plan.cam(P)[None])[0]
+        if not (np.all(uv >= lo) and np.all(uv <= hi)):
+            raise ValueError(f"throw {plan.index}: the {side} point would be at ({uv[0]:.0f}, {uv[1]:.0f}) px, outside "
+                             f"the image cropped by {m * 100:.0f} % (the workspace the camera sees)")
+    return out
+
+
+def throw_plan_moved(plan: ThrowPlan, tis: Any, cfg: ThrowReplanConfig = ThrowReplanConfig()) -> tuple[str | None, float]:
+    """Why ``plan`` no longer fits the tissue tracked now (``tis``: :func:`track_tissue`'s result, or
+    the reason it was not found), or None; and how far (m) its entry or exit point moved: both
+    carried by the stitch frame S seen now against where they were planned."""
+    k = plan.index
+    if isinstance(tis, str) or tis is None:
+        return f"the tissue can no longer be tracked: {tis}", float("inf")
+    if len(tis.stitches) < k:
+        return f"the marks of stitch {k} are no longer found ({len(tis.stitches)} pairs seen)", float("inf")
+    T_now = np.asarray(tis.stitches[k - 1].T_C_S, dtype=float)
+    path = plan.needle_plan.path
+    moved = {name: float(np.linalg.norm(transform_points(T_now, P[None])[0] - plan.cam(P)))
+             for name, P in (("entry", path.entry), ("exit", path.exit))}
+    name = max(moved, key=moved.get)
+    if moved[name] > cfg.shift:
+        return (f"the tissue moved: the planned {name} point is now {moved[name] * 1e3:.1f} mm from where it was "
+                f"planned (tolerance {cfg.shift * 1e3:.1f} mm)"), moved[name]
+    return None, moved[name]
+
+
+class _JointsAtPlan:
+    """A robot as its encoders read when its throw was planned: what an edit re-plans from on the
+    perception worker (the arms do not move before the plan's first acknowledgement, and the worker
+    must not touch the simulator)."""
+
+    def __init__(self, robot: Any) -> None:
+        self._q = np.asarray(robot.measured_jp(), dtype=float).copy()
+        self.arm = robot.arm
+
+    def measured_jp(self) -> np.ndarray:
+        return self._q.copy()
+
+
 # ----------------------------------------------------------------------------- perception jobs
 
 def _tissue_job(cfg: SuturingConfig):
@@ -1458,15 +1617,18 @@ class SuturingGesture:
 
     ``inserting`` / ``extracting``: the arms (default: ``rig.spec.suture.inserting`` or
     ``raven_left``, and the other); ``config``: :class:`SuturingConfig` (or its fields as keywords,
-    e.g. ``controller="kinematic"``); ``seed``: the registration's sample poses.
+    e.g. ``controller="kinematic"``); ``seed``: the registration's sample poses; ``replan``:
+    :class:`ThrowReplanConfig` (the surgeon's edits of a throw plan, when a throw plan is stale).
     """
 
     name = "suturing"
     main_robot = "raven_left"
 
     def __init__(self, *, inserting: str | None = None, extracting: str | None = None,
-                 config: SuturingConfig | None = None, seed: int = 0, **overrides: Any) -> None:
+                 config: SuturingConfig | None = None, seed: int = 0, replan: ThrowReplanConfig | None = None,
+                 **overrides: Any) -> None:
         self.config = replace(config or SuturingConfig(), **overrides)
+        self.replan = replan or ThrowReplanConfig()
         self.inserting, self.extracting, self.seed = inserting, extracting, int(seed)
         self.state: SutureState | None = None
         self.throws: list[dict] = []
@@ -1703,31 +1865,86 @@ class SuturingGesture:
                 yield Refuse(str(e))
         m["throws"] = throws
         for k in range(1, throws + 1):
-            if k > 1:
-                tis2, frame, _ = yield Perceive(_tissue_job(cfg), f"throw {k}: tissue tracking")
-                if not isinstance(tis2, str) and tis2 is not None and len(tis2.stitches) >= k:
-                    tis = tis2
-            home = S.T_C_NC()
-            if home is None:
-                reason = f"throw {k}: {ins}'s grasper markers are not in view: the needle's pose is unknown"
-                yield self._fault("occlusion", reason)
-                if k == 1:
-                    yield Refuse(reason)
-                return Outcome("failed", reason)
-            try:
-                plan = make_throw_plan(k, preset, tis, k - 1, S, rig.robots, rig.camera, home, cfg)
-            except ValueError as e:
-                kind = "workspace" if "workspace" in str(e) else "plan"
-                yield self._fault(kind, str(e))
-                if k == 1:
-                    yield Refuse(str(e))
-                return Outcome("failed", str(e))
-            yield Propose(plan, throw_steps(plan), data={"plan_ms": plan.plan_ms})
-            out = yield from self._throw(rig, S, plan, m)
+            replans, edited = 0, None
+            while True:                       # a withdrawn plan: the tissue tracked again, planned again
+                if edited is None:
+                    if k > 1 or replans:
+                        tis2, frame, _ = yield Perceive(_tissue_job(cfg), f"throw {k}: tissue tracking")
+                        if not isinstance(tis2, str) and tis2 is not None and len(tis2.stitches) >= k:
+                            tis = tis2
+                        elif replans:         # the plan was withdrawn for this tissue: it must be seen again
+                            reason = f"throw {k}: the tissue is not found again after the plan was withdrawn: {tis2}"
+                            yield self._fault("plan", reason)
+                            return Outcome("failed", reason)
+                    home = S.T_C_NC()
+                    if home is None:
+                        reason = f"throw {k}: {ins}'s grasper markers are not in view: the needle's pose is unknown"
+                        yield self._fault("occlusion", reason)
+                        if k == 1 and not replans:
+                            yield Refuse(reason)
+                        return Outcome("failed", reason)
+                    try:
+                        plan = make_throw_plan(k, preset, tis, k - 1, S, rig.robots, rig.camera, home, cfg)
+                    except ValueError as e:
+                        kind = "workspace" if "workspace" in str(e) else "plan"
+                        yield self._fault(kind, str(e))
+                        if k == 1 and not replans:
+                            yield Refuse(str(e))
+                        return Outcome("failed", str(e))
+                else:                         # the surgeon's edit of the plan shown
+                    plan, edited = edited, None
+                proposed = throw_steps(plan)
+                guarded = tuple(s.id for s in proposed if s.id.rsplit("-", 1)[0] in self.replan.steps)
+                yield Propose(plan, proposed, data={"plan_ms": plan.plan_ms},
+                              recheck=self._throw_recheck(plan) if guarded else None, recheck_steps=guarded,
+                              edit=self._throw_edit(plan, tis, S, rig, home))
+                try:
+                    out = yield from self._throw(rig, S, plan, m)
+                except PlanWithdrawn as w:
+                    if w.replacement is not None:
+                        edited = w.replacement
+                        continue
+                    replans += 1
+                    if replans > self.replan.max_replans:
+                        return Outcome("failed", f"throw {k}: the tissue keeps moving: {replans} plans withdrawn in a "
+                                                 f"row (last: {w.reason})")
+                    continue
+                break
             if out is not None:
                 return out
         return Outcome("done", f"{throws} throw{'s' if throws > 1 else ''} sutured ({preset}); the needle is back "
                                f"in {ins}'s grasper")
+
+    def _throw_recheck(self, plan: ThrowPlan):
+        """The throw plan's recheck (perception worker): the tissue tracked on a fresh render, the plan's
+        entry and exit carried by the stitch frame seen now (:func:`throw_plan_moved`)."""
+        track, rc = _tissue_job(self.config), self.replan
+
+        def job(ctx: PerceiveContext) -> str | None:
+            tis, _, _ = track(ctx)
+            return throw_plan_moved(plan, tis, rc)[0]
+        return job
+
+    def _throw_edit(self, plan: ThrowPlan, tis: Any, S: SutureState, rig: Any, home: np.ndarray):
+        """The surgeon's edit of a throw plan (:func:`edit_needle_plan`: the entry and/or exit point), re-planned
+        with the gesture's own rules on the tissue it was planned on: eq. 3's constraints, the image bounds,
+        then :func:`make_throw_plan`'s — both arms inside their joint limits over the whole throw. The edit
+        keeps what it does not name of ``plan`` (an edited plan's other point stays where the surgeon put it)."""
+        cfg, rc, camera = self.config, self.replan, rig.camera
+        robots = {a: _JointsAtPlan(rig.robots[a]) for a in S.arms}
+
+        def edit(value):
+            throw_edit_form(value)                        # ValueError at once: the edit's form
+
+            def job(ctx: PerceiveContext) -> ThrowPlan:
+                needle_plan = edit_needle_plan(plan, value, camera, cfg.needle, rc)
+                out = make_throw_plan(plan.index, plan.preset, tis, plan.index - 1, S, robots, camera, home, cfg,
+                                      needle_plan=needle_plan)
+                if out.digest == plan.digest:
+                    raise ValueError("the edit leaves the plan as it is")
+                return out
+            return job
+        return edit
 
     def _refresh(self, rig: Any, S: SutureState, holder: str):
         """Fresh frames of both graspers into the filters (and the tip) after a registration."""
@@ -1856,4 +2073,6 @@ class SuturingGesture:
 
 __all__ = ["SuturingGesture", "SuturingConfig", "SetupPlan", "ThrowPlan", "ServoExecutor", "JawExecutor",
            "JointMoveExecutor", "SutureState", "SutureFault", "Goal", "Waypoint", "PRESETS", "preset_xi", "parse_throws",
-           "make_throw_plan", "choose_extract_grasp", "T_Gr_NC_at", "R_FLIP", "T_E_GR_DEFAULT", "CONTROLLERS"]
+           "make_throw_plan", "choose_extract_grasp",
+           "ThrowReplanConfig", "THROW_EDIT_FIELDS", "throw_edit_form", "edit_needle_plan", "surface_offset_from_pixel",
+           "throw_plan_moved", "T_Gr_NC_at", "R_FLIP", "T_E_GR_DEFAULT", "CONTROLLERS"]
