@@ -103,6 +103,95 @@ def track_tissue(left: np.ndarray, right: np.ndarray, camera: StereoCameraModel,
                           exit_plane=exit_plane, wound_contour_uv=contour)
 
 
+def mark_points(tis: TissueGeometry) -> np.ndarray:
+    """The nine marks of a tracked tissue (camera frame, m): the five edge dots, then I_d and O_d of
+    each stitch."""
+    return np.vstack([tis.edge_dots] + [np.stack([s.I_d, s.O_d]) for s in tis.stitches])
+
+
+@dataclass(frozen=True, kw_only=True)
+class MarkMotion:
+    """How the tissue's marks moved since a reference: ``T`` (4×4, camera frame) maps the reference
+    marks onto where they are now (Horn's fit of the matched ones); ``matched`` marks seen within the
+    gate of their reference, ``rms`` their residual after the fit (m), ``left_out`` those dropped as
+    mismeasured (a dot partly hidden by an instrument: its centroid moves with the instrument's edge)."""
+
+    T: np.ndarray
+    matched: np.ndarray          # indices into the reference
+    rms: float
+    left_out: int
+
+    def moved(self, P: np.ndarray) -> np.ndarray:
+        """How far (m) each point of ``P`` (N×3, carried with the tissue) moved."""
+        P = np.atleast_2d(np.asarray(P, dtype=float))
+        return np.linalg.norm(P @ self.T[:3, :3].T + self.T[:3, 3] - P, axis=1)
+
+
+def track_marks(left: np.ndarray, right: np.ndarray, camera: StereoCameraModel, reference: np.ndarray, *,
+                gate: float = 0.005, outlier: float = 0.0005, min_marks: int = 6,
+                required: tuple[int, ...] = ()) -> MarkMotion:
+    """The tissue's rigid motion from its red marks seen now against ``reference`` (N×3, e.g.
+    :func:`mark_points` of an earlier :func:`track_tissue`), for a tissue whose marks are partly hidden
+    (an instrument over a dot: :func:`track_tissue` needs all nine). The dots are triangulated as in
+    :func:`track_tissue`, assigned one-to-one to the reference by distance (Hungarian, scipy) within
+    ``gate`` (m), rigidly fitted (Horn, :func:`core.geometry.registration.absolute_orientation`); a
+    mark whose residual exceeds ``outlier`` is dropped, the worst first, and the fit redone. ValueError
+    when fewer than ``min_marks`` remain, or a ``required`` reference mark (the stitch's own I_d, O_d)
+    is not among them: the tissue moved beyond the gate, or too much of it is hidden."""
+    from scipy.optimize import linear_sum_assignment
+    from scipy.spatial.distance import cdist
+
+    from core.geometry.registration import absolute_orientation
+
+    ref = np.asarray(reference, dtype=float).reshape(-1, 3)
+    red = stereo_points(to_hsv(left), to_hsv(right), camera, RED, rgb=(left, right))
+    if len(red.points) == 0:
+        raise ValueError("no red marks found in both images")
+    D = cdist(ref, red.points)
+    i, j = linear_sum_assignment(D)
+    ok = D[i, j] <= gate
+    i, j = i[ok], j[ok]
+    dropped = 0
+    while True:
+        if len(i) < min_marks:
+            raise ValueError(f"only {len(i)} of the {len(ref)} marks are seen within {gate * 1e3:.0f} mm of where they "
+                             f"were (at least {min_marks} needed)")
+        missing = sorted(set(required) - set(i.tolist()))
+        if missing:
+            raise ValueError(f"the stitch's marks {missing} are not seen within {gate * 1e3:.0f} mm of where they were")
+        reg = absolute_orientation(ref[i], red.points[j])
+        res = np.linalg.norm(ref[i] @ reg.T[:3, :3].T + reg.T[:3, 3] - red.points[j], axis=1)
+        worst = int(np.argmax(res))
+        if res[worst] <= outlier or len(i) <= min_marks:
+            return MarkMotion(T=reg.T, matched=np.sort(i), rms=float(np.sqrt(np.mean(res ** 2))), left_out=dropped)
+        i, j = np.delete(i, worst), np.delete(j, worst)
+        dropped += 1
+
+
+def carry_tissue(tis: TissueGeometry, T: np.ndarray, camera: StereoCameraModel) -> TissueGeometry:
+    """``tis`` moved rigidly by ``T`` (4×4, camera frame; e.g. :class:`MarkMotion`'s): its marks, wound
+    edges, stitch frames and flank planes, γ and the lengths unchanged; the wound contour (pixels, for
+    display) shifted by the mean image motion of the marks. For re-planning on a tissue that slid while
+    an instrument hides a mark (:func:`track_tissue` needs all nine)."""
+    T = np.asarray(T, dtype=float)
+    R, t = T[:3, :3], T[:3, 3]
+
+    def pts(P):
+        return np.asarray(P, dtype=float) @ R.T + t
+
+    def plane(pl: Plane) -> Plane:
+        z = R @ pl.z
+        return Plane(z=z, d=float(pl.d + z @ t), rms_residual=pl.rms_residual)
+
+    stitches = tuple(Stitch(I_d=pts(st.I_d), O_d=pts(st.O_d), E_i=pts(st.E_i), E_o=pts(st.E_o), w_w=st.w_w, l_io=st.l_io,
+                            b=st.b, T_C_S=T @ st.T_C_S) for st in tis.stitches)
+    before = mark_points(tis)
+    duv = (camera.project(pts(before)) - camera.project(before)).mean(axis=0)
+    return TissueGeometry(gamma=tis.gamma, edge_dots=pts(tis.edge_dots), stitches=stitches,
+                          entry_plane=plane(tis.entry_plane), exit_plane=plane(tis.exit_plane),
+                          wound_contour_uv=np.asarray(tis.wound_contour_uv, dtype=float) + duv)
+
+
 def tissue_angle(edge_dots: np.ndarray) -> float:
     """γ from the five edge dots ordered across the wound (crest dot in the middle), rad.
 

@@ -1546,24 +1546,37 @@ def edit_needle_plan(plan: ThrowPlan, value: Any, camera: Any, needle: Needle,
     return out
 
 
-def throw_plan_moved(plan: ThrowPlan, tis: Any, cfg: ThrowReplanConfig = ThrowReplanConfig()) -> tuple[str | None, float]:
-    """Why ``plan`` no longer fits the tissue tracked now (``tis``: :func:`track_tissue`'s result, or
-    the reason it was not found), or None; and how far (m) its entry or exit point moved: both
-    carried by the stitch frame S seen now against where they were planned."""
-    k = plan.index
-    if isinstance(tis, str) or tis is None:
-        return f"the tissue can no longer be tracked: {tis}", float("inf")
-    if len(tis.stitches) < k:
-        return f"the marks of stitch {k} are no longer found ({len(tis.stitches)} pairs seen)", float("inf")
-    T_now = np.asarray(tis.stitches[k - 1].T_C_S, dtype=float)
+def throw_plan_moved(plan: ThrowPlan, motion: Any, cfg: ThrowReplanConfig = ThrowReplanConfig()) -> tuple[str | None, float]:
+    """Why ``plan`` no longer fits the tissue seen now, or None; and how far (m) its entry or exit point
+    moved. ``motion``: the tissue's marks tracked again against those the plan was made on
+    (:class:`~core.perception.tissue_tracking.MarkMotion`), or the reason they could not be."""
+    if not hasattr(motion, "moved"):
+        return f"the tissue can no longer be tracked: {motion}", float("inf")
     path = plan.needle_plan.path
-    moved = {name: float(np.linalg.norm(transform_points(T_now, P[None])[0] - plan.cam(P)))
-             for name, P in (("entry", path.entry), ("exit", path.exit))}
+    moved = dict(zip(("entry", "exit"), (float(d) for d in motion.moved(np.stack([plan.cam(path.entry),
+                                                                                   plan.cam(path.exit)])))))
     name = max(moved, key=moved.get)
     if moved[name] > cfg.shift:
         return (f"the tissue moved: the planned {name} point is now {moved[name] * 1e3:.1f} mm from where it was "
                 f"planned (tolerance {cfg.shift * 1e3:.1f} mm)"), moved[name]
     return None, moved[name]
+
+
+def _marks_job(tis: Any, k: int):
+    """Perception job: the tissue's marks on a fresh render against those of ``tis`` (throw ``k``'s own
+    I_d, O_d required) → :class:`~core.perception.tissue_tracking.MarkMotion` or the reason."""
+    from core.perception.tissue_tracking import mark_points, track_marks
+
+    reference = mark_points(tis)
+    required = ()
+
+    def job(ctx: PerceiveContext):
+        frame = ctx.render()
+        try:
+            return track_marks(frame.left, frame.right, frame.camera, reference, required=required)
+        except ValueError as e:
+            return str(e)
+    return job
 
 
 class _JointsAtPlan:
@@ -1872,10 +1885,23 @@ class SuturingGesture:
                         tis2, frame, _ = yield Perceive(_tissue_job(cfg), f"throw {k}: tissue tracking")
                         if not isinstance(tis2, str) and tis2 is not None and len(tis2.stitches) >= k:
                             tis = tis2
-                        elif replans:         # the plan was withdrawn for this tissue: it must be seen again
-                            reason = f"throw {k}: the tissue is not found again after the plan was withdrawn: {tis2}"
-                            yield self._fault("plan", reason)
-                            return Outcome("failed", reason)
+                            if replans:
+                                yield Record("detection", {"found": True, "throw": k, "replan": replans,
+                                                           "by": "tissue tracking (all nine marks)"}, {"left": frame.left})
+                        elif replans:         # withdrawn for this tissue: seen again, by its marks in view at least
+                            from core.perception.tissue_tracking import carry_tissue
+
+                            motion = yield Perceive(_marks_job(tis, k), f"throw {k}: the tissue's marks in view")
+                            if not hasattr(motion, "T"):
+                                reason = (f"throw {k}: the tissue is not found again after the plan was withdrawn: "
+                                          f"{tis2}; its marks: {motion}")
+                                yield self._fault("plan", reason)
+                                return Outcome("failed", reason)
+                            tis = carry_tissue(tis, motion.T, rig.camera)
+                            yield Record("detection", {"found": True, "throw": k, "replan": replans,
+                                                       "by": f"the plan's tissue carried by {len(motion.matched)} marks "
+                                                             "seen again", "rms_mm": motion.rms * 1e3,
+                                                       "moved_mm": float(np.linalg.norm(motion.T[:3, 3]) * 1e3)})
                     home = S.T_C_NC()
                     if home is None:
                         reason = f"throw {k}: {ins}'s grasper markers are not in view: the needle's pose is unknown"
@@ -1896,7 +1922,7 @@ class SuturingGesture:
                 proposed = throw_steps(plan)
                 guarded = tuple(s.id for s in proposed if s.id.rsplit("-", 1)[0] in self.replan.steps)
                 yield Propose(plan, proposed, data={"plan_ms": plan.plan_ms},
-                              recheck=self._throw_recheck(plan) if guarded else None, recheck_steps=guarded,
+                              recheck=self._throw_recheck(plan, tis) if guarded else None, recheck_steps=guarded,
                               edit=self._throw_edit(plan, tis, S, rig, home))
                 try:
                     out = yield from self._throw(rig, S, plan, m)
@@ -1915,14 +1941,14 @@ class SuturingGesture:
         return Outcome("done", f"{throws} throw{'s' if throws > 1 else ''} sutured ({preset}); the needle is back "
                                f"in {ins}'s grasper")
 
-    def _throw_recheck(self, plan: ThrowPlan):
-        """The throw plan's recheck (perception worker): the tissue tracked on a fresh render, the plan's
-        entry and exit carried by the stitch frame seen now (:func:`throw_plan_moved`)."""
-        track, rc = _tissue_job(self.config), self.replan
+    def _throw_recheck(self, plan: ThrowPlan, tis: Any):
+        """The throw plan's recheck (perception worker): the tissue's marks on a fresh render against those
+        the plan was made on (the arms may hide some now), the plan's entry and exit carried by their
+        motion (:func:`throw_plan_moved`)."""
+        track, rc = _marks_job(tis, plan.index), self.replan
 
         def job(ctx: PerceiveContext) -> str | None:
-            tis, _, _ = track(ctx)
-            return throw_plan_moved(plan, tis, rc)[0]
+            return throw_plan_moved(plan, track(ctx), rc)[0]
         return job
 
     def _throw_edit(self, plan: ThrowPlan, tis: Any, S: SutureState, rig: Any, home: np.ndarray):
