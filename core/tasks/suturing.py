@@ -1889,7 +1889,7 @@ class SuturingGesture:
                                 yield Record("detection", {"found": True, "throw": k, "replan": replans,
                                                            "by": "tissue tracking (all nine marks)"}, {"left": frame.left})
                         elif replans:         # withdrawn for this tissue: seen again, by its marks in view at least
-                            from core.perception.tissue_tracking import carry_tissue
+                            from core.perception.tissue_tracking import carry_tissue, mark_points
 
                             motion = yield Perceive(_marks_job(tis, k), f"throw {k}: the tissue's marks in view")
                             if not hasattr(motion, "T"):
@@ -1897,11 +1897,12 @@ class SuturingGesture:
                                           f"{tis2}; its marks: {motion}")
                                 yield self._fault("plan", reason)
                                 return Outcome("failed", reason)
+                            moved = float(np.median(motion.moved(mark_points(tis))))
                             tis = carry_tissue(tis, motion.T, rig.camera)
                             yield Record("detection", {"found": True, "throw": k, "replan": replans,
                                                        "by": f"the plan's tissue carried by {len(motion.matched)} marks "
                                                              "seen again", "rms_mm": motion.rms * 1e3,
-                                                       "moved_mm": float(np.linalg.norm(motion.T[:3, 3]) * 1e3)})
+                                                       "moved_mm": moved * 1e3})
                     home = S.T_C_NC()
                     if home is None:
                         reason = f"throw {k}: {ins}'s grasper markers are not in view: the needle's pose is unknown"

@@ -181,3 +181,54 @@ def test_a_tissue_shift_before_the_ack_withdraws_the_plan_and_a_fresh_plan_is_pr
         assert sum(e.kind == "plan_withdrawn" for e in events) == 1
     finally:
         sup.close()
+
+
+# ----------------------------------------------------------------------------- the tissue's motion from its marks
+
+def _hide(frame, points, camera):
+    """The marks at ``points`` (camera frame) covered in both images, as an instrument over them would."""
+    import cv2
+
+    out = []
+    for img, right in ((frame.left, False), (frame.right, True)):
+        img = img.copy()
+        for uv in camera.project(np.atleast_2d(points), right=right):
+            u, v = int(round(uv[0])), int(round(uv[1]))
+            cv2.circle(img, (u, v), 9, (90, 90, 95), -1)                # the grey of a tool shaft
+        out.append(img)
+    return out
+
+
+def test_the_tissue_motion_from_the_marks_in_view_and_the_tissue_carried_by_it():
+    from core.perception.tissue_tracking import carry_tissue, mark_points, track_marks, track_tissue
+
+    rig = FakeSutureRig(3)
+    cam = rig.camera
+    f0 = rig.render()
+    tis = track_tissue(f0.left, f0.right, cam, entry_side="left")
+    ref = mark_points(tis)
+    still = track_marks(f0.left, f0.right, cam, ref)
+    assert len(still.matched) == 9 and still.moved(ref).max() < 1e-6                   # m
+    T0 = rig.phantom["T_C_T"].copy()
+    rig.disturb((0.002, 0.0))                                       # 2 mm across the wound
+    shift = rig.phantom["T_C_T"][:3, 3] - T0[:3, 3]
+    f1 = rig.render()
+    m = track_marks(f1.left, f1.right, cam, ref)
+    assert len(m.matched) == 9
+    carried = ref @ m.T[:3, :3].T + m.T[:3, 3]
+    assert np.abs(np.linalg.norm(carried - ref - shift, axis=1)).max() < 0.15e-3      # m, against the truth
+    # stitch 1's entry mark hidden by an instrument: the other eight give the same motion
+    left, right = _hide(f1, carried[5], cam)
+    m8 = track_marks(left, right, cam, ref)
+    assert len(m8.matched) == 8 and 5 not in m8.matched
+    assert np.abs(m8.moved(ref) - m.moved(ref)).max() < 0.1e-3
+    with pytest.raises(ValueError, match="only 5 of the 9 marks"):
+        track_marks(*_hide(f1, carried[[0, 3, 5, 7]], cam), cam, ref)
+    # the plan's tissue carried by that motion ≈ the tissue tracked on the shifted render
+    again = track_tissue(f1.left, f1.right, cam, entry_side="left")
+    moved = carry_tissue(tis, m8.T, cam)
+    for a, b in zip(moved.stitches, again.stitches):
+        for name in ("I_d", "O_d", "E_i", "E_o"):
+            assert np.linalg.norm(getattr(a, name) - getattr(b, name)) < 0.2e-3, name          # m
+        assert np.linalg.norm(a.T_C_S[:3, 3] - b.T_C_S[:3, 3]) < 0.2e-3
+    assert moved.gamma == tis.gamma and moved.stitches[0].l_io == tis.stitches[0].l_io
