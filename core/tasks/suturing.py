@@ -1439,12 +1439,13 @@ class ThrowReplanConfig:
     Edit: a pixel dropped within ``edit_px`` of the image of a tissue surface's line in the needle
     plane (the plane normal to the wound through the stitch's marks, where the needle moves) is
     placed on that line; the planned entry and exit points must lie inside the left image cropped by
-    ``image_crop`` on each side (the workspace the camera sees). Recheck: the tissue tracked again on a
-    fresh render; the plan is stale when its entry I_a or exit O_a, carried by the stitch frame S seen
-    now, is more than ``shift`` (m) from where it was planned, or the stitch's marks are no longer
-    found. Undisturbed the re-tracked points stay within 0.01 mm on suture-hard seed 7 000 000 (the
-    render is deterministic and the phantom at rest), a 3 mm slide of the phantom moves them by
-    3 mm: 1 mm separates the two and is well inside the planner's clearances (h_ti = 2 mm).
+    ``image_crop`` on each side (the workspace the camera sees). Recheck: the tissue's marks seen again
+    on a fresh render, fitted to those the throw was planned on
+    (:func:`~core.perception.tissue_tracking.track_marks`: an arm hides one after the registration);
+    the plan is stale when its entry I_a or exit O_a, carried by that motion, is more than ``shift``
+    (m) from where it was planned, or too few marks are found near where they were. Undisturbed they
+    move by 0.016–0.023 mm on suture-hard seed 7 000 000, the phantom slid 1 mm / 3 mm by 1.05 / 2.95 mm:
+    1 mm separates the two and is well inside the planner's clearance (h_ti = 2 mm).
     ``steps``: the guarded steps (``<step>-<throw>``): the approach and entry only (see docs/plans.md).
     ``max_replans``: plans withdrawn in a row before the session fails ("the tissue keeps moving").
     """
