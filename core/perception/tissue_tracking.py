@@ -128,7 +128,7 @@ class MarkMotion:
 
 
 def track_marks(left: np.ndarray, right: np.ndarray, camera: StereoCameraModel, reference: np.ndarray, *,
-                gate: float = 0.005, outlier: float = 0.0005, min_marks: int = 6,
+                gate: float = 0.005, outlier: float = 0.0005, min_marks: int = 5,
                 required: tuple[int, ...] = ()) -> MarkMotion:
     """The tissue's rigid motion from its red marks seen now against ``reference`` (N×3, e.g.
     :func:`mark_points` of an earlier :func:`track_tissue`), for a tissue whose marks are partly hidden
@@ -137,7 +137,11 @@ def track_marks(left: np.ndarray, right: np.ndarray, camera: StereoCameraModel, 
     ``gate`` (m), rigidly fitted (Horn, :func:`core.geometry.registration.absolute_orientation`); a
     mark whose residual exceeds ``outlier`` is dropped, the worst first, and the fit redone. ValueError
     when fewer than ``min_marks`` remain, or a ``required`` reference mark (the stitch's own I_d, O_d)
-    is not among them: the tissue moved beyond the gate, or too much of it is hidden."""
+    is not among them: the tissue moved beyond the gate, or too much of it is hidden. Five by default:
+    a slide of one edge-dot spacing (7 mm) across the wound puts four of the five edge dots within the
+    gate of their neighbours' places (a fit of those alone would say the tissue did not move), never a
+    fifth mark; after the registration the arms hide up to three of the nine (suture-hard seeds
+    7 100 000…7 100 003, 7 000 002: 6–9 seen)."""
     from scipy.optimize import linear_sum_assignment
     from scipy.spatial.distance import cdist
 

@@ -1882,28 +1882,11 @@ class SuturingGesture:
             replans, edited = 0, None
             while True:                       # a withdrawn plan: the tissue tracked again, planned again
                 if edited is None:
-                    if k > 1 or replans:
-                        tis2, frame, _ = yield Perceive(_tissue_job(cfg), f"throw {k}: tissue tracking")
-                        if not isinstance(tis2, str) and tis2 is not None and len(tis2.stitches) >= k:
-                            tis = tis2
-                            if replans:
-                                yield Record("detection", {"found": True, "throw": k, "replan": replans,
-                                                           "by": "tissue tracking (all nine marks)"}, {"left": frame.left})
-                        elif replans:         # withdrawn for this tissue: seen again, by its marks in view at least
-                            from core.perception.tissue_tracking import carry_tissue, mark_points
-
-                            motion = yield Perceive(_marks_job(tis, k), f"throw {k}: the tissue's marks in view")
-                            if not hasattr(motion, "T"):
-                                reason = (f"throw {k}: the tissue is not found again after the plan was withdrawn: "
-                                          f"{tis2}; its marks: {motion}")
-                                yield self._fault("plan", reason)
-                                return Outcome("failed", reason)
-                            moved = float(np.median(motion.moved(mark_points(tis))))
-                            tis = carry_tissue(tis, motion.T, rig.camera)
-                            yield Record("detection", {"found": True, "throw": k, "replan": replans,
-                                                       "by": f"the plan's tissue carried by {len(motion.matched)} marks "
-                                                             "seen again", "rms_mm": motion.rms * 1e3,
-                                                       "moved_mm": moved * 1e3})
+                    if k > 1 or replans:      # soft tissue moves: tracked again
+                        tis, why = yield from self._tissue_again(rig, tis, k, replans)
+                        if why is not None:
+                            yield self._fault("plan", why)
+                            return Outcome("failed", why)
                     home = S.T_C_NC()
                     if home is None:
                         reason = f"throw {k}: {ins}'s grasper markers are not in view: the needle's pose is unknown"
@@ -1942,6 +1925,30 @@ class SuturingGesture:
                 return out
         return Outcome("done", f"{throws} throw{'s' if throws > 1 else ''} sutured ({preset}); the needle is back "
                                f"in {ins}'s grasper")
+
+    def _tissue_again(self, rig: Any, tis: Any, k: int, replans: int):
+        """The tissue for throw ``k`` seen again: tracked (all nine marks), else — an arm hides some —
+        ``tis`` carried by the rigid motion of the marks in view (:func:`_marks_job`,
+        :func:`~core.perception.tissue_tracking.carry_tissue`), else ``tis`` as it was (before a first
+        plan of the throw: its recheck then judges it) or, after a withdrawal (``replans``), the reason it
+        cannot be planned again. Returns (tissue, None | reason) and records how it was found."""
+        from core.perception.tissue_tracking import carry_tissue, mark_points
+
+        tis2, frame, _ = yield Perceive(_tissue_job(self.config), f"throw {k}: tissue tracking")
+        if not isinstance(tis2, str) and tis2 is not None and len(tis2.stitches) >= k:
+            yield Record("detection", {"found": True, "throw": k, "replan": replans,
+                                       "by": "tissue tracking (all nine marks)"}, {"left": frame.left})
+            return tis2, None
+        motion = yield Perceive(_marks_job(tis, k), f"throw {k}: the tissue's marks in view")
+        if hasattr(motion, "T"):
+            moved = float(np.median(motion.moved(mark_points(tis))))
+            yield Record("detection", {"found": True, "throw": k, "replan": replans,
+                                       "by": f"the tissue carried by the {len(motion.matched)} marks seen again",
+                                       "rms_mm": motion.rms * 1e3, "moved_mm": moved * 1e3})
+            return carry_tissue(tis, motion.T, rig.camera), None
+        if replans:
+            return tis, f"throw {k}: the tissue is not found again after the plan was withdrawn: {tis2}; its marks: {motion}"
+        return tis, None
 
     def _throw_recheck(self, plan: ThrowPlan, tis: Any):
         """The throw plan's recheck (perception worker): the tissue's marks on a fresh render against those

@@ -222,8 +222,9 @@ def test_the_tissue_motion_from_the_marks_in_view_and_the_tissue_carried_by_it()
     m8 = track_marks(left, right, cam, ref)
     assert len(m8.matched) == 8 and 5 not in m8.matched
     assert np.abs(m8.moved(ref) - m.moved(ref)).max() < 0.1e-3
-    with pytest.raises(ValueError, match="only 5 of the 9 marks"):
-        track_marks(*_hide(f1, carried[[0, 3, 5, 7]], cam), cam, ref)
+    assert len(track_marks(*_hide(f1, carried[[0, 3, 5, 7]], cam), cam, ref).matched) == 5
+    with pytest.raises(ValueError, match="only 4 of the 9 marks"):
+        track_marks(*_hide(f1, carried[[0, 3, 5, 7, 8]], cam), cam, ref)
     # the plan's tissue carried by that motion ≈ the tissue tracked on the shifted render
     again = track_tissue(f1.left, f1.right, cam, entry_side="left")
     moved = carry_tissue(tis, m8.T, cam)
