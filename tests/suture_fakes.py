@@ -13,7 +13,8 @@ raven_right, ``camera`` 644×482, ``spec.suture.inserting``, ``control_period``,
   along the wound) once, and each frame draws the needle, its yellow tip and both graspers with
   their markers on it (core.sim.needle_images' drawing), then blur and pixel noise.
 
-Test hooks: ``slip()`` drops the needle; ``occluded`` (set of arm names) hides an arm's markers.
+Test hooks: ``slip()`` drops the needle; ``occluded`` (set of arm names) hides an arm's markers;
+``disturb((across, along))`` slides the phantom (m, redrawn with the same seed).
 """
 
 from __future__ import annotations

@@ -1441,7 +1441,7 @@ class ThrowReplanConfig:
     placed on that line; the planned entry and exit points must lie inside the left image cropped by
     ``image_crop`` on each side (the workspace the camera sees). Recheck: the tissue's marks seen again
     on a fresh render, fitted to those the throw was planned on
-    (:func:`~core.perception.tissue_tracking.track_marks`: an arm hides one after the registration);
+    (:func:`~core.perception.tissue_tracking.track_marks`: after the registration the arms hide some);
     the plan is stale when its entry I_a or exit O_a, carried by that motion, is more than ``shift``
     (m) from where it was planned, or too few marks are found near where they were. Undisturbed they
     move by 0.016–0.023 mm on suture-hard seed 7 000 000, the phantom slid 1 mm / 3 mm by 1.05 / 2.95 mm:
