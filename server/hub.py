@@ -53,7 +53,8 @@ never waits on a client and a slow client gets fewer frames, not older ones. The
 sends to every page is also the one that reads the controller's release, heartbeats and e-stop,
 so it does no per-client work: a tick's state is encoded once (on a worker thread), in two
 variants (the holder's and everyone else's), each camera frame is JPEG-encoded once, the holder's
-queue is filled first, and the websocket runs without permessage-deflate (``assent serve``):
+queue is filled first, the others are offered :data:`SEND_SLICE` per loop turn, and the websocket
+runs without permessage-deflate (``assent serve``):
 deflating each message once per page is what had starved the controller behind 100 watchers. A client that stops
 reading loses states and frames; after :data:`MAX_STALL_S` without a completed send it is
 disconnected (the controller's connection loss stops the tool). Taking/releasing control and pedal presses are serialised by one
