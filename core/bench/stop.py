@@ -45,6 +45,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--model", default=None, help="flap U-Net weights (default models/flap_unet.pt)")
     parser.add_argument("--ws-trials", type=int, default=40,
                         help="stops measured through a running console's websocket (default 40; 0: skip)")
+    parser.add_argument("--ws-estops", type=int, default=10,
+                        help="emergency stops while the tool moves, one per session (default 10)")
     parser.add_argument("--ws-watchers", type=int, default=100, help="watching clients loading that console (default 100)")
     parser.add_argument("--ws-heartbeat-timeout", type=float, default=0.25,
                         help="heartbeat timeout of that console (s, default 0.25)")

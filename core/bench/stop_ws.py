@@ -9,7 +9,8 @@ approach over the websocket, and in the retract step repeatedly presses the peda
 every 100 ms), waits until the state stream shows the tool moving, then stops it one of three
 ways, chosen at random: **release** (a ``pedal`` release), **close** (the websocket is closed),
 **heartbeat** (heartbeats stop; the stop instant is the last heartbeat sent). Each session ends
-with an emergency stop.
+with an emergency stop while the tool moves (``--ws-estops`` sessions at least, the trials shared
+among them).
 
 The halt instant is read back from the session's ``halt`` event (server clock, ``time.monotonic``,
 the same clock as this process on one machine): the tool has halted one control period after the
@@ -31,6 +32,7 @@ stop: its ``estop`` event plus one period. Figures:
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import os
 import secrets
@@ -213,7 +215,9 @@ async def _run(args, base: str, op_token: str, rv_token: str, port: int) -> dict
     scenes = ("flap-left", "flap-right", "flap-bottom")
     i = 0
     try:
-        while len(trials) < args.ws_trials and i < 30:
+        n_estops = max(int(getattr(args, "ws_estops", 1)), 1)
+        per_session = max(1, -(-args.ws_trials // n_estops))   # trials per session, so that the e-stops come too
+        while (len(trials) < args.ws_trials or len(estops) < n_estops) and i < 30 + n_estops:
             scene, seed = scenes[i % 3], args.seed + i
             i += 1
             r = await http.post("/api/v1/sessions", json={"task": "retraction", "scene": scene, "seed": seed})
@@ -232,7 +236,7 @@ async def _run(args, base: str, op_token: str, rv_token: str, port: int) -> dict
             await ctl.until(lambda: (ctl.step("retract") or {}).get("state") == "awaiting_ack"
                             or ctl.snap().get("finished"), 300, "the approach")
             n0 = len(trials)
-            while len(trials) < args.ws_trials and not ctl.snap().get("finished"):
+            while len(trials) < args.ws_trials and len(trials) - n0 < per_session and not ctl.snap().get("finished"):
                 kind = KINDS[int(rng.integers(len(KINDS)))]
                 ctl.beating = True
                 await asyncio.sleep(0.15)
@@ -261,12 +265,19 @@ async def _run(args, base: str, op_token: str, rv_token: str, port: int) -> dict
                     await ctl.until(lambda: ctl.state is not None, 10, "the state stream again")
                 else:
                     await ctl.send({"type": "pedal", "pressed": False, "source": "bench"})
-            # the emergency stop ends the session
-            ctl.beating = False
+            # the emergency stop ends the session, while the tool moves
             if not ctl.snap().get("finished"):
+                ctl.beating = True
+                await asyncio.sleep(0.15)
+                await ctl.send({"type": "pedal", "pressed": True, "source": "bench", "session_id": sid})
+                with contextlib.suppress(TimeoutError):
+                    await ctl.until(lambda: ctl.snap().get("moving") or ctl.snap().get("finished"), 10, "the tool moving")
+                await asyncio.sleep(float(rng.uniform(0.05, 0.2)))
+                moving = bool(ctl.snap().get("moving"))
                 t0 = time.monotonic()
                 await ctl.send({"type": "estop", "session_id": sid})
-                estops.append({"session": sid, "t_stop": t0})
+                estops.append({"session": sid, "t_stop": t0, "moving": moving})
+            ctl.beating = False
             await ctl.until(lambda: ctl.snap().get("finished"), 120, "the session to end")
             sessions.append({"id": sid, "scene": scene, "seed": seed, "reached_retraction": True,
                              "trials": len(trials) - n0})
@@ -353,6 +364,7 @@ async def _run(args, base: str, op_token: str, rv_token: str, port: int) -> dict
         "ws_state_gap_ms_p99": float(np.nanpercentile(gaps, 99)),
         "ws_state_gap_ms_max": float(np.nanmax(gaps)),
         "ws_trials": {k: sum(1 for t in trials if t["kind"] == k) for k in KINDS} | {"estop": len(estops)},
+        "ws_estops_while_moving": sum(1 for e in estops if e.get("moving")),
         "ws_trials_without_halt_event": missing,
         "ws_control_period_ms": period_s * 1e3,
         "ws_heartbeat_timeout_ms": args.ws_heartbeat_timeout * 1e3,
