@@ -101,9 +101,9 @@ MAX_STALL_S = 10.0
 CROWD = 8
 CROWD_STATE_EVERY = 2
 CROWD_FRAME_EVERY = 5
-#: the broadcast offers a state or frame to this many pages, then lets the event loop poll its
-#: sockets before the next ones: 100 pages woken at once were a 15–25 ms burst of sends that the
-#: controller's release and heartbeats waited behind
+#: the broadcast offers an event, a state or a frame to this many pages, then lets the event loop
+#: poll its sockets before the next ones: 100 pages woken at once were a 15–45 ms burst of sends
+#: that the controller's release and heartbeats waited behind
 SEND_SLICE = 8
 #: longest refusal reason sent back (characters)
 MAX_REASON = 300
@@ -345,10 +345,6 @@ class Hub:
             self.kicked += 1
             c.kicked.set()
 
-    def _send_all(self, item: str | bytes, kind: str = "urgent") -> None:
-        for c in list(self.clients.values()):
-            self._offer(c, item, kind)
-
     def _state_texts(self, base: str) -> tuple[str, str]:
         """The state message for the control holder and for every other page: the shared part
         serialised once per tick, the two control views added (nothing is encoded per client)."""
@@ -389,7 +385,8 @@ class Hub:
                         msg = await asyncio.wait_for(self._queue.get(), timeout)
                     except asyncio.TimeoutError:
                         break
-                    self._send_all(json.dumps(msg))
+                    text = json.dumps(msg)
+                    await self._offer_sliced([(c, text) for c in self._by_priority()], "urgent")
                 self._keep_audit_interlock()
                 if not self.clients:
                     continue

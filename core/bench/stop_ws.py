@@ -286,7 +286,8 @@ async def _run(args, base: str, op_token: str, rv_token: str, port: int) -> dict
         events: dict[str, list] = {}
         for s in sessions:
             r = await http.get(f"/api/v1/sessions/{s['id']}/events",
-                               params=[("kind", k) for k in ("halt", "estop", "heartbeat_lost", "connection_lost", "pedal")])
+                               params=[("kind", k) for k in ("halt", "estop", "heartbeat_lost", "connection_lost", "pedal",
+                                                             "step_state")])
             events[s["id"]] = r.json()["data"]
         # the never-reading client is found out MAX_STALL_S after its buffers filled, which a short
         # run may not have reached: wait for the console to count one client less (without reading it)
@@ -325,6 +326,11 @@ async def _run(args, base: str, op_token: str, rv_token: str, port: int) -> dict
         moved = [e["data"]["t_last_motion"] for e in cands if e["kind"] == "halt"
                  and (e.get("data") or {}).get("t_last_motion") is not None]
         t["halt_ms"] = max(min(moved) + period_s - t["t_stop"], 0.0) * 1e3 if moved else t["hold_ms"]
+        # no halt because the retraction had reached its end of line (the step done) before the stop
+        t["line_ended"] = t["halt_ms"] is None and any(
+            e["kind"] == "step_state" and (e.get("data") or {}).get("to") == "done"
+            and (e.get("data") or {}).get("kind") == "hold_to_run" and t["t_stop"] - 1.0 <= e["t"] <= t["t_stop"] + 0.05
+            for e in events.get(t["session"], []))
         if t["kind"] == "release":  # where the time went: the socket (to the server's receipt), then the tick
             rel = [e for e in events.get(t["session"], []) if e["kind"] == "pedal" and not (e.get("data") or {}).get("pressed")
                    and (e.get("data") or {}).get("t_command") is not None and t["t_stop"] - 0.05 <= e["data"]["t_command"]]
@@ -366,6 +372,7 @@ async def _run(args, base: str, op_token: str, rv_token: str, port: int) -> dict
         "ws_trials": {k: sum(1 for t in trials if t["kind"] == k) for k in KINDS} | {"estop": len(estops)},
         "ws_estops_while_moving": sum(1 for e in estops if e.get("moving")),
         "ws_trials_without_halt_event": missing,
+        "ws_trials_line_ended": sum(1 for t in trials if t.get("line_ended")),  # of those: nothing moved any more
         "ws_control_period_ms": period_s * 1e3,
         "ws_heartbeat_timeout_ms": args.ws_heartbeat_timeout * 1e3,
         "ws_watchers_connected": counts[0], "ws_watcher_failures": counts[2],
