@@ -61,6 +61,7 @@ from core.perception.needle_pose import (
     measure_graspers,
     track,
 )
+from core.perception.stereo_markers import YELLOW, stereo_points, to_hsv
 from core.planning.needle_path import (
     CTX,
     XI_DEEP,
@@ -100,6 +101,7 @@ T_E_GR_DEFAULT = make_T(np.array([[0.0, 0.0, -1.0], [0.0, 1.0, 0.0], [1.0, 0.0, 
 CONTROLLERS = ("vision", "kinematic")
 #: the Raven large needle driver's shaft radius (8.4 mm shaft): it can hide its own grasper's markers
 SHAFT_RADIUS = 0.0042
+WRIST_LENGTH, WRIST_RADIUS = 0.013, 0.0025       # the rig's wrist clevis (core.sim.suture_bodies.arm_visuals)
 
 
 def preset_xi(name: Any) -> np.ndarray:
@@ -146,13 +148,16 @@ class SuturingConfig:
     ``position_tolerance`` and ``angle_tolerance``; at most ``max_iterations`` eq. 13 steps per
     waypoint (then accepted within 3× the tolerance, else a fault); an error growing by
     ``diverge_factor`` twice in a row (and above 3× the tolerance) is divergence. Path: tip
-    waypoints every ``step_angle``; the approach ends ``approach_angle`` before the entry;
+    waypoints every ``step_angle``; the approach ends ``approach_angle`` before the entry, raised to one of
+    ``approach_heights`` above the tissue model, carried there in the joints keeping the needle
+    ``approach_clearance`` above it, and lowered (straight moves in steps of ``approach_straight_step``);
     ``grasp_standoff`` before a grasp (the extracting arm parks ``park_distance`` out from its grasp
     while the inserting arm enters and stitches); the stitch goes on past the plan's hand-off angle until
     ``expose_length`` of needle is out (a grasp with the tip in view) while the inserting grasper
     keeps ``clear_length`` from the entry; extraction goes ``extract_margin`` past the rear end
     leaving O_a, then lifts ``lift``; the hand-off is where the throw began, or on the way from there
-    to ``handoff_height`` above the planned centre where the camera sees both graspers.
+    to ``handoff_height`` above the planned centre where the camera sees both graspers. The extracting
+    grasp prefers ψ whose markers stay ``marker_clearance`` above the tissue model and in view.
     ``bridge``: how long the filter may carry an arm's pose without its markers (s); past it, the
     encoders may carry it while the arm turned ≤ ``blind_rotation`` and moved ≤ ``blind_translation``
     since (``refit``: the base and joint offsets refitted on every settled frame when the markers are
@@ -181,9 +186,13 @@ class SuturingConfig:
     step_angle: float = np.radians(4.0)
     approach_angle: float = np.radians(15.0)
     approach_steps: int = 6
+    approach_heights: tuple[float, ...] = (0.006, 0.012, 0.02)
+    approach_clearance: float = 0.003
+    approach_straight_step: float = 0.004
     grasp_standoff: float = 0.008
     park_distance: float = 0.025
     handoff_height: float = 0.012
+    marker_clearance: float = 0.001
     extract_margin: float = np.radians(10.0)
     lift: float = 0.01
     expose_length: float = 0.016
@@ -198,6 +207,7 @@ class SuturingConfig:
     blind_rotation: float = np.radians(60.0)
     blind_translation: float = 0.015
     tip_frames: int = 3
+    tip_gate: float = 0.005
     controller: str = "vision"
     needle: Needle = CTX
     h_ti: float = 2e-3
@@ -421,6 +431,7 @@ class SutureState:
         self.first_iterations: list[int] = []
         self.recording = False
         self.phase = ""
+        self.tip_fix: tuple[np.ndarray, str, np.ndarray] | None = None     # (Δp, holder, its encoders then)
 
     def predicted_T_C_Gr(self, robot: Any, arm: str) -> np.ndarray:
         """ᶜT_Gr by the encoders and the current registration."""
@@ -484,6 +495,38 @@ class SutureState:
         T = self.current_T_C_Gr(a)
         return None if T is None else T @ self.T_Gr_NC[a]
 
+    def needle_for_grasp(self) -> np.ndarray | None:
+        """:meth:`T_C_NC` moved by the last measured tip offset (:meth:`fix_tip`) while the holder has not
+        moved since: what a grasp of the needle aims at (the grasp point lies near the tip)."""
+        return self.tip_fixed(self.holder, self.T_C_NC())
+
+    def tip_fixed(self, arm: str | None, T_C_NC: np.ndarray | None) -> np.ndarray | None:
+        """A needle pose ``T_C_NC`` through ``arm``'s grasper moved by the tip offset measured while
+        ``arm`` held it, if ``arm`` has not moved since (else unchanged)."""
+        if T_C_NC is None or self.tip_fix is None or arm is None:
+            return T_C_NC
+        d, a, q = self.tip_fix
+        if a != arm or float(np.max(np.abs(_q6(self.robots[a]) - q))) > 1e-4:
+            return T_C_NC
+        return make_T(T_C_NC[:3, :3], T_C_NC[:3, 3] + d)
+
+    def fix_tip(self, points: np.ndarray, gate: float) -> bool:
+        """The needle's yellow tip seen in stereo (``points``, camera frame): the one nearest the tip
+        :meth:`T_C_NC` predicts, within ``gate``, gives the offset :meth:`needle_for_grasp` applies. Where
+        the holder's markers are under the tissue its pose is carried by the encoders (mm off after
+        tens of degrees of stitch), and ᴳʳT_NC registered through such a pose carries that error on."""
+        T = self.T_C_NC()
+        P = np.asarray(points, dtype=float).reshape(-1, 3)
+        if T is None or not len(P):
+            return False
+        tip = transform_points(T, np.array([[self.cfg.grasper.needle_radius, 0.0, 0.0]]))[0]
+        d = P - tip
+        k = int(np.argmin(np.linalg.norm(d, axis=1)))
+        if float(np.linalg.norm(d[k])) > gate:
+            return False
+        self.tip_fix = (d[k].copy(), self.holder, _q6(self.robots[self.holder]).copy())
+        return True
+
     def update(self, arm: str, meas: Any, t: float) -> None:
         """Eq. 15 for one arm with this frame's measurement (None: predicted through the gap)."""
         tr = self.tracks[arm]
@@ -519,13 +562,18 @@ class SutureState:
 class Goal:
     """Where one arm goes at a waypoint: its grasper ``T_C_Gr``, or — ``carry`` — the needle's
     ``T_C_NC`` carried by this arm (mapped through its ᴳʳT_NC when the step starts); ``jaw``
-    ("open" / "close") after reaching; ``servo``: iterate eq. 13 to tolerance there."""
+    ("open" / "close") after reaching; ``servo``: iterate eq. 13 to tolerance there. ``on_needle``: a
+    grasp of the needle held by the other arm — the goal is ᶜT_NC (the holder's measured grasper and
+    its ᴳʳT_NC, :meth:`SutureState.T_C_NC`) times ``on_needle`` at each command, not the planned pose
+    ``T`` (kept for the plan's reach checks): the holder's own servo leaves up to 3× its tolerance, which
+    the grasp need not add to its own."""
 
     arm: str
     T: np.ndarray | None = None
     carry: bool = False
     jaw: str | None = None
     servo: bool = True
+    on_needle: np.ndarray | None = None     # a grasp: ᴺᶜT_Gr, the goal is the needle *as measured now* times this
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -575,6 +623,12 @@ class ServoExecutor:
     def _goal_T(self, g: Goal) -> np.ndarray | None:
         if g.T is None:
             return None
+        if g.on_needle is not None:
+            T_C_NC = self.S.needle_for_grasp()
+            if T_C_NC is None:
+                raise SutureFault("occlusion", f"'{self.label}': the needle's pose is unknown ({self.S.holder}'s grasper "
+                                               "markers never seen)")
+            return T_C_NC @ g.on_needle
         if not g.carry:
             return g.T
         T_Gr_NC = self.S.T_Gr_NC[g.arm]
@@ -651,8 +705,10 @@ class ServoExecutor:
         if self.phase == "measure":
             if self.future is None or not self.future.done():
                 return "running", ""
-            meas, t_frame = self.future.result()
+            meas, t_frame, tips = self.future.result()
             self.future = None
+            if tips is not None:
+                self.S.fix_tip(tips, self.cfg.tip_gate)
             self._measured(ctx, wp, meas, t_frame)
             if self.phase == "measure":         # converged: on to the jaws
                 self.phase = "jaw_start"
@@ -747,10 +803,16 @@ class ServoExecutor:
     def _submit(self, ctx: ExecContext, wp: Waypoint) -> None:
         predicted = {a: self.S.estimate_T_C_Gr(a) for a in self.S.arms}
         geometry, holder, t = self.cfg.grasper, self.S.holder, ctx.t
+        want_tip = any(g.on_needle is not None for g in wp.goals)       # a grasp of the needle: its tip too
 
         def job(pctx: PerceiveContext):
             frame = pctx.render()
-            return measure_graspers(frame.left, frame.right, frame.camera, predicted, geometry, tip_for=holder), t
+            meas = measure_graspers(frame.left, frame.right, frame.camera, predicted, geometry, tip_for=holder)
+            tips = None
+            if want_tip:
+                tips = stereo_points(to_hsv(frame.left), to_hsv(frame.right), frame.camera, YELLOW,
+                                     rgb=(frame.left, frame.right)).points
+            return meas, t, tips
 
         if ctx.submit is None:
             raise SutureFault("perception", f"'{self.label}': no perception worker to measure the graspers")
@@ -1026,7 +1088,8 @@ class ThrowPlan:
                              f"{np.degrees(c['stitch_turn_default_rad']):.0f}°)", value=np.degrees(c["stitch_turn_rad"]),
                        unit="°", digits=0),
                 Figure(label="needle out of the exit at the regrasp", value=c["exposed_m"] * 1e3, unit="mm"),
-                Figure(label=f"extracting grasp ψ (tip-visibility rank {c['psi_extract_rank']} of {c['psi_candidates']})",
+                Figure(label=f"extracting grasp ψ (rank {c['psi_extract_rank']} of {c['psi_candidates']}: its markers in view "
+                             "first, then the tip)",
                        value=np.degrees(self.psi_extract), unit="°", digits=0)]
         for a, lim in c["closest_to_limit"].items():
             figs.append(Figure(label=f"{a}: {lim['joint']} closest to its limit (encoder, registered offsets)",
@@ -1152,6 +1215,40 @@ def shaft_segment(state: SutureState, arm: str, q: np.ndarray, length: float = 0
     return F[:3, 3] - 0.005 * F[:3, 2], F[:3, 3] - length * F[:3, 2], SHAFT_RADIUS
 
 
+def wrist_segment(state: SutureState, arm: str, q: np.ndarray) -> tuple:
+    """The wrist clevis of ``arm`` at encoder joints ``q`` in the camera (registered kinematics): from
+    DH frame 5 ``WRIST_LENGTH`` along x₅ toward the grasp axis (the rig's ``wrist`` visual)."""
+    F = state.T_C_B[arm] @ state.kin[arm].frames(q)[4]
+    return F[:3, 3], F[:3, 3] + WRIST_LENGTH * F[:3, 0], WRIST_RADIUS
+
+
+def tool_segments(state: SutureState, arm: str, q: np.ndarray) -> list:
+    """The shaft and wrist clevis of ``arm`` (camera frame), what can hide a grasper's markers."""
+    return [shaft_segment(state, arm, q), wrist_segment(state, arm, q)]
+
+
+def markers_visible(T_C_Gr: np.ndarray, camera: Any, geometry: GrasperGeometry, shafts: list,
+                    others: tuple = (), margin: float = 20.0) -> bool:
+    """Whether one grasper's four markers project inside both images (``margin`` px in), in front of
+    the tool segments ``shafts`` (:func:`shaft_hides`, its own wrist and shaft included: seen from
+    behind its wrist a marker is covered by it) and outside the other graspers' bodies ``others``."""
+    import cv2
+
+    box = grasper_box(geometry)
+    P = transform_points(T_C_Gr, np.vstack([geometry.green, geometry.blue]))
+    for right in (False, True):
+        uv = camera.project(P, right=right)
+        if (uv < margin).any() or (uv[:, 0] > camera.width - margin).any() or (uv[:, 1] > camera.height - margin).any():
+            return False
+        for T in others:
+            hull = cv2.convexHull(camera.project(transform_points(T, box), right=right).astype(np.float32))
+            if any(cv2.pointPolygonTest(hull, (float(u), float(v)), True) > -3.0 for u, v in uv):
+                return False
+        if shafts and shaft_hides(P, shafts, camera, right):
+            return False
+    return True
+
+
 def choose_handoff(T_C_NC_home: np.ndarray, T_lift: np.ndarray, p_above: np.ndarray, T_Gr_NCs: dict, carrier: str,
                    state: SutureState, robots: dict, camera: Any, cfg: SuturingConfig,
                    T_C_S: np.ndarray | None = None, tissue: TissueGeometry | None = None) -> np.ndarray:
@@ -1270,18 +1367,85 @@ def make_throw_plan(index: int, preset: str, tis: Any, stitch_index: int, state:
 
     phi_pre = path.phi_entry + cfg.approach_angle
     # the approach is a transit: its poses are spaced evenly in the joints (through the registered
-    # kinematics) from where the arm is to the pre-entry pose — a Cartesian interpolation can swing
-    # the wrist through its ±90° limit and singularity on the way (the home pose is near it)
+    # kinematics: a Cartesian interpolation can swing the wrist through its ±90° limit and singularity; the
+    # home pose is near it) from where the arm is to a pose straight above the pre-entry pose, then the
+    # needle comes straight down onto it. A joint-space path swings the held needle about the grasper:
+    # carried from where the registration left it (near the tissue) it drove the tip into the phantom away
+    # from the entry, the phantom could not give along that face and the grasp slipped. So every transit pose
+    # whose needle is lower than ``approach_clearance`` above the planner's tissue surfaces is raised along
+    # their normal y_S (where the needle starts lower, no lower than it starts at first), the path between
+    # them checked densely; each height of ``approach_heights`` above the pre-entry pose is tried, the
+    # lowest first (the joint limits; the markers in view there).
     kin_i = state.kin[ins]
     T_E_NC = state.T_E_Gr[ins] @ state.T_Gr_NC[ins]
     q_home = {a: _q6(robots[a]) for a in (ins, ext)}
-    try:
-        q_pre = ik_with_margin(kin_i, inv_T(state.T_C_B[ins]) @ nc(phi_pre) @ inv_T(T_E_NC), q_home[ins], cfg.limit_margin)
-    except ValueError as e:
-        raise ValueError(f"throw {index}: target outside {ins}'s workspace at step 'enter' (the pre-entry pose): {e}") from None
-    approach = [Waypoint(goals=(Goal(arm=ins, T=state.T_C_B[ins] @ kin_i.fk(q_home[ins] + s * (q_pre - q_home[ins]))
-                                     @ T_E_NC, carry=True),)) for s in np.linspace(0.0, 1.0, cfg.approach_steps + 1)[1:-1]]
-    approach.append(Waypoint(goals=(Goal(arm=ins, T=nc(phi_pre), carry=True),)))
+    T_S_C = inv_T(T_C_S)
+    t_arc = np.linspace(-path.arc_angle, 0.0, 24)
+    arc_NC = path.radius * np.column_stack([np.cos(t_arc), np.sin(t_arc), np.zeros_like(t_arc)])
+    up = T_C_S[:3, 1]
+
+    def needle_height(T_C_NC: np.ndarray) -> float:
+        return float(np.min(height_above_tissue(transform_points(T_S_C @ T_C_NC, arc_NC), tissue)))
+
+    def raised(T: np.ndarray, h: float) -> np.ndarray:
+        return make_T(T[:3, :3], T[:3, 3] + max(0.0, h - needle_height(T)) * up)
+
+    T_start = state.T_C_B[ins] @ kin_i.fk(q_home[ins]) @ T_E_NC
+    T_pre = nc(phi_pre)
+    approach, why_not = None, []
+    h0 = needle_height(T_start)
+    n = cfg.approach_steps
+
+    def required(s: float) -> float:
+        """The least needle height over the tissue model at a fraction ``s`` of the transit: where the
+        needle starts lower than ``approach_clearance`` (the model's planes extend past the phantom), no
+        lower than it starts, rising to the clearance over the first third."""
+        return cfg.approach_clearance if h0 >= cfg.approach_clearance else h0 - 5e-4 + min(s / 0.3, 1.0) * (
+            cfg.approach_clearance - h0 + 5e-4)
+
+    for h in cfg.approach_heights:
+        T_b = raised(T_pre, h)
+        try:
+            q_b = ik_with_margin(kin_i, inv_T(state.T_C_B[ins]) @ T_b @ inv_T(T_E_NC), q_home[ins], cfg.limit_margin)
+        except ValueError as e:
+            why_not.append(f"{h * 1e3:.0f} mm above the pre-entry pose: {e}")
+            continue
+        poses, qs, q, bad = [], [q_home[ins]], q_home[ins], ""
+        for s_k in np.linspace(0.0, 1.0, n + 1)[1:]:
+            T = state.T_C_B[ins] @ kin_i.fk(q_home[ins] + s_k * (q_b - q_home[ins])) @ T_E_NC
+            T = make_T(T[:3, :3], T[:3, 3] + max(0.0, required(s_k) - needle_height(T)) * up)   # raised where low
+            try:
+                q = ik_with_margin(kin_i, inv_T(state.T_C_B[ins]) @ T @ inv_T(T_E_NC), q, cfg.limit_margin)
+            except ValueError as e:
+                bad = f"the transit raised at {s_k:.0%} of the way: {e}"
+                break
+            poses.append(T)
+            qs.append(q)
+        if not bad:             # between the waypoints the arm moves in the joints: checked densely
+            for k in range(n):
+                for u in np.linspace(0.0, 1.0, 5)[1:]:
+                    s_u = (k + u) / n
+                    hh = needle_height(state.T_C_B[ins] @ kin_i.fk(qs[k] + u * (qs[k + 1] - qs[k])) @ T_E_NC)
+                    if hh < required(s_u) - 5e-4:
+                        bad = (f"the transit takes the needle to {hh * 1e3:.1f} mm above the tissue model at "
+                               f"{s_u:.0%} of the way (needs {required(s_u) * 1e3:.1f} mm)")
+                        break
+                if bad:
+                    break
+        if not bad and not graspers_in_view({ins: T_b @ inv_T(state.T_Gr_NC[ins])}, camera, cfg.grasper):
+            bad = "the grasper's markers out of view"
+        if bad:
+            why_not.append(f"{h * 1e3:.0f} mm above the pre-entry pose: {bad}")
+            continue
+        approach = [Waypoint(goals=(Goal(arm=ins, T=T, carry=True),)) for T in poses]
+        n_down = int(np.ceil(np.linalg.norm(T_b[:3, 3] - T_pre[:3, 3]) / cfg.approach_straight_step))
+        if n_down:
+            approach += [Waypoint(goals=(Goal(arm=ins, T=T, carry=True),)) for T in interpolate_pose(T_b, T_pre, n_down)]
+        approach[-1] = Waypoint(goals=(Goal(arm=ins, T=T_pre, carry=True),))
+        break
+    if approach is None:
+        raise ValueError(f"throw {index}: target outside {ins}'s workspace at step 'enter' (the approach): "
+                         + "; ".join(why_not))
     approach += [Waypoint(goals=(Goal(arm=ins, T=nc(f), carry=True),), record=True) for f in arc(phi_pre, path.phi_entry)]
     # the stitch goes past the plan's hand-off angle (l_g out on each side) until ``expose_length`` of
     # needle is out of the exit, for a grasp that leaves the tip in view, while the inserting grasper
@@ -1312,6 +1476,32 @@ def make_throw_plan(index: int, preset: str, tis: Any, stitch_index: int, state:
             passed.append(f"stitch turned {np.degrees(abs(phi_end - path.phi_entry)):.0f}°: {e}")
             continue
         ranked = rank_extract_grasps(nc(phi_end), phi_end, path.phi_exit, camera, cfg)
+        # the extracting grasper's markers must stay in view at its pre-grasp and grasp (the vision loop
+        # servoes it there): a grasp near the exit can put a marker under the tissue surface (the rig's arms
+        # pass through the phantom, which then hides it; seen on dev seed 7 000 002), and a marker behind
+        # its own wrist clevis, the inserting grasper or a shaft is covered — such ψ go after the others
+        # (rank kept within each)
+        G1_end = nc(phi_end) @ inv_T(T_Gr_NC_ins)
+        segs_ins = tool_segments(state, ins, q_ins)
+        marks = np.vstack([cfg.grasper.green, cfg.grasper.blue])
+
+        def ext_markers_seen(psi: float) -> bool:
+            G = nc(phi_end) @ inv_T(T_Gr_NC_at(psi, cfg.grasper))
+            for T in (G @ out, G):
+                if float(np.min(height_above_tissue(transform_points(T_S_C @ T, marks), tissue))) < cfg.marker_clearance:
+                    return False
+                try:
+                    q = ik_with_margin(state.kin[ext], inv_T(state.T_C_B[ext]) @ T @ inv_T(state.T_E_Gr[ext]),
+                                       q_home[ext], cfg.limit_margin)
+                except ValueError:
+                    return True          # out of reach: the reach check below passes it over and says why
+                if not markers_visible(T, camera, cfg.grasper, tool_segments(state, ext, q) + segs_ins, (G1_end,)):
+                    return False
+            return True
+
+        seen = [ext_markers_seen(psi) for psi, _ in ranked]
+        ranked = [r for r, v in zip(ranked, seen) if v] + [r for r, v in zip(ranked, seen) if not v]
+        n_seen = int(sum(seen))
         for i_psi, (psi, _) in enumerate(ranked):
             G2 = nc(phi_end) @ inv_T(T_Gr_NC_at(psi, cfg.grasper))
             # the extracting arm waits out of the inserting arm's way, ``park_distance`` radially out
@@ -1330,9 +1520,11 @@ def make_throw_plan(index: int, preset: str, tis: Any, stitch_index: int, state:
             # a grasp: servo through the pre-grasp to the grasp pose with the jaws closed (the markers on
             # the two jaws form the CAD rectangle only then; the arms touch nothing), then open and close
             # there, "staying stationary" (§III-B.2)
-            regrasp = [Waypoint(goals=(Goal(arm=ext, T=G2 @ out),)), Waypoint(goals=(Goal(arm=ext, T=G2),)),
-                       Waypoint(goals=(Goal(arm=ext, T=G2, jaw="open", servo=False),)),
-                       Waypoint(goals=(Goal(arm=ext, T=G2, jaw="close", servo=False),), grasped_by=ext),
+            X2 = inv_T(T_Gr_NC_at(psi, cfg.grasper))              # ᴺᶜT_Gr of the extracting grasp
+            regrasp = [Waypoint(goals=(Goal(arm=ext, T=G2 @ out, on_needle=X2 @ out),)),
+                       Waypoint(goals=(Goal(arm=ext, T=G2, on_needle=X2),)),
+                       Waypoint(goals=(Goal(arm=ext, T=G2, jaw="open", servo=False, on_needle=X2),)),
+                       Waypoint(goals=(Goal(arm=ext, T=G2, jaw="close", servo=False, on_needle=X2),), grasped_by=ext),
                        Waypoint(goals=(Goal(arm=ins, jaw="open"),), holder_after=ext)]
             G1_hand = nc(phi_end) @ inv_T(T_Gr_NC_ins)
             phi_out = path.phi_exit - path.arc_angle - cfg.extract_margin
@@ -1353,9 +1545,12 @@ def make_throw_plan(index: int, preset: str, tis: Any, stitch_index: int, state:
                                     T_C_S=T_C_S, tissue=tissue)
             G1_home = T_hand @ inv_T(T_Gr_NC_ins)
             handoff = [Waypoint(goals=(Goal(arm=ext, T=T, carry=True),)) for T in interpolate_pose(lift, T_hand, 3)]
-            handoff += [Waypoint(goals=(Goal(arm=ins, T=G1_home @ out),)), Waypoint(goals=(Goal(arm=ins, T=G1_home),)),
-                        Waypoint(goals=(Goal(arm=ins, T=G1_home, jaw="open", servo=False),)),
-                        Waypoint(goals=(Goal(arm=ins, T=G1_home, jaw="close", servo=False),), grasped_by=ins),
+            X1 = inv_T(T_Gr_NC_ins)
+            handoff += [Waypoint(goals=(Goal(arm=ins, T=G1_home @ out, on_needle=X1 @ out),)),
+                        Waypoint(goals=(Goal(arm=ins, T=G1_home, on_needle=X1),)),
+                        Waypoint(goals=(Goal(arm=ins, T=G1_home, jaw="open", servo=False, on_needle=X1),)),
+                        Waypoint(goals=(Goal(arm=ins, T=G1_home, jaw="close", servo=False, on_needle=X1),),
+                                 grasped_by=ins),
                         Waypoint(goals=(Goal(arm=ext, jaw="open"),), holder_after=ins)]
             G2_home = T_hand @ inv_T(T_Gr_NC_at(psi, cfg.grasper))
             handoff.append(Waypoint(goals=(Goal(arm=ext, T=G2_home @ out, jaw="close", servo=False),)))
@@ -1367,7 +1562,7 @@ def make_throw_plan(index: int, preset: str, tis: Any, stitch_index: int, state:
                 passed.append(f"stitch turned {np.degrees(abs(phi_end - path.phi_entry)):.0f}°, extracting grasp "
                               f"ψ {np.degrees(psi):.0f}°: {e}")
                 continue
-            chosen = (phi_end, i_psi, len(ranked), psi, waypoints, slack)
+            chosen = (phi_end, i_psi, len(ranked), psi, waypoints, slack, i_psi < n_seen)
             break
         if chosen is not None:
             break
@@ -1375,7 +1570,7 @@ def make_throw_plan(index: int, preset: str, tis: Any, stitch_index: int, state:
         why = passed[0] if len(passed) == 1 else f"{passed[0]}; … ({len(passed)} choices tried, the last: {passed[-1]})"
         raise ValueError(f"throw {index}: no stitch end or extracting grasp keeps both arms inside their joint limits "
                          f"(encoder coordinates, registered offsets, margin kept): {why}")
-    phi_end, i_psi, n_psi, psi, waypoints, slack = chosen
+    phi_end, i_psi, n_psi, psi, waypoints, slack, ext_seen = chosen
     from core.robots.raven import JOINT_NAMES
 
     limit = {}
@@ -1385,7 +1580,8 @@ def make_throw_plan(index: int, preset: str, tis: Any, stitch_index: int, state:
     choices = {"stitch_turn_rad": float(abs(phi_end - path.phi_entry)),
                "stitch_turn_default_rad": float(abs(phi_default - path.phi_entry)),
                "exposed_m": float(max(path.phi_exit - phi_end, 0.0) * r_n),
-               "psi_extract_rank": i_psi + 1, "psi_candidates": n_psi, "passed_over": passed[:8],
+               "psi_extract_rank": i_psi + 1, "psi_candidates": n_psi, "extract_markers_in_view": bool(ext_seen),
+               "passed_over": passed[:8],
                "passed_over_count": len(passed), "closest_to_limit": limit,
                "why": ("the planned stitch end and the extracting grasp that best keeps the tip in view"
                        if not passed else f"{len(passed)} choice{'s' if len(passed) > 1 else ''} passed over "
@@ -1757,7 +1953,7 @@ class SuturingGesture:
             else:
                 mo = None if mo is None else mo.T_C_Gr
             if mm is not None and mo is not None and S.T_Gr_NC.get(other) is not None:
-                via.append(inv_T(mm.T_C_Gr) @ mo @ S.T_Gr_NC[other])          # eq. 8
+                via.append(inv_T(mm.T_C_Gr) @ S.tip_fixed(other, mo @ S.T_Gr_NC[other]))   # eq. 8 (tip-fixed)
         g = self.config.grasper
         if grasps:
             S.T_Gr_NC[arm] = register_needle_to_grasper(np.stack(grasps), np.stack(tips), g.d_x, g.d_z).T
@@ -1791,6 +1987,13 @@ class SuturingGesture:
                                                                    record_phase=phase))
             if not r.done:
                 return Outcome("failed", f"step '{step}-{k}' failed: {r.reason}")
+            if step == "extract":
+                # the needle is out and lifted, the tip usually in view: ᴳʳT_NC of the extracting arm again
+                # from its tip (eq. 10), for the hand-off's grasp. At the regrasp it came from eq. 8 when the
+                # body hid the tip, through the inserting grasper carried blind under the tissue (mm off);
+                # where the tip is hidden here too, that registration stays
+                got = yield from self._register_tip(rig, S, ext, f"throw {k}: extracted needle")
+                yield Record("needle_registration", {"arm": ext, "step": f"{step}-{k}", "from_tip": bool(got)})
             if then is None:
                 continue
             arm, other, after, what = then
