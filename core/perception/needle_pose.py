@@ -299,8 +299,16 @@ def measure_graspers(left: np.ndarray, right: np.ndarray, camera: StereoCameraMo
     taken: set[int] = set()
     if tip_for in out:                       # the group the needle tip belongs to is the holder's
         p = np.asarray(predicted[tip_for])[:3, 3]
+
+        def nearest_is_holder(k: int) -> bool:
+            """No other arm's prediction is nearer this group: with two graspers on the needle (the regrasp,
+            the hand-off) and the holder's markers hidden, the other grasper's group is on the needle circle
+            too and must not be taken for the holder's."""
+            d = {name: float(np.linalg.norm(groups[k].T_C_Gr[:3, 3] - np.asarray(T)[:3, 3])) for name, T in predicted.items()}
+            return min(d, key=d.get) == tip_for
+
         holding = sorted((float(np.linalg.norm(groups[k].T_C_Gr[:3, 3] - p)), k) for k, (o, _) in enumerate(offs)
-                         if o < 0.004)
+                         if o < 0.004 and nearest_is_holder(k))
         if holding:                          # two graspers on the needle (a hand-off): the predicted one
             d, k = holding[0]
             if d <= gate:

@@ -1249,6 +1249,27 @@ def markers_visible(T_C_Gr: np.ndarray, camera: Any, geometry: GrasperGeometry, 
     return True
 
 
+def tip_visible(T_C_NC: np.ndarray, T_C_Grs: dict, camera: Any, geometry: GrasperGeometry, shafts: list,
+                margin: float = 10.0) -> bool:
+    """Whether the needle tip of ``T_C_NC`` projects inside both images and outside every grasper's
+    body (``T_C_Grs``) and the tool segments ``shafts`` there."""
+    import cv2
+
+    P = transform_points(T_C_NC, np.array([[geometry.needle_radius, 0.0, 0.0]]))
+    box = grasper_box(geometry)
+    for right in (False, True):
+        uv = camera.project(P, right=right)[0]
+        if (uv < margin).any() or uv[0] > camera.width - margin or uv[1] > camera.height - margin:
+            return False
+        for T in T_C_Grs.values():
+            hull = cv2.convexHull(camera.project(transform_points(T, box), right=right).astype(np.float32))
+            if cv2.pointPolygonTest(hull, (float(uv[0]), float(uv[1])), True) > -3.0:
+                return False
+        if shafts and shaft_hides(P, shafts, camera, right):
+            return False
+    return True
+
+
 def choose_handoff(T_C_NC_home: np.ndarray, T_lift: np.ndarray, p_above: np.ndarray, T_Gr_NCs: dict, carrier: str,
                    state: SutureState, robots: dict, camera: Any, cfg: SuturingConfig,
                    T_C_S: np.ndarray | None = None, tissue: TissueGeometry | None = None) -> np.ndarray:
@@ -1258,8 +1279,10 @@ def choose_handoff(T_C_NC_home: np.ndarray, T_lift: np.ndarray, p_above: np.ndar
     of each other and of the tool shafts (:func:`graspers_in_view`), both graspers' bodies at their
     grasps and stand-offs ``handoff_clearance`` above the tissue (``T_C_S``, ``tissue``: the rig's
     arms pass through the phantom, which then hides their markers), and that the ``carrier``
-    reaches along the way from ``T_lift`` and the other arm at its grasp, joint limits kept continuous."""
-    fallback = None
+    reaches along the way from ``T_lift`` and the other arm at its grasp, joint limits kept continuous;
+    of those, the first where the needle's tip is in view too (:func:`tip_visible`: the grasp aims at the
+    needle corrected by the seen tip, :meth:`SutureState.fix_tip`)."""
+    fallback = seen = None
     box = grasper_box(cfg.grasper)
     out = make_T(np.eye(3), [cfg.grasp_standoff, 0.0, 0.0])
     sl = Slerp([0.0, 1.0], Rotation.from_matrix(np.stack([T_C_NC_home[:3, :3], T_lift[:3, :3]])))
@@ -1289,8 +1312,10 @@ def choose_handoff(T_C_NC_home: np.ndarray, T_lift: np.ndarray, p_above: np.ndar
                 continue
             fallback = T if fallback is None else fallback
             if graspers_in_view(Grs, camera, cfg.grasper, shafts=shafts):
-                return T
-    return T_C_NC_home if fallback is None else fallback
+                if tip_visible(T, Grs, camera, cfg.grasper, shafts):
+                    return T
+                seen = T if seen is None else seen
+    return seen if seen is not None else T_C_NC_home if fallback is None else fallback
 
 
 def joint_slack(arm: Any, q: np.ndarray) -> np.ndarray:

@@ -367,3 +367,29 @@ def test_bench_kinematic_estimate_of_the_needle_is_the_cable_error():
                               measured_jp=lambda: rig.truth.q_true("raven_left"))
     est = kinematic_needle_estimate(perfect, r.T_E_Gr, rig._T_Gr_NC["raven_left"])
     assert np.allclose(est, T_true, atol=1e-9)
+
+
+def test_a_grasper_on_the_needle_is_not_taken_for_the_hidden_holder():
+    """Two graspers on the needle (the regrasp): with the holder's markers hidden (under the tissue on
+    the rig), the other grasper's markers lie on the needle circle with the tip too; they are that
+    arm's, not the holder's (taken for the holder's, they moved its estimate by centimetres)."""
+    from core.geometry.se3 import rotation_angle
+    from core.perception.needle_pose import GrasperGeometry, measure_graspers
+    from core.tasks.suturing import T_Gr_NC_at
+    from tests.suture_fakes import FakeRenderer, FakeSutureState
+
+    g = GrasperGeometry()
+    rig = FakeSutureRig(seed=3)
+    T_C_NC = rig.needle_T_C_NC()
+    T = {"raven_left": T_C_NC @ np.linalg.inv(T_Gr_NC_at(-np.pi + 0.5, g)),
+         "raven_right": T_C_NC @ np.linalg.inv(T_Gr_NC_at(-1.3, g))}
+    for hidden in (frozenset(), frozenset({"raven_left"})):
+        frame = FakeRenderer(rig).render(FakeSutureState(t=0.0, graspers=T, T_C_NC=T_C_NC, occluded=hidden))
+        out = measure_graspers(frame.left, frame.right, frame.camera, T, g, tip_for="raven_left")
+        assert out["raven_right"] is not None
+        assert np.linalg.norm(out["raven_right"].T_C_Gr[:3, 3] - T["raven_right"][:3, 3]) < 1e-3
+        assert rotation_angle(out["raven_right"].T_C_Gr[:3, :3], T["raven_right"][:3, :3]) < np.radians(5)
+        if hidden:
+            assert out["raven_left"] is None
+        else:
+            assert np.linalg.norm(out["raven_left"].T_C_Gr[:3, 3] - T["raven_left"][:3, 3]) < 1e-3
