@@ -510,6 +510,14 @@ class SutureState:
             return T_C_NC
         return make_T(T_C_NC[:3, :3], T_C_NC[:3, 3] + d)
 
+    def seen_tip(self, arm: str, T_C_NC: np.ndarray) -> np.ndarray | None:
+        """Where the tip was seen (camera frame) while ``arm`` held the needle as ``T_C_NC`` (its grasper
+        and ᴳʳT_NC), if ``arm`` has not moved since; None otherwise."""
+        T = self.tip_fixed(arm, T_C_NC)
+        if T is T_C_NC:
+            return None
+        return transform_points(T, np.array([[self.cfg.grasper.needle_radius, 0.0, 0.0]]))[0]
+
     def fix_tip(self, points: np.ndarray, gate: float) -> bool:
         """The needle's yellow tip seen in stereo (``points``, camera frame): the one nearest the tip
         :meth:`T_C_NC` predicts, within ``gate``, gives the offset :meth:`needle_for_grasp` applies. Where
@@ -1963,8 +1971,11 @@ class SuturingGesture:
     def _register_tip(self, rig: Any, S: SutureState, arm: str, label: str, other: str | None = None):
         """ᴳʳT_NC of ``arm`` from a few frames of its grasper and the needle tip (eq. 8–10); where the
         tip is hidden in every frame (the grasper in front of it), eq. 8 with ᶜT_NC from ``other``,
-        the arm that held the needle until now and has not moved (its grasper and ᴳʳT_NC)."""
-        grasps, tips, via = [], [], []
+        the arm that held the needle until now and has not moved (its grasper and ᴳʳT_NC) — or, where the
+        tip was seen while ``other`` held the needle and neither has moved since (:meth:`SutureState.seen_tip`),
+        eq. 10 with that tip: its error is then this arm's grasper measurement and grasp, not ``other``'s
+        pose carried blind under the tissue (2–3° on the rig)."""
+        grasps, tips, via, before = [], [], [], []
         for _ in range(self.config.tip_frames):
             pred = {a: S.estimate_T_C_Gr(a) for a in S.arms}
             meas, _ = yield Perceive(_sample_job(pred, arm, self.config.grasper), f"{label}: needle tip (eq. 8–10)")
@@ -1979,10 +1990,17 @@ class SuturingGesture:
                 mo = None if mo is None else mo.T_C_Gr
             if mm is not None and mo is not None and S.T_Gr_NC.get(other) is not None:
                 via.append(inv_T(mm.T_C_Gr) @ S.tip_fixed(other, mo @ S.T_Gr_NC[other]))   # eq. 8 (tip-fixed)
+                p_tip = S.seen_tip(other, mo @ S.T_Gr_NC[other])
+                if p_tip is not None:
+                    before.append((mm.T_C_Gr, p_tip))
         g = self.config.grasper
         if grasps:
             S.T_Gr_NC[arm] = register_needle_to_grasper(np.stack(grasps), np.stack(tips), g.d_x, g.d_z).T
             S.registration_source[arm] = "tip"
+        elif before:
+            S.T_Gr_NC[arm] = register_needle_to_grasper(np.stack([b[0] for b in before]), np.stack([b[1] for b in before]),
+                                                        g.d_x, g.d_z).T
+            S.registration_source[arm] = f"tip seen while {other} held it"
         elif via:
             from core.geometry.registration import absolute_orientation, theta_points
 
