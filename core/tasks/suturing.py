@@ -263,6 +263,31 @@ def _holder(rig: Any) -> str | None | bool:
     return f() if callable(f) else False
 
 
+def tilt_to_normal(T_Gr_NC: np.ndarray, z_target: np.ndarray, p_slot: np.ndarray, r: float) -> np.ndarray:
+    """``T_Gr_NC`` turned about the chord from its needle point nearest ``p_slot`` (where the jaws hold
+    it) to its tip, by the angle that brings its plane normal nearest ``z_target``: the two points eq. 10
+    pins down stay, the plane's tilt about them comes from elsewhere. Eq. 10 takes the needle plane for
+    the grasper's, which the grasp need not give (the rig captures within 25°); eq. 8 through the other
+    grasper gives the plane from that grasper's pose (used for the extracting arm's grasp)."""
+    T = np.asarray(T_Gr_NC, dtype=float)
+    ang = np.linspace(-np.pi, 0.0, 181)
+    P = transform_points(T, r * np.column_stack([np.cos(ang), np.sin(ang), np.zeros_like(ang)]))
+    p_g = P[int(np.argmin(np.linalg.norm(P - p_slot, axis=1)))]
+    p_tip = transform_points(T, np.array([[r, 0.0, 0.0]]))[0]
+    u = p_tip - p_g
+    if np.linalg.norm(u) < 1e-6:
+        return T
+    u /= np.linalg.norm(u)
+    za = T[:3, 2] - (T[:3, 2] @ u) * u
+    zb = np.asarray(z_target, dtype=float) * np.sign(float(T[:3, 2] @ z_target) or 1.0)
+    zb = zb - (zb @ u) * u
+    if np.linalg.norm(za) < 1e-9 or np.linalg.norm(zb) < 1e-9:
+        return T
+    theta = float(np.arctan2(np.cross(za, zb) @ u, za @ zb))
+    R = Rotation.from_rotvec(theta * u).as_matrix()
+    return make_T(R, p_tip - R @ p_tip) @ T
+
+
 def T_Gr_NC_at(psi: float, geometry: GrasperGeometry) -> np.ndarray:
     """ᴳʳT_NC of a grasp at needle angle ψ (about z_NC from the tip): the slot x = d_x + r_n on x_Gr
     lies on the needle (eq. 10a's offsets, NC z = Gr z)."""
@@ -1998,8 +2023,15 @@ class SuturingGesture:
             S.T_Gr_NC[arm] = register_needle_to_grasper(np.stack(grasps), np.stack(tips), g.d_x, g.d_z).T
             S.registration_source[arm] = "tip"
         elif before:
-            S.T_Gr_NC[arm] = register_needle_to_grasper(np.stack([b[0] for b in before]), np.stack([b[1] for b in before]),
-                                                        g.d_x, g.d_z).T
+            T10 = register_needle_to_grasper(np.stack([b[0] for b in before]), np.stack([b[1] for b in before]),
+                                             g.d_x, g.d_z).T
+            if via:           # its plane tilted about the slot–tip chord to eq. 8's normal (see tilt_to_normal)
+                from core.geometry.registration import absolute_orientation, theta_points
+
+                T8 = absolute_orientation(np.tile(theta_points(np.eye(4)), (len(via), 1)),
+                                          np.vstack([theta_points(T) for T in via])).T
+                T10 = tilt_to_normal(T10, T8[:3, 2], np.array([g.slot_x, 0.0, -g.d_z]), g.needle_radius)
+            S.T_Gr_NC[arm] = T10
             S.registration_source[arm] = f"tip seen while {other} held it"
         elif via:
             from core.geometry.registration import absolute_orientation, theta_points
