@@ -259,6 +259,16 @@ def _T_E_Gr(robot: Any) -> np.ndarray:
     return T_E_GR_DEFAULT if T is None else np.asarray(T, dtype=float)
 
 
+
+def _motion_t(ctx: ExecContext) -> float:
+    """The clock the robots' motion runs on (s): the rig's (simulated) time where it has one, else
+    the session's. The console's session clock is the wall's, and on a loaded CPU a tick comes
+    late while the simulator still steps one control period per tick: timed by the wall, the jaws
+    "closed" before they reached the needle and a move "settled" short of its target (a live
+    grasp-needle step failed with the needle "held by nobody"). Marker tracking keeps ``ctx.t``."""
+    t = getattr(ctx.rig, "time", None)
+    return float(t) if t is not None else float(ctx.t)
+
 def _holder(rig: Any) -> str | None | bool:
     """Who holds the needle by the rig's grasp sensor; False when the rig has none."""
     f = getattr(rig, "needle_holder", None)
@@ -676,7 +686,7 @@ class ServoExecutor:
         self.S.recording = False
         for name in self.S.arms:
             self.sp[name] = _q6(ctx.robots[name])
-        self.phase, self.t_phase = "command", ctx.t
+        self.phase, self.t_phase = "command", _motion_t(ctx)
 
     def halt(self, ctx: ExecContext) -> None:
         for name in self.S.arms:
@@ -720,17 +730,17 @@ class ServoExecutor:
                     self.halt(ctx)
                 return "running", ""
             if self._stream(ctx):
-                self.phase, self.t_phase = "reach", ctx.t
+                self.phase, self.t_phase = "reach", _motion_t(ctx)
             return "running", ""
         if self.phase == "reach":
             self.moving = False
             close = all(np.max(np.abs(_q6(ctx.robots[a]) - q)) <= self.cfg.reach_tolerance
                         for a, q in self.goal_q.items())
-            if close or ctx.t - self.t_phase >= self.cfg.reach_timeout:
-                self.phase, self.t_phase = "settle", ctx.t
+            if close or _motion_t(ctx) - self.t_phase >= self.cfg.reach_timeout:
+                self.phase, self.t_phase = "settle", _motion_t(ctx)
             return "running", ""
         if self.phase == "settle":
-            if ctx.t - self.t_phase + 1e-12 < self.cfg.settle:
+            if _motion_t(ctx) - self.t_phase + 1e-12 < self.cfg.settle:
                 return "running", ""
             if self.cfg.controller == "kinematic":
                 self.phase = "jaw_start"
@@ -755,9 +765,9 @@ class ServoExecutor:
             acts = [g for g in wp.goals if g.jaw]
             for g in acts:
                 _jaw(ctx.robots[g.arm], g.jaw)
-            self.phase, self.t_phase = ("jaw", ctx.t) if acts else ("next", ctx.t)
+            self.phase, self.t_phase = ("jaw", _motion_t(ctx)) if acts else ("next", _motion_t(ctx))
         if self.phase == "jaw":
-            if ctx.t - self.t_phase + 1e-12 < self.cfg.jaw_time:
+            if _motion_t(ctx) - self.t_phase + 1e-12 < self.cfg.jaw_time:
                 return "running", ""
             if wp.holder_after is not None or any(g.jaw for g in wp.goals):
                 h = _holder(ctx.rig)
@@ -769,7 +779,7 @@ class ServoExecutor:
                     self.S.holder = wp.holder_after
             holders = getattr(ctx.rig, "needle_holders", None)
             if wp.grasped_by is not None and callable(holders) and wp.grasped_by not in holders():
-                if ctx.t - self.t_phase + 1e-12 < self.cfg.jaw_time + self.cfg.grasp_wait:
+                if _motion_t(ctx) - self.t_phase + 1e-12 < self.cfg.jaw_time + self.cfg.grasp_wait:
                     return "running", ""        # the jaws are still closing
                 raise SutureFault("slip", f"'{self.label}': {wp.grasped_by}'s jaws closed but did not take the needle "
                                           "(the grasp sensor); the other arm keeps it")
@@ -819,7 +829,7 @@ class ServoExecutor:
                     raise SutureFault("workspace", f"'{self.label}': target outside {g.arm}'s workspace ({e})") from None
             self.goal_q[g.arm] = q
         self.iter += 1
-        self.phase, self.t_phase = "move", ctx.t
+        self.phase, self.t_phase = "move", _motion_t(ctx)
 
     def _stream(self, ctx: ExecContext) -> bool:
         """One period of joint streaming toward the goals; True when every setpoint is there."""
@@ -914,10 +924,10 @@ class JawExecutor:
     def start(self, ctx: ExecContext) -> None:
         for a in self.arms:
             _jaw(ctx.robots[a], self.action)
-        self.t0 = ctx.t
+        self.t0 = _motion_t(ctx)
 
     def tick(self, ctx: ExecContext) -> tuple[str, str]:
-        if ctx.t - self.t0 + 1e-12 < self.S.cfg.jaw_time:
+        if _motion_t(ctx) - self.t0 + 1e-12 < self.S.cfg.jaw_time:
             return "running", ""
         h = _holder(ctx.rig)
         if h is not False and h != self.holder_after:
@@ -963,15 +973,15 @@ class JointMoveExecutor:
                 done &= bool(np.all(np.abs(q - self.sp[a]) <= 1e-12))
             self.moving = not done
             if done:
-                self.t_reached = ctx.t
+                self.t_reached = _motion_t(ctx)
             return "running", ""
         self.moving = False
         close = all(np.max(np.abs(_q6(ctx.robots[a]) - q)) <= cfg.reach_tolerance for a, q in self.goals.items())
-        if not close and ctx.t - self.t_reached < cfg.reach_timeout:
+        if not close and _motion_t(ctx) - self.t_reached < cfg.reach_timeout:
             return "running", ""
         if self.t_close is None:
-            self.t_close = ctx.t
-        if ctx.t - self.t_close + 1e-12 < cfg.settle:
+            self.t_close = _motion_t(ctx)
+        if _motion_t(ctx) - self.t_close + 1e-12 < cfg.settle:
             return "running", ""
         return "done", self.label
 

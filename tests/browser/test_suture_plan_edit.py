@@ -47,12 +47,9 @@ def _throw_plan(pg, server):
     pg.keyboard.up("Space")
     pg.wait_for_function("['choose', 'ended'].some(w => document.querySelector('#banner-title').textContent"
                          ".toLowerCase().includes(w))", timeout=240_000)
-    detail = pg.inner_text("#banner-detail")
-    if "held by nobody after raven_left's jaws closed" in detail:
-        # the jaw executor waits its jaw_time on the console's wall clock while the simulator steps one
-        # control period per tick: a loaded machine (control ticks overrunning) closes the jaws for less
-        # simulated time than the grasp needs — a fault of the grasp step, not of what this test checks
-        pytest.xfail(f"grasp-needle on a loaded machine: {detail}")
+    # the jaws are timed on the rig's clock (suturing._motion_t), not the wall's: a loaded machine's
+    # late ticks no longer close them for less simulated time than the grasp needs
+    assert "held by nobody" not in pg.inner_text("#banner-detail")
     wait_banner(pg, "choose", 10_000)                                # registered: how many throws
     pg.click("#choice button[data-option='1']")
     pg.wait_for_function("document.querySelector('[data-step=enter-1] .state') && "
