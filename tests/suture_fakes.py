@@ -311,3 +311,24 @@ class FakeSutureRig:
 
     def close(self) -> None:
         self.closed = True
+
+
+def answer_suture(sup, s) -> None:
+    """One look at the console ``s`` (a snapshot) as a surgeon answering the suturing gesture: deep
+    suture and one throw when asked, every *acknowledge* step acknowledged with the digest shown
+    (hold-to-run steps are left alone). Call before each ``tick``."""
+    if s.input and not s.input["pending"]:
+        sup.submit_input("choice", "deep" if "deep" in s.input["options"] else "1", "test")
+    cur = next((st for st in s.steps if st["id"] == s.current_step), None)
+    if cur and cur["state"] == "awaiting_ack" and cur["kind"] == "acknowledge":
+        sup.acknowledge(cur["id"], cur["digest"], "test")
+
+
+def edit_shown_plan(sup, value, max_ticks: int):
+    """The surgeon's edit of the plan shown, ticking until the console answers (its Future's result)."""
+    fut = sup.edit_plan(sup.plan.digest, value, "surgeon")
+    for _ in range(max_ticks):
+        if fut.done():
+            break
+        sup.tick()
+    return fut.result(timeout=0)

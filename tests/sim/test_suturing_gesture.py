@@ -13,6 +13,7 @@ from core.geometry.se3 import rotation_angle
 from core.perception.needle_pose import measure_graspers
 from core.tasks.supervisor import Supervisor, SupervisorConfig
 from core.tasks.suturing import SutureState, SuturingConfig, SuturingGesture, _tissue_job
+from tests.suture_fakes import answer_suture
 
 pytestmark = pytest.mark.slow
 
@@ -66,11 +67,7 @@ def test_registration_on_the_rig_then_a_plan_or_a_fault_with_its_reason():
             s = sup.snapshot()
             if s.finished or (s.plan or {}).get("kind") == "suturing-throw":
                 break
-            if s.input and not s.input["pending"]:
-                sup.submit_input("choice", "deep" if "deep" in s.input["options"] else "1", "test")
-            cur = next((st for st in s.steps if st["id"] == s.current_step), None)
-            if cur and cur["state"] == "awaiting_ack" and cur["kind"] == "acknowledge":
-                sup.acknowledge(cur["id"], cur["digest"], "test")
+            answer_suture(sup, s)
             sup.tick()
         s = sup.snapshot()
         [reg] = [e.data for e in events if e.kind == "registration"]

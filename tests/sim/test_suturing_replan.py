@@ -14,6 +14,7 @@ import pytest
 from core.tasks.steps import AckRefused
 from core.tasks.supervisor import Supervisor, SupervisorConfig
 from core.tasks.suturing import SuturingGesture
+from tests.suture_fakes import answer_suture, edit_shown_plan
 
 pytestmark = pytest.mark.slow
 
@@ -40,12 +41,7 @@ def _ticks(sup, seconds: float, until=None):
 
 
 def _edit(sup, value):
-    fut = sup.edit_plan(sup.plan.digest, value, "surgeon")
-    for _ in range(2000):
-        if fut.done():
-            break
-        sup.tick()
-    return fut.result(timeout=0)
+    return edit_shown_plan(sup, value, 2000)
 
 
 def _entry(plan) -> np.ndarray:
@@ -64,11 +60,7 @@ def test_suture_entry_edited_then_the_tissue_shifts_before_the_ack():
             s = sup.snapshot()
             if s.finished or ((s.plan or {}).get("kind") == "suturing-throw" and s.phase == "awaiting_ack"):
                 break
-            if s.input and not s.input["pending"]:
-                sup.submit_input("choice", "deep" if "deep" in s.input["options"] else "1", "test")
-            cur = next((st for st in s.steps if st["id"] == s.current_step), None)
-            if cur and cur["state"] == "awaiting_ack" and cur["kind"] == "acknowledge":
-                sup.acknowledge(cur["id"], cur["digest"], "test")
+            answer_suture(sup, s)
             sup.tick()
         assert s.current_step == "enter-1" and s.phase == "awaiting_ack", s.message
         first, cam = sup.plan, rig.camera

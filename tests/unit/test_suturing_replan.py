@@ -11,7 +11,7 @@ from core.planning.needle_path import CTX, XI_DEEP, TissueGeometry, plan_fixed, 
 from core.tasks.steps import AckRefused
 from core.tasks.supervisor import Supervisor, SupervisorConfig
 from core.tasks.suturing import SuturingGesture, throw_edit_form
-from tests.suture_fakes import FakeSutureRig
+from tests.suture_fakes import FakeSutureRig, answer_suture, edit_shown_plan
 
 TISSUE = TissueGeometry(gamma=np.radians(152.0), l_io=0.0132, w_w=0.0046)
 
@@ -68,22 +68,13 @@ def _throw_plan_awaiting_ack(seed: int = 3):
         if (s.plan or {}).get("kind") == "suturing-throw" and s.phase == "awaiting_ack":
             return rig, sup, events
         assert not s.finished, s.message
-        if s.input and not s.input["pending"]:
-            sup.submit_input("choice", "deep" if "deep" in s.input["options"] else "1", "test")
-        cur = next((st for st in s.steps if st["id"] == s.current_step), None)
-        if cur and cur["state"] == "awaiting_ack" and cur["kind"] == "acknowledge":
-            sup.acknowledge(cur["id"], cur["digest"], "test")
+        answer_suture(sup, s)
         sup.tick()
     raise AssertionError("no throw plan awaiting acknowledgement")
 
 
 def _edit(sup, value):
-    fut = sup.edit_plan(sup.plan.digest, value, "surgeon")
-    for _ in range(500):
-        if fut.done():
-            break
-        sup.tick()
-    return fut.result(timeout=0)
+    return edit_shown_plan(sup, value, 500)
 
 
 def _joints(rig) -> dict:
