@@ -55,7 +55,8 @@ class AckBody(BaseModel):
 class PlanEditBody(BaseModel):
     """The surgeon's edit of the plan shown, before its first step is acknowledged: ``digest`` names
     the plan edited; ``edit`` what changes, per gesture — retraction ``{"GP_px": [u, v]}`` and/or
-    ``{"direction_deg": a}``, thread grasping ``{"grasp_distance_mm": d}``, the reach fake
+    ``{"direction_deg": a}``, thread grasping ``{"grasp_distance_mm": d}``, suturing ``{"entry_px": [u, v]}`` /
+    ``{"exit_px": [u, v]}`` or ``{"e_in_mm": e}`` / ``{"e_out_mm": e}``, the reach fake
     ``{"target_px": [u, v]}`` (at most 8 fields, numbers or lists of at most 8 numbers)."""
 
     model_config = ConfigDict(extra="forbid")
