@@ -452,6 +452,7 @@ class Hub:
             self._offer(c, self._last_jpeg, "frame")  # the current image at once, also after a session ended
         kicked = asyncio.ensure_future(c.kicked.wait())
         recv: asyncio.Future = asyncio.ensure_future(ws.receive())
+        closed_by_page = False  # close code 1001 "going away": the browser closed or left the page
         try:
             while True:
                 done, _ = await asyncio.wait({recv, kicked, c.sender}, return_when=asyncio.FIRST_COMPLETED)
@@ -459,6 +460,7 @@ class Hub:
                     break
                 m = recv.result()
                 if m["type"] == "websocket.disconnect":
+                    closed_by_page = m.get("code") == 1001
                     break
                 reply = await self._receive(c, m)
                 if reply is not None:
@@ -473,17 +475,21 @@ class Hub:
             with contextlib.suppress(asyncio.CancelledError, asyncio.TimeoutError, Exception):
                 await asyncio.wait_for(asyncio.shield(c.sender), 1.0)
             self.clients.pop(c.id, None)
-            self._drop_control(c.id, f"connection of {c.id} lost")
+            self._drop_control(c.id, closed_by_page)
             with contextlib.suppress(Exception):
                 await asyncio.wait_for(ws.close(code=1008 if c.kicked.is_set() else 1000,
                                                 reason="not reading" if c.kicked.is_set() else ""), 1.0)
 
-    def _drop_control(self, cid: str, reason: str) -> None:
+    def _drop_control(self, cid: str, closed_by_page: bool) -> None:
+        """The controller's websocket ended: control is vacant and the step halts. The reason says
+        whether the browser closed the page (close code 1001, sent also when a page's last message
+        never left it) or the connection was lost (any other end)."""
         with self.control_lock:
             if self.controller != cid:
                 return
             self.controller = self.controller_login = None
-            self.vacated = {"reason": f"the controlling page's connection was lost (console {cid})",
+            what = "page was closed" if closed_by_page else "page's connection was lost"
+            self.vacated = {"reason": f"the controlling {what} (console {cid})",
                             "t": time.time(), "console": cid}
             sup = self.console.supervisor()
             if sup is not None:

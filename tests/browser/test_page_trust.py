@@ -12,9 +12,13 @@ current image and no plan. The layout fits 1024×700 and 1280×800 (screenshots 
 
 from __future__ import annotations
 
+import contextlib
+import time
+import urllib.request
+
 import pytest
 
-from tests.browser.conftest import close_viser_notice, console_server, get_json, open_browser, sign_in, wait_banner
+from tests.browser.conftest import TOKEN, close_viser_notice, console_server, get_json, open_browser, sign_in, wait_banner
 
 pytestmark = pytest.mark.browser
 SCENE, SEED = "flap-left", 7
@@ -34,6 +38,26 @@ def browser():
         b = open_browser(p)
         yield b
         b.close()
+
+
+@pytest.fixture(autouse=True)
+def nothing_left_over(browser, server):
+    """A test that fails mid-session leaves neither pages (one may hold control) nor a running
+    session (REST abort is always allowed): the next test starts on an idle console and reports
+    its own failure, not this one's."""
+    yield
+    for ctx in list(browser.contexts):
+        ctx.close()
+    for _ in range(100):
+        s = get_json(f"{server}/api/v1/live/status")["session"]
+        if not (s and s["running"]):
+            return
+        req = urllib.request.Request(f"{server}/api/v1/sessions/{s['id']}/abort", data=b"{}", method="POST",
+                                     headers={"Authorization": f"Bearer {TOKEN}", "Content-Type": "application/json"})
+        with contextlib.suppress(OSError):
+            urllib.request.urlopen(req, timeout=10).close()
+        time.sleep(0.2)
+    raise AssertionError(f"session {s['id']} still runs 20 s after its abort")
 
 
 def new_page(browser, server, w=1280, h=800):
@@ -154,7 +178,7 @@ def test_control_hand_over_halts_orphans_and_abort(browser, server):
     # A's page goes away mid-step: B is offered the orphaned session, with the reason, and aborts it
     a.close()                                        # (a closing page is hidden first: it lets go of control)
     wait_banner(b, "nobody holds control", 10_000)
-    assert "closed" in text(b, "#banner-detail")
+    assert "closed" in text(b, "#banner-detail")  # the page's own word, or the server's (close code 1001)
     b.click("#banner-actions [data-act=abort]")
     wait_banner(b, "ended", 10_000)
     assert "aborted" in text(b, "#banner-title").lower()
