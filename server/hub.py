@@ -482,8 +482,9 @@ class Hub:
 
     def _drop_control(self, cid: str, closed_by_page: bool) -> None:
         """The controller's websocket ended: control is vacant and the step halts. The reason says
-        whether the browser closed the page (close code 1001, sent also when a page's last message
-        never left it) or the connection was lost (any other end)."""
+        the page was closed when its browser said so (close code 1001, "going away", also when the
+        page's own last message never left it), else that the connection was lost (a browser that
+        tears a page down before its close frame leaves reads so too)."""
         with self.control_lock:
             if self.controller != cid:
                 return

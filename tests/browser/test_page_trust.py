@@ -176,9 +176,13 @@ def test_control_hand_over_halts_orphans_and_abort(browser, server):
     assert "resume" in text(a, "#banner-detail") and "released" in text(a, "[data-testid=tool-state]")
     wait_banner(b, "key released", 5000)
     # A's page goes away mid-step: B is offered the orphaned session, with the reason, and aborts it
+    a_id = a.evaluate("S.clientId")
     a.close()                                        # (a closing page is hidden first: it lets go of control)
     wait_banner(b, "nobody holds control", 10_000)
-    assert "closed" in text(b, "#banner-detail")  # the page's own word, or the server's (close code 1001)
+    # the reason names the page that left: "closed" when its last message or its close frame (1001)
+    # got out, "connection was lost" when the browser tore the page down first (seen under load)
+    why = text(b, "#banner-detail")
+    assert "closed" in why or f"connection was lost (console {a_id})" in why, why
     b.click("#banner-actions [data-act=abort]")
     wait_banner(b, "ended", 10_000)
     assert "aborted" in text(b, "#banner-title").lower()
