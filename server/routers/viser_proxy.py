@@ -7,9 +7,10 @@ console's origin: one port serves everything and the console page can listen to 
 inside the viser iframe. ``/viser/?playbackPath=/api/v1/sessions/<id>/recording`` replays a
 stored session in the same client.
 
-The client page gets one script of the console's own first, ``/static/viser-pace.js``: it paces
+The client page gets two scripts of the console's own first: ``/static/viser-pace.js`` paces
 viser's WebGL frame loop (react-three-fiber draws on every animation frame, 60 Hz; with software
-WebGL that starved the page's key handling), see that file.
+WebGL that starved the page's key handling), and ``/static/viser-layout.js`` keeps viser's desktop
+layout in the console's narrow 3D column (its mobile bottom sheet covered the view); see those files.
 
 The websocket and the client files are authenticated and Origin-checked like every other route
 (:class:`server.auth.SecurityMiddleware`); messages from the browser larger than
@@ -37,8 +38,8 @@ router = APIRouter()
 #: largest message relayed from the browser to viser (camera and GUI updates are small)
 MAX_FROM_BROWSER = 1 << 20
 CLIENT_BUILD = Path(viser.__file__).resolve().parent / "client" / "build"
-#: inserted at the top of viser's ``<head>``: runs before viser's own script
-PACE_SCRIPT = b'<script src="/static/viser-pace.js"></script>'
+#: inserted at the top of viser's ``<head>``: run before viser's own script
+PACE_SCRIPT = b'<script src="/static/viser-pace.js"></script><script src="/static/viser-layout.js"></script>'
 _index: bytes | None = None
 
 

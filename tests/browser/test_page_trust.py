@@ -7,7 +7,8 @@ their cause, and A is offered to take over or abort. A takes over, holds and rel
 says "key released". A's page closes: B is offered the orphaned session and aborts it. Keys: Esc
 cannot be unbound nor be a hold key, the hold key cannot be a stop key, an extra stop key stops.
 Start while a step awaits acknowledgement asks first. A fresh page after the session shows the
-current image and no plan. The layout fits 1024×700 and 1280×800 (screenshots in tmp).
+current image and no plan. The layout fits 1024×700 and 1280×800, viser's own panel collapsed
+(screenshots in tmp).
 """
 
 from __future__ import annotations
@@ -88,6 +89,19 @@ def test_layout_fits_a_laptop_without_horizontal_scrolling(browser, server, tmp_
         for sel in ("#start", "#ack", "#hold", "#abort", "#estop"):   # on screen without scrolling
             box = pg.locator(sel).bounding_box()
             assert box["y"] + box["height"] <= h, (w, h, sel, box)
+        # viser's own panel is collapsed: the 3D canvas is what shows on a 20 × 20 grid over the view
+        # (its mobile bottom sheet, open over the narrow column, left 64 % of it)
+        pg.wait_for_function("document.getElementById('viser').contentDocument.querySelector('canvas')", timeout=30_000)
+        shown = pg.evaluate("""() => {
+            const d = document.getElementById('viser').contentDocument, W = d.defaultView.innerWidth,
+                  H = d.defaultView.innerHeight;
+            let n = 0;
+            for (let i = 0; i < 20; i++) for (let j = 0; j < 20; j++) {
+              const e = d.elementFromPoint((i + 0.5) * W / 20, (j + 0.5) * H / 20);
+              if (e && e.tagName === 'CANVAS') n++;
+            }
+            return n / 400; }""")
+        assert shown >= 0.85, (w, h, shown)
         shot = tmp_path / f"console-{w}x{h}.png"
         pg.screenshot(path=str(shot))
         assert shot.stat().st_size > 10_000
