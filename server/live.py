@@ -15,6 +15,8 @@ Threads (design notes, The supervisory loop):
   owned by that one worker thread); it is handed to the Supervisor.
 - supervisor listeners run on the thread that emitted the event and only enqueue: to the store's
   writer thread, and to the websocket hub through ``notify`` (thread-safe).
+- while the session runs no full garbage collection stops the process (:mod:`server.gc_hold`);
+  the session's metrics say which collections ran (``gc``).
 
 Nothing here waits on the network or the disk on the control thread.
 """
@@ -34,6 +36,7 @@ import numpy as np
 
 from core.tasks import priority
 
+from . import gc_hold
 from .store import SessionStore, jsonable
 
 log = logging.getLogger(__name__)
@@ -137,6 +140,7 @@ class LiveSession:
         self.nice = priority.thread_nice()
         if priority.set_thread_nice(priority.CONTROL_NICE, "control"):
             self.nice = priority.CONTROL_NICE
+        gc_hold.hold()  # no full collection stops this thread while the session runs (server.gc_hold)
         self._ready.set()
         period = float(sup.control_period)
         deadline = time.perf_counter()
@@ -178,6 +182,14 @@ class LiveSession:
         metrics = dict(snap.get("metrics") or {})
         st = self.period_stats()
         metrics["control_period_ms"] = jsonable(st.__dict__)
+        metrics["gc"] = gc_hold.pauses()  # the collections that ran while the session did
+        try:
+            self._end(metrics)
+        finally:
+            gc_hold.release()
+
+    def _end(self, metrics: dict) -> None:
+        sup = self.supervisor
         recording = None
         for hook in list(self._end_hooks):
             try:

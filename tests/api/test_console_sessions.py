@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import gc
+
 import numpy as np
 import pytest
 
+from server import gc_hold
 from server.app import create_app
 from server.store import StoreError
 from tests.api.conftest import fake_settings, wait_for
@@ -82,6 +85,9 @@ def test_session_lifecycle_stored_and_reviewable(client):
     assert s["acknowledgements"][0]["latency_s"] >= 0
     assert s["versions"]["software"]["python"]
     assert s["metrics"]["control_period_ms"]["target_ms"] == pytest.approx(5.0)
+    assert s["metrics"]["gc"]["collections"][2] == 0           # no full collection while it ran (server.gc_hold)
+    wait_for(lambda: not gc_hold.held())                     # released as the session's thread ends
+    assert gc.get_freeze_count() == 0
     kinds = [e["kind"] for e in client.get(f"/api/v1/sessions/{sid}/events").json()["data"]]
     assert kinds[0] == "session_started" and "plan" in kinds and "estop" in kinds and kinds[-1] == "session_ended"
     frames = client.get(f"/api/v1/sessions/{sid}/frames").json()
