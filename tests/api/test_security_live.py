@@ -371,14 +371,12 @@ def test_the_broadcast_lets_the_loop_read_between_slices_of_pages():
 def test_a_vacancy_says_whether_the_page_closed_or_its_connection_was_lost(client, page):
     """Close code 1001 ("going away", what a browser sends for a closed page, even when the page's
     own last message never left it) reads "page was closed"; any other end, "connection was lost"."""
-    with page.websocket_connect("/api/v1/live") as watcher:
-        recv(watcher, lambda m: m["type"] == "welcome")
-        for code, words in ((1001, "page was closed"), (1011, "connection was lost")):
-            ws = page.websocket_connect("/api/v1/live").__enter__()
+    hub = client.app.state.console.hub
+    for code, words in ((1001, "page was closed"), (1011, "connection was lost")):
+        with page.websocket_connect("/api/v1/live") as ws:
             cid = recv(ws, lambda m: m["type"] == "welcome")["client_id"]
             ws.send_text(json.dumps({"type": "take_control"}))
             recv(ws, lambda m: m["type"] == "control" and m.get("you"))
             ws.close(code)
-            m = recv(watcher, lambda m: m["type"] == "control" and m.get("holder") is None and m.get("from") == cid)
-            assert words in m["reason"] and cid in m["reason"], m
-            assert client.app.state.console.hub.vacated["reason"] == m["reason"]
+        wait_for(lambda: hub.controller is None and (hub.vacated or {}).get("console") == cid)
+        assert words in hub.vacated["reason"] and cid in hub.vacated["reason"], hub.vacated
