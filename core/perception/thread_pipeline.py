@@ -181,6 +181,26 @@ class SimiObservation:
     undetermined: bool
 
 
+#: how near the instrument's predicted silhouette (px) a reference pixel that lost its thread is
+#: left out of eq. 20 as hidden: the network loses the thread up to ~10 px from the shaft's edge,
+#: and the hand-eye registration moves the predicted silhouette by 6–22 px against the rendered
+#: one on the bench's scenes (its error model, core.sim.calibration)
+TOOL_MARGIN_PX = 25.0
+
+
+def _near(mask: np.ndarray, pixels: np.ndarray, margin_px: float, shape: tuple[int, int]) -> np.ndarray:
+    """Per pixel (K×2 u, v): whether it lies within ``margin_px`` of ``mask`` (H×W bool)."""
+    m = np.asarray(mask, dtype=bool)
+    if m.shape != tuple(shape):
+        raise ValueError(f"the tool mask is {m.shape[1]}×{m.shape[0]}, the image {shape[1]}×{shape[0]}")
+    if not m.any():
+        return np.zeros(len(pixels), dtype=bool)
+    d = cv2.distanceTransform((~m).astype(np.uint8), cv2.DIST_L2, 3)
+    iu = np.clip(np.round(pixels[:, 0]).astype(int), 0, m.shape[1] - 1)
+    iv = np.clip(np.round(pixels[:, 1]).astype(int), 0, m.shape[0] - 1)
+    return d[iv, iu] <= margin_px
+
+
 def _box(pixels: np.ndarray, shape: tuple[int, int], margin: int) -> tuple[int, int, int, int]:
     H, W = shape
     u0, v0 = np.floor(pixels.min(axis=0)).astype(int) - margin
@@ -257,7 +277,8 @@ def thread_displacement(ref: SimiReference, frame: StereoFrame, segmenter, *, ri
 
 def simi_observe(ref: SimiReference, frame: StereoFrame, segmenter, *, reach_px: float = 3.0,
                  ring_px: tuple[int, int] = (4, 10), change: float = 25.0,
-                 min_judged: float = 0.3) -> SimiObservation:
+                 min_judged: float = 0.3, tool: np.ndarray | None = None,
+                 tool_margin_px: float = TOOL_MARGIN_PX) -> SimiObservation:
     """Eq. 20's inputs at t_{i+1} (after TRANSVERSE) against ``ref`` (t_i).
 
     ``current``: per reference pixel, the thread mask of the new left image (segmented in the same
@@ -269,10 +290,23 @@ def simi_observe(ref: SimiReference, frame: StereoFrame, segmenter, *, reach_px:
     than ``change`` levels (of 255, the largest channel's change, averaged over the ring), and
     where no thread is seen now, is hidden and left
     out of both vectors. With fewer than ``min_judged`` of the pixels left, the check is
-    ``undetermined`` and SIMI is 1 (not grasped)."""
+    ``undetermined`` and SIMI is 1 (not grasped).
+
+    ``tool``: where the instrument is in the left image (H×W bool), predicted from the robot's
+    measured joints through its hand-eye registration and the camera model (the gesture's
+    :func:`~core.tasks.thread_grasp.tool_in_view`). Reference pixels within ``tool_margin_px`` of
+    it where no thread is seen now are hidden too: beside the tool's edge the ring reaches only
+    partly onto it, its change averages under ``change``, and the network loses the thread there
+    (bench seed 5 000 021: five pixels lost along the shaft's edge read a closed-beside-the-thread
+    trial as SIMI 0.72, a grasp). The margin covers that and the registration's error (see
+    :data:`TOOL_MARGIN_PX`). A grasped thread is carried away from *all* its pixels, so leaving
+    out those near the tool does not hide a grasp."""
     dist, local = _distance_and_change(ref, frame, segmenter, ring_px)
     cur = np.clip(1.0 - dist / reach_px, 0.0, 1.0)
     hidden = (local > change) & (cur < 0.5)
+    if tool is not None:
+        near_tool = _near(tool, ref.pixels, tool_margin_px, np.asarray(frame.left).shape[:2])
+        hidden |= near_tool & (cur < 0.5)
     keep = ~hidden
     a, b = np.ones(int(keep.sum())), cur[keep]
     judged = int(keep.sum())

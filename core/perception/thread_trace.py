@@ -891,6 +891,79 @@ def trace_thread(mask: np.ndarray, start_uv, cfg: TraceConfig | None = None, *,
                        junction_indices=np.array(j, dtype=int), n_gaps=gaps)
 
 
+# ----------------------------------------------------------------------------- coverage
+
+@dataclass(frozen=True, kw_only=True)
+class TraceCoverage:
+    """How much of a mask's thread a traced sequence follows (:func:`trace_coverage`).
+
+    fraction: of the mask's centre-line (skeleton) pixels, the share within ``near_px`` plus the
+        local half width of the sequence.
+    skeleton_px: the centre-line pixels counted.
+    missed: the uncovered centre-line pieces of at least ``min_missed_px`` pixels that lie within
+        ``reach_px`` of the sequence — a loop the walk skipped at a crossing, a stretch beyond a
+        break it did not bridge — each as its (u, v) pixels (image coordinates), largest first.
+    """
+
+    fraction: float
+    skeleton_px: int
+    missed: tuple[np.ndarray, ...]
+
+    @property
+    def missed_px(self) -> int:
+        return int(sum(len(m) for m in self.missed))
+
+    @property
+    def complete(self) -> bool:
+        return not self.missed
+
+    def reason(self, image: str) -> str:
+        """Why a sequence with this coverage is not the whole thread (for a refusal)."""
+        c = self.missed[0].mean(axis=0)
+        more = f" and {len(self.missed) - 1} more piece(s)" if len(self.missed) > 1 else ""
+        return (f"{image} image: the traced thread leaves {self.missed_px} px of the segmented thread untraced "
+                f"(a piece of {len(self.missed[0])} px about ({c[0]:.0f}, {c[1]:.0f}){more}; "
+                f"{100 * self.fraction:.0f} % of its centre line covered): the walk skipped a loop or a stretch "
+                f"of it, so its length would be short")
+
+
+def trace_coverage(mask: np.ndarray, trace: ThreadTrace, cfg: TraceConfig | None = None, *,
+                   near_px: float = 3.0, min_missed_px: int = 40, reach_px: float | None = None,
+                   prepared: PreparedMask | None = None) -> TraceCoverage:
+    """Whether ``trace`` covers the thread of ``mask`` (the coverage check of a traced sequence):
+    the mask's pruned centre line (:func:`prepare_mask`, dashes joined) against the sequence — a
+    centre-line pixel is covered within ``near_px`` plus the mask's half width there. Uncovered
+    pieces (8-connected) of ``min_missed_px`` pixels or more within ``reach_px`` of the sequence
+    (default ``cfg.long_gap_px``, the longest break the walk bridges) are the thread the walk left
+    out; pieces farther away are not reachable from it (another object). Both images skipping the
+    same loop pair into a consistent but short 3D thread: only this check sees it."""
+    from scipy.spatial import cKDTree
+
+    cfg = cfg or TraceConfig()
+    prep = prepared if prepared is not None else prepare_mask(mask, cfg)
+    reach = cfg.long_gap_px if reach_px is None else float(reach_px)
+    rc = np.argwhere(prep.skeleton)
+    if len(rc) == 0:
+        return TraceCoverage(fraction=1.0, skeleton_px=0, missed=())
+    uv = rc[:, ::-1].astype(float) + prep.offset
+    d, _ = cKDTree(np.asarray(trace.pixels, dtype=float)).query(uv)
+    covered = d <= near_px + prep.dist[rc[:, 0], rc[:, 1]]
+    left = np.zeros_like(prep.skeleton)
+    left[rc[~covered, 0], rc[~covered, 1]] = True
+    lab, n = ndimage.label(left, structure=np.ones((3, 3)))
+    missed = []
+    if n:
+        sizes = np.bincount(lab[rc[:, 0], rc[:, 1]], minlength=n + 1)
+        for k in np.flatnonzero(sizes >= min_missed_px):
+            if k == 0:
+                continue
+            piece = lab[rc[:, 0], rc[:, 1]] == k
+            if d[piece].min() <= reach:
+                missed.append(uv[piece])
+    missed.sort(key=len, reverse=True)
+    return TraceCoverage(fraction=float(covered.mean()), skeleton_px=int(len(rc)), missed=tuple(missed))
+
+
 def find_right_tips(right_mask: np.ndarray, left_trace: ThreadTrace, *, max_row_px: float = 6.0,
                     min_disparity: float = 0.0, max_disparity: float = 200.0,
                     prepared: PreparedMask | None = None) -> list[np.ndarray]:

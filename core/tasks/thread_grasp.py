@@ -178,7 +178,7 @@ class Perception(Protocol):
 
     def simi_reference(self, frame: Any, detection: Any) -> Any: ...
 
-    def simi_observe(self, reference: Any, frame: Any) -> Any: ...
+    def simi_observe(self, reference: Any, frame: Any, tool: np.ndarray | None = None) -> Any: ...
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -231,10 +231,12 @@ class ThreadPerception:
 
         return simi_reference(frame, detection.pixels_tip_to_grasp, self.box_segmenter)
 
-    def simi_observe(self, reference: Any, frame: Any) -> SimiCheck:
+    def simi_observe(self, reference: Any, frame: Any, tool: np.ndarray | None = None) -> SimiCheck:
+        """Eq. 20 on ``frame`` against ``reference``; ``tool``: the instrument's predicted silhouette in
+        the left image (:func:`tool_in_view`), near which a lost thread pixel counts as hidden."""
         from core.perception.thread_pipeline import simi_observe
 
-        obs = simi_observe(reference, frame, self.box_segmenter)
+        obs = simi_observe(reference, frame, self.box_segmenter, tool=tool)
         return SimiCheck(simi=float(obs.simi), occluded=float(obs.occluded), undetermined=bool(obs.undetermined))
 
     def displacement(self, reference: Any, frame: Any) -> float | None:
@@ -304,6 +306,27 @@ def tool_cover(p_cam: np.ndarray, rcm_cam: np.ndarray, camera: Any, pixels: np.n
     px = np.asarray(pixels, dtype=float).reshape(-1, 2)
     dist = np.linalg.norm(px[:, None, :] - uv[None, :, :], axis=2)
     return int((dist <= r_px[None, :]).any(axis=1).sum())
+
+
+def tool_in_view(camera: Any, T_cam_base: np.ndarray, q: np.ndarray, jaw: float) -> np.ndarray:
+    """Where the PSM's instrument is in the left image (H×W bool) at the measured joints ``q`` and jaw
+    angle ``jaw`` (rad), through the registration ``T_cam_base`` the robot plans with (its hand-eye
+    estimate) and ``camera`` (the model perception is given): the kinematic silhouette of
+    :func:`core.planning.retraction_arms.tool_silhouette`. Eq. 20's check leaves the thread pixels
+    near it out (:func:`core.perception.thread_pipeline.simi_observe`)."""
+    from core.planning.retraction_arms import tool_silhouette
+
+    return tool_silhouette(camera, np.asarray(T_cam_base, dtype=float), np.asarray(q, dtype=float), float(jaw))
+
+
+def _measured_tool(robot: Any) -> tuple[np.ndarray, float, np.ndarray] | None:
+    """(joints, jaw angle, estimated T_cam_base) as the robot measures them now; None for a robot
+    without joint encoders or a registration (then eq. 20 judges without the tool's silhouette)."""
+    try:
+        q = np.asarray(robot.measured_js().position, dtype=float).reshape(-1)
+        return q, _jaw(robot), np.asarray(robot.T_cam_base_estimate, dtype=float)
+    except (AttributeError, TypeError, ValueError):
+        return None
 
 
 def transverse_side(tp: GraspTrialPlan, pixels: np.ndarray, camera: Any) -> int:
@@ -878,11 +901,18 @@ class ThreadGraspGesture:
                             timings_ms=timings)
         return job
 
-    def _simi_job(self, reference: Any):
+    def _simi_job(self, reference: Any, tool: tuple[np.ndarray, float, np.ndarray] | None = None):
+        """Eq. 20 on a fresh render; ``tool``: the robot's (joints, jaw, estimated T_cam_base) after
+        ACTION 3 — the instrument's silhouette is drawn from them on the frame's camera model."""
         def job(ctx: PerceiveContext) -> tuple[SimiCheck, float, Any]:
             t0 = time.perf_counter()
             frame = ctx.render()
-            check = self.perception.simi_observe(reference, frame)
+            if tool is None:
+                check = self.perception.simi_observe(reference, frame)
+            else:
+                q, jaw, T_cam_base = tool
+                check = self.perception.simi_observe(reference, frame,
+                                                     tool=tool_in_view(frame.camera, T_cam_base, q, jaw))
             return check, (time.perf_counter() - t0) * 1e3, frame
         return job
 
@@ -1013,7 +1043,8 @@ class ThreadGraspGesture:
                 yield Record("trial", {**data, "grasped": False, "skipped": motions.unreachable,
                                        "truth": _truth(rig, e3_mm=m["e3_mm"])})
             else:
-                check, ms, frame = yield Perceive(self._simi_job(res.reference),
+                robot = rig.robots[self.main_robot]
+                check, ms, frame = yield Perceive(self._simi_job(res.reference, _measured_tool(robot)),
                                                   f"trial {trial.index}: SIMI (eq. 20) on a fresh left image")
                 ok = grasped(check.simi, plan.simi_threshold) and not check.undetermined
                 m["simi_values"].append(check.simi)
@@ -1063,6 +1094,7 @@ class ThreadGraspGesture:
 
 __all__ = ["ThreadGraspGesture", "ThreadGraspPlan", "ThreadPerception", "Perception", "Refusal", "SimiCheck", "Trial",
            "ExecutionConfig", "RecheckConfig", "DEFAULT_GRASP", "TRIAL_ORDERS", "order_trials", "deployment_targets", "make_plan",
+           "tool_in_view",
            "steps", "Motions", "PullUpExecutor", "approach_executor", "trial_executor", "return_executor", "tip_pose",
            "choose_jaw_flip", "R_FLIP",
            "R_E_TIP"]

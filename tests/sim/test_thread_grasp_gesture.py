@@ -127,3 +127,53 @@ def test_the_real_tool_over_the_simi_patch_is_not_a_grasp(gesture):
     finally:
         renderer.close()
         sup.close()
+
+
+@pytest.mark.parametrize("lateral", [0.0, 0.003])
+def test_jaws_closed_beside_the_thread_read_not_grasped_and_on_it_grasped(gesture, lateral):
+    """ACTIONs 1–3 with the jaws placed from the truth on the thread's point 25 mm from the tip, or
+    3 mm beside it across the jaws; then eq. 20 as the gesture runs it — the fresh render against
+    the reference of the planning frame, the instrument's silhouette from the robot's measured
+    joints through its estimated hand-eye (``tool_in_view``). Beside: the constraint holds
+    nothing and SIMI reads not grasped; on it: held, and SIMI reads grasped."""
+    from core.planning.thread_grasp import grasp_pose, grasped
+    from core.sim.render import StereoRenderer
+    from core.sim.thread_scenes import T_tip_from_e
+    from core.tasks.thread_grasp import tool_in_view
+
+    sup = Supervisor.for_scene(gesture, SCENE, SEED, config=CONFIG)
+    world = sup.rig
+    renderer = StereoRenderer(world.spec, visuals=world.visuals())
+    try:
+        frame = renderer.render(world.snapshot())
+        tip = world.camera_true.project(world.thread_points_cam()[:1])[0]
+        psm = world.psm
+        det = gesture.perception.detect(frame, (tip[0] + 5.0, tip[1] - 4.0), inv_T(np.asarray(psm.T_cam_base_estimate)))
+        ref = gesture.perception.simi_reference(frame, det)
+        g = grasp_pose(world.thread_points_cam(), T_r_c=inv_T(world.T_cam_psm_base_true()))   # the truth: test set-up only
+        T_e = g.T_r_e.copy()
+        r1, r2 = T_e[:3, 0].copy(), T_e[:3, 1].copy()
+        T_e[:3, 3] += lateral * r1
+        T = T_tip_from_e(T_e)
+        psm.jaw.open(np.radians(30))
+        psm.move_cp(_moved(T, -0.015 * r2), speed=0.04).wait(5.0)
+        psm.move_cp(T, speed=0.02).wait(5.0)
+        psm.jaw.close().wait(1.0)                                          # ACTION 1
+        psm.move_cp(_moved(T, -0.02 * r2), speed=0.02).wait(5.0)            # ACTION 2: pull up 20 mm
+        psm.move_cp(_moved(T, -0.02 * r2 - 0.03 * r1), speed=0.02).wait(5.0)   # ACTION 3: 30 mm across
+        after = renderer.render(world.snapshot())
+        q = np.asarray(psm.measured_js().position)
+        jaw = float(np.asarray(psm.jaw.measured_jp()).reshape(-1)[0])
+        tool = tool_in_view(after.camera, psm.T_cam_base_estimate, q, jaw)
+        check = gesture.perception.simi_observe(ref, after, tool=tool)
+        assert world.grasp.holding == (lateral == 0.0)
+        assert grasped(check.simi) and not check.undetermined if lateral == 0.0 else not grasped(check.simi)
+    finally:
+        renderer.close()
+        sup.close()
+
+
+def _moved(T: np.ndarray, d: np.ndarray) -> np.ndarray:
+    out = np.array(T, dtype=float)
+    out[:3, 3] += d
+    return out

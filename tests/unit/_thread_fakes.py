@@ -332,7 +332,7 @@ class FakeThreadPerception:
     def simi_reference(self, frame, detection):
         return np.round(detection.pixels_tip_to_grasp).astype(int)
 
-    def simi_observe(self, reference, frame) -> SimiCheck:
+    def simi_observe(self, reference, frame, tool=None) -> SimiCheck:
         m = cv2.dilate(thread_mask(frame).astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
         hidden = tool_mask(frame)
         u, v = reference[:, 0], reference[:, 1]

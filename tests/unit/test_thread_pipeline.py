@@ -139,6 +139,48 @@ def test_a_tool_entering_the_patch_does_not_read_as_a_grasp():
     assert grasped(both.simi)
 
 
+def _shaft_scene(thread_shift: float = 0.0, lost_px: int = 0, edge_u: int = 230) -> np.ndarray:
+    """:func:`_scene` with a grey shaft over u ≥ ``edge_u`` and the thread's ``lost_px`` just
+    beside the shaft's edge painted over with the tissue — the network losing the thread along
+    the tool's edge, as on the bench's seed 5 000 021."""
+    img = _scene(thread_shift=thread_shift)
+    if lost_px:
+        clean = _scene(thread_shift=1e3)                      # the same tissue with the thread out of view
+        img[:, edge_u - lost_px:edge_u] = clean[:, edge_u - lost_px:edge_u]
+    img[150:400, edge_u:] = (150, 150, 155)
+    return img
+
+
+def _shaft_mask(edge_u: int) -> np.ndarray:
+    m = np.zeros((480, 640), bool)
+    m[150:400, edge_u:] = True
+    return m
+
+
+def test_thread_lost_beside_the_tools_edge_is_hidden_where_the_kinematics_put_the_tool():
+    """Bench seed 5 000 021's false grasp: the jaws closed beside the thread, the shaft ended over
+    the patch and the thread was lost for a few pixels along its edge, where the ring of tissue
+    around them reaches only partly onto the tool (its change averages under the threshold): those
+    few pixels read as 'gone' and eq. 20 fell under 0.8. With the instrument's silhouette from the
+    robot's kinematics (8 px off the rendered shaft, as the hand-eye error moves it), the pixels
+    near the tool are hidden: not a grasp. A thread carried away still reads as a grasp."""
+    seg = BlueThread()
+    ref = simi_reference(_frame_of(_scene()), _reference(), seg)
+    after = _frame_of(_shaft_scene(lost_px=10))
+    blind = simi_observe(ref, after, seg)                        # without the kinematics: a false grasp
+    assert blind.occluded > 0.3 and not blind.undetermined and grasped(blind.simi)
+    tool = _shaft_mask(238)                                      # predicted 8 px into the shaft
+    seen = simi_observe(ref, after, seg, tool=tool)
+    assert not seen.undetermined and seen.simi > 0.95 and not grasped(seen.simi)
+    assert seen.occluded > blind.occluded
+    # the thread carried away with the shaft still over the patch: a grasp, with the tool known
+    carried = simi_observe(ref, _frame_of(_shaft_scene(thread_shift=60.0)), seg, tool=tool)
+    assert not carried.undetermined and carried.simi < -0.9 and grasped(carried.simi)
+    # a tool silhouette of the wrong size is refused, not read
+    with pytest.raises(ValueError, match="tool mask"):
+        simi_observe(ref, after, seg, tool=tool[:200])
+
+
 def test_simi_inputs_refuse_what_they_cannot_use():
     seg = BlueThread()
     with pytest.raises(ValueError, match="two finite"):
