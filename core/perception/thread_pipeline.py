@@ -24,7 +24,7 @@ import numpy as np
 
 from core.geometry.camera import StereoCameraModel, StereoFrame
 from core.perception.thread3d import SSPConfig, Thread3D, reconstruct
-from core.perception.thread_trace import ThreadTrace, TraceConfig, trace_stereo, trace_thread
+from core.perception.thread_trace import ThreadTrace, TraceConfig, TraceCoverageError, trace_stereo, trace_thread
 from core.planning.thread_grasp import GraspConfig, GraspTrialPlan, ThreadGrasp, grasp_pose, plan_trials, simi
 
 
@@ -61,7 +61,8 @@ class ThreadDetection:
 @dataclass(frozen=True, kw_only=True)
 class ThreadRefusal:
     """No thread plan from this frame and click: ``reason`` (for the surgeon) and the ``stage``
-    that refused ("input", "segmentation", "trace_left", "trace_right", "reconstruct", "grasp")."""
+    that refused ("input", "segmentation", "trace_left", "trace_right", "trace_coverage" — the traced
+    thread leaves part of the segmented one out —, "reconstruct", "grasp")."""
 
     reason: str
     stage: str
@@ -128,6 +129,8 @@ def detect_thread(frame: StereoFrame, click_uv, segmenter, cfg: ThreadPipelineCo
         left = trace_thread(ml, click, cfg.trace)
         stage = "trace_right"
         left, right = trace_stereo(ml, mr, click, camera=cam, depth_range=cfg.depth_range, cfg=cfg.trace, left=left)
+    except TraceCoverageError as e:
+        return refuse("trace_coverage", str(e))
     except ValueError as e:
         return refuse(stage, f"{'left' if stage == 'trace_left' else 'right'} image: {e}")
     t2 = time.perf_counter()

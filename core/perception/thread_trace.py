@@ -964,6 +964,115 @@ def trace_coverage(mask: np.ndarray, trace: ThreadTrace, cfg: TraceConfig | None
     return TraceCoverage(fraction=float(covered.mean()), skeleton_px=int(len(rc)), missed=tuple(missed))
 
 
+class TraceCoverageError(ValueError):
+    """A traced sequence that leaves part of the segmented thread out (:func:`trace_coverage`) and
+    could not be completed: the reason says which image, how much and where."""
+
+
+def _order_piece(piece_uv: np.ndarray) -> np.ndarray | None:
+    """A missed centre-line piece's pixels in order along it, end to end; None when it is not one
+    simple strand (a junction or a cycle inside it)."""
+    uv = np.round(piece_uv).astype(int)
+    lo = uv.min(axis=0)
+    sk = np.zeros(tuple((uv.max(axis=0) - lo + 1)[::-1]), dtype=bool)
+    sk[uv[:, 1] - lo[1], uv[:, 0] - lo[0]] = True
+    rc, nbrs, _ = _pixel_graph(sk)
+    deg = np.array([len(n) for n in nbrs])
+    ends = np.flatnonzero(deg == 1)
+    if len(ends) != 2 or (deg > 2).any():
+        return None
+    order, prev, cur = [int(ends[0])], -1, int(ends[0])
+    while True:
+        nxt = [x for x in nbrs[cur] if x != prev]
+        if not nxt:
+            break
+        prev, cur = cur, nxt[0]
+        order.append(cur)
+    if len(order) != len(rc):
+        return None
+    return rc[order][:, ::-1].astype(float) + lo
+
+
+def _splice_loop(trace: ThreadTrace, piece_uv: np.ndarray, cfg: TraceConfig) -> ThreadTrace | None:
+    """The sequence with a skipped loop put back: a missed piece whose two ends both lie within
+    ``max_gap_px`` of the sequence, near one place on it (within ``merge_px`` + ``max_gap_px`` of
+    arc length — the crossing the walk turned off at), is inserted there, in the direction that
+    continues the sequence best on the way in and on the way out (a crossing is passed straight
+    through). None when the piece is not such a loop."""
+    C = _order_piece(piece_uv)
+    if C is None or len(C) < 2:
+        return None
+    P = np.asarray(trace.pixels, dtype=float)
+    if len(P) < 3:
+        return None
+    d0, d1 = np.linalg.norm(P - C[0], axis=1), np.linalg.norm(P - C[-1], axis=1)
+    i0, i1 = int(np.argmin(d0)), int(np.argmin(d1))
+    step = max(cfg.step_px, 1e-9)
+    if max(d0[i0], d1[i1]) > cfg.max_gap_px or abs(i0 - i1) * step > cfg.merge_px + cfg.max_gap_px:
+        return None
+    k = max(min(i0, i1), 1)
+    k = min(k, len(P) - 2)
+    back, ahead = P[k] - P[max(k - cfg.dir_px, 0)], P[min(k + cfg.dir_px, len(P) - 1)] - P[k]
+
+    def unit(v):
+        return v / max(float(np.linalg.norm(v)), 1e-9)
+
+    best = None
+    for Q in (C, C[::-1]):
+        n = min(cfg.dir_px, len(Q) - 1)
+        into, out_of = unit(Q[n] - P[k]), unit(P[min(k + cfg.dir_px, len(P) - 1)] - Q[-1 - n])
+        cost = 2.0 - float(unit(back) @ into) - float(out_of @ unit(ahead))
+        if best is None or cost < best[0]:
+            best = (cost, Q)
+    poly = np.concatenate([P[: k + 1], best[1], P[k + 1:]])
+    out = resample(poly, cfg.step_px)[0]
+    arc_at = float(np.linalg.norm(np.diff(P[: k + 1], axis=0), axis=1).sum()) if k > 0 else 0.0
+    added = float(np.linalg.norm(np.diff(np.concatenate([P[k:k + 1], best[1], P[k + 1:k + 2]]), axis=0),
+                                 axis=1).sum())
+    j = [int(x) if x <= k else int(round(x + added / step)) for x in trace.junction_indices]
+    j = sorted({min(x, len(out) - 1) for x in j} | {min(int(round(arc_at / step)), len(out) - 1)})
+    return ThreadTrace(pixels=out, tip=trace.tip.copy(), junction_indices=np.array(j, dtype=int),
+                       n_gaps=trace.n_gaps + 1)
+
+
+def _complete(left_mask, right_mask, left: ThreadTrace, right: ThreadTrace, cfg: TraceConfig,
+              lo: float, hi: float) -> tuple[ThreadTrace, ThreadTrace]:
+    """The coverage check of a stereo pair of sequences (:func:`trace_coverage`, both images) and
+    what completes it: one image's sequence whole and the other's short — the short one read along
+    the whole one (:func:`guided_right_trace`); both short by a loop — the loop put back in each
+    (:func:`_splice_loop`). Raises :class:`TraceCoverageError` when neither makes both whole and
+    still agreeing in length."""
+    cov = [trace_coverage(m, t, cfg) for m, t in ((left_mask, left), (right_mask, right))]
+    if all(c.complete for c in cov):
+        return left, right
+    if cov[0].complete or cov[1].complete:
+        try:
+            if cov[0].complete:
+                pair = (left, guided_right_trace(right_mask, left, lo, hi))
+            else:
+                pair = (guided_right_trace(left_mask, right, lo, hi, reverse=True), right)
+            again = [trace_coverage(m, t, cfg) for m, t in ((left_mask, pair[0]), (right_mask, pair[1]))]
+            if all(c.complete for c in again):
+                return pair
+        except ValueError:
+            pass
+    else:
+        fixed = []
+        for t, c in ((left, cov[0]), (right, cov[1])):
+            for piece in c.missed:
+                t2 = _splice_loop(t, piece, cfg)
+                if t2 is None:
+                    break
+                t = t2
+            fixed.append(t)
+        if sequences_agree(fixed[0].S, fixed[1].S):
+            again = [trace_coverage(m, t, cfg) for m, t in ((left_mask, fixed[0]), (right_mask, fixed[1]))]
+            if all(c.complete for c in again):
+                return fixed[0], fixed[1]
+    bad = next(i for i, c in enumerate(cov) if not c.complete)
+    raise TraceCoverageError(cov[bad].reason(("left", "right")[bad]))
+
+
 def find_right_tips(right_mask: np.ndarray, left_trace: ThreadTrace, *, max_row_px: float = 6.0,
                     min_disparity: float = 0.0, max_disparity: float = 200.0,
                     prepared: PreparedMask | None = None) -> list[np.ndarray]:
@@ -1123,7 +1232,7 @@ def sequences_agree(S_l: int, S_r: int, max_mismatch: int = 20, max_mismatch_fra
 def trace_stereo(left_mask: np.ndarray, right_mask: np.ndarray, click_uv, *, camera=None,
                  depth_range: tuple[float, float] = (0.02, 0.5),
                  cfg: TraceConfig | None = None, n_candidates: int = 3,
-                 left: ThreadTrace | None = None) -> tuple[ThreadTrace, ThreadTrace]:
+                 left: ThreadTrace | None = None, coverage: bool = True) -> tuple[ThreadTrace, ThreadTrace]:
     """Both sequences of eq. (4), tip first, from a click near the tip in the left image.
 
     ``camera`` (a :class:`~core.geometry.camera.StereoCameraModel`) bounds the right tip's
@@ -1141,8 +1250,31 @@ def trace_stereo(left_mask: np.ndarray, right_mask: np.ndarray, click_uv, *, cam
     right image's own walk is the shorter (it lost the thread at a dash or a crossing), or when
     no right walk starts at all, the right sequence is read along the longest left reading
     (:func:`guided_right_trace`); failing that, the closest pair (which Alg. 1 then refuses).
+
+    ``coverage``: a pair that agrees in length is also checked against the masks
+    (:func:`trace_coverage`): when both images' walks skip the same loop they agree and are still
+    short. A short pair is completed (:func:`_complete`) or refused with
+    :class:`TraceCoverageError` — never returned short.
     """
     cfg = cfg or TraceConfig()
+    pair = _trace_stereo(left_mask, right_mask, click_uv, camera=camera, depth_range=depth_range, cfg=cfg,
+                         n_candidates=n_candidates, left=left)
+    if not coverage:
+        return pair
+    lo, hi = 0.0, 200.0
+    if camera is not None:
+        lo, hi = (float(camera.disparity_from_depth(z)) for z in (depth_range[1], depth_range[0]))
+    if sequences_agree(pair[0].S, pair[1].S):
+        return _complete(left_mask, right_mask, pair[0], pair[1], cfg, lo, hi)
+    try:                                 # disagreeing: completing the short one(s) may make them agree
+        return _complete(left_mask, right_mask, pair[0], pair[1], cfg, lo, hi)
+    except TraceCoverageError:
+        return pair                      # Alg. 1 refuses it with its own reason
+
+
+def _trace_stereo(left_mask, right_mask, click_uv, *, camera, depth_range, cfg: TraceConfig, n_candidates: int,
+                  left: ThreadTrace | None) -> tuple[ThreadTrace, ThreadTrace]:
+    """:func:`trace_stereo` without the coverage check."""
     if left is None:
         left = trace_thread(left_mask, click_uv, cfg)
     lo, hi = 0.0, 200.0

@@ -374,3 +374,40 @@ def test_bench_dashed_reading_traces_rendered_threads_cut_into_dashes_and_counts
     assert out["rows"][4]["shape"] == "two_crossings"
     err = [abs(r["gt_error_mm"]) for r in out["rows"]]
     assert max(err) < 2.0 and sum(err) / len(err) < 1.0
+
+
+@pytest.mark.parametrize("gap_px, spliced", [(26.0, True), (41.0, False)])
+def test_a_loop_both_images_skip_is_put_back_or_refused_never_returned_short(gap_px, spliced):
+    """The loop's first arm lost for ``gap_px`` just after the crossing, in both images (as the
+    U-Net lost it on simulator frame 6 000 099): each image's walk turns off at the three-arm
+    crossing and skips the loop, and the two sequences still agree in length — a consistent 3D
+    thread 30 % short. The coverage check sees the loop's centre line left untraced: a gap the walk
+    could bridge (≤ max_gap_px) has the loop put back — the whole thread, tip first — and a longer
+    one is refused with the coverage reason, never returned short."""
+    from core.perception.thread_trace import TraceCoverageError, sequences_agree, trace_coverage
+
+    P, thick, _ = synth_curve(0, "one_crossing", 0.11)
+    masks, truths = [], []
+    for right in (False, True):
+        truth = CAMERA.project(P, right=right)
+        arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(truth, axis=0), axis=1))])
+        far = np.abs(np.arange(len(P))[:, None] - np.arange(len(P))[None]) > 100
+        d = np.where(far, np.linalg.norm(truth[:, None] - truth[None], axis=2), np.inf)
+        i = min(np.unravel_index(np.argmin(d), d.shape))                    # the crossing's first pass
+        lost = (arc > arc[i] + 4.0) & (arc < arc[i] + 4.0 + gap_px)
+        masks.append(draw_mask(P, thick, right=right) & ~draw_mask(P[lost], thick + 0.0004, right=right))
+        truths.append(arc[-1])
+    click = CAMERA.project(P[:1])[0] + 5.0
+    short_l, short_r = trace_stereo(*masks, click, camera=CAMERA, coverage=False)   # the walk alone
+    assert sequences_agree(short_l.S, short_r.S) and short_l.length_px < 0.8 * truths[0]
+    assert not trace_coverage(masks[0], short_l).complete
+    if spliced:
+        left, right = trace_stereo(*masks, click, camera=CAMERA)
+        assert abs(left.length_px - truths[0]) < 0.03 * truths[0]
+        assert abs(right.length_px - truths[1]) < 0.03 * truths[1]
+        assert sequences_agree(left.S, right.S) and np.linalg.norm(left.pixels[0] - CAMERA.project(P[:1])[0]) < 2.0
+        idx, dist = _follow(left.pixels, CAMERA.project(P))
+        assert idx[-1] >= len(P) - 40 and np.median(dist) < 0.7                # through the loop to the far end
+    else:
+        with pytest.raises(TraceCoverageError, match=r"leaves \d+ px of the segmented thread untraced"):
+            trace_stereo(*masks, click, camera=CAMERA)
