@@ -900,9 +900,10 @@ class TraceCoverage:
     fraction: of the mask's centre-line (skeleton) pixels, the share within ``near_px`` plus the
         local half width of the sequence.
     skeleton_px: the centre-line pixels counted.
-    missed: the uncovered centre-line pieces of at least ``min_missed_px`` pixels that lie within
-        ``reach_px`` of the sequence — a loop the walk skipped at a crossing, a stretch beyond a
-        break it did not bridge — each as its (u, v) pixels (image coordinates), largest first.
+    missed: the uncovered centre-line pieces of at least ``min_missed_px`` pixels that branch off
+        the sequence (a loop the walk skipped at a crossing) or lie within ``reach_px`` of its far
+        end (a stretch beyond a break it did not bridge), each as its (u, v) pixels (image
+        coordinates), largest first.
     """
 
     fraction: float
@@ -928,15 +929,19 @@ class TraceCoverage:
 
 
 def trace_coverage(mask: np.ndarray, trace: ThreadTrace, cfg: TraceConfig | None = None, *,
-                   near_px: float = 3.0, min_missed_px: int = 40, reach_px: float | None = None,
+                   near_px: float = 3.0, min_missed_px: int = 50, reach_px: float | None = None,
                    prepared: PreparedMask | None = None) -> TraceCoverage:
     """Whether ``trace`` covers the thread of ``mask`` (the coverage check of a traced sequence):
     the mask's pruned centre line (:func:`prepare_mask`, dashes joined) against the sequence — a
     centre-line pixel is covered within ``near_px`` plus the mask's half width there. Uncovered
-    pieces (8-connected) of ``min_missed_px`` pixels or more within ``reach_px`` of the sequence
-    (default ``cfg.long_gap_px``, the longest break the walk bridges) are the thread the walk left
-    out; pieces farther away are not reachable from it (another object). Both images skipping the
-    same loop pair into a consistent but short 3D thread: only this check sees it."""
+    pieces (8-connected) of ``min_missed_px`` pixels or more are the thread the walk left out when
+    they branch off the sequence (they touch its covered centre line: a loop skipped at a crossing)
+    or come within ``reach_px`` (default ``cfg.long_gap_px``, the longest break the walk bridges)
+    of its far end (the thread beyond a break it did not bridge). Other pieces — a stray strand
+    beside the thread, a fragment the network found elsewhere (5 of 6 uncovered pieces on the grey
+    dashed renders of ``assent bench thread``) — are not reachable from it and are not counted.
+    Both images skipping the same loop pair into a consistent but short 3D thread: only this check
+    sees it."""
     from scipy.spatial import cKDTree
 
     cfg = cfg or TraceConfig()
@@ -958,7 +963,9 @@ def trace_coverage(mask: np.ndarray, trace: ThreadTrace, cfg: TraceConfig | None
             if k == 0:
                 continue
             piece = lab[rc[:, 0], rc[:, 1]] == k
-            if d[piece].min() <= reach:
+            touch = near_px + float(prep.dist[rc[piece, 0], rc[piece, 1]].max()) + 2.0
+            beyond = float(np.linalg.norm(uv[piece] - trace.pixels[-1], axis=1).min())
+            if d[piece].min() <= touch or beyond <= reach:
                 missed.append(uv[piece])
     missed.sort(key=len, reverse=True)
     return TraceCoverage(fraction=float(covered.mean()), skeleton_px=int(len(rc)), missed=tuple(missed))
