@@ -281,7 +281,7 @@ def thread_displacement(ref: SimiReference, frame: StereoFrame, segmenter, *, ri
 def simi_observe(ref: SimiReference, frame: StereoFrame, segmenter, *, reach_px: float = 3.0,
                  ring_px: tuple[int, int] = (4, 10), change: float = 25.0,
                  min_judged: float = 0.3, tool: np.ndarray | None = None,
-                 tool_margin_px: float = TOOL_MARGIN_PX) -> SimiObservation:
+                 tool_margin_px: float = TOOL_MARGIN_PX, min_away: float = 0.1) -> SimiObservation:
     """Eq. 20's inputs at t_{i+1} (after TRANSVERSE) against ``ref`` (t_i).
 
     ``current``: per reference pixel, the thread mask of the new left image (segmented in the same
@@ -298,22 +298,27 @@ def simi_observe(ref: SimiReference, frame: StereoFrame, segmenter, *, reach_px:
     ``tool``: where the instrument is in the left image (H×W bool), predicted from the robot's
     measured joints through its hand-eye registration and the camera model (the gesture's
     :func:`~core.tasks.thread_grasp.tool_in_view`). Reference pixels within ``tool_margin_px`` of
-    it where no thread is seen now are hidden too: beside the tool's edge the ring reaches only
+    it where no thread is seen now are left out too: beside the tool's edge the ring reaches only
     partly onto it, its change averages under ``change``, and the network loses the thread there
     (bench seed 5 000 021: five pixels lost along the shaft's edge read a closed-beside-the-thread
     trial as SIMI 0.72, a grasp). The margin covers that and the registration's error (see
-    :data:`TOOL_MARGIN_PX`). A grasped thread is carried away from *all* its pixels, so leaving
-    out those near the tool does not hide a grasp."""
+    :data:`TOOL_MARGIN_PX`). Those pixels are *suspect*, not hidden: whether enough of the thread
+    can be judged is still the ring's (``min_judged``); SIMI is then taken over the pixels away
+    from the tool, of which at least ``min_away`` must be left. A grasped thread is carried away
+    from all its pixels, those away from the tool too (5 000 021's true grasp at trial 13: 30 % of
+    the pixels away from the tool, all gone — with the margin counted as hidden it read
+    undetermined, and the thread was let go)."""
     dist, local = _distance_and_change(ref, frame, segmenter, ring_px)
     cur = np.clip(1.0 - dist / reach_px, 0.0, 1.0)
     hidden = (local > change) & (cur < 0.5)
+    ring_judged = int((~hidden).sum())
     if tool is not None:
         near_tool = _near(tool, ref.pixels, tool_margin_px, np.asarray(frame.left).shape[:2])
         hidden |= near_tool & (cur < 0.5)
     keep = ~hidden
     a, b = np.ones(int(keep.sum())), cur[keep]
     judged = int(keep.sum())
-    undetermined = judged < max(min_judged * len(cur), 2)
+    undetermined = ring_judged < max(min_judged * len(cur), 2) or judged < max(min_away * len(cur), 2)
     s = 1.0 if undetermined else simi(a, b)
     return SimiObservation(reference=a, current=b, occluded=float(hidden.mean()), judged=judged, simi=float(s),
                            undetermined=bool(undetermined))
