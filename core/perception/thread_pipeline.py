@@ -305,7 +305,7 @@ def simi_observe(ref: SimiReference, frame: StereoFrame, segmenter, *, reach_px:
     :data:`TOOL_MARGIN_PX`). Those pixels are *suspect*, not hidden: whether enough of the thread
     can be judged is still the ring's (``min_judged``); SIMI is then taken over the pixels away
     from the tool, of which at least ``min_away`` must be left. A grasped thread is carried away
-    from all its pixels, those away from the tool too (5 000 021's true grasp at trial 13: 30 % of
+    from all its pixels, those away from the tool too (5 000 021's true grasp at trial 15: 30 % of
     the pixels away from the tool, all gone — with the margin counted as hidden it read
     undetermined, and the thread was let go)."""
     dist, local = _distance_and_change(ref, frame, segmenter, ring_px)

@@ -177,7 +177,7 @@ def test_thread_lost_beside_the_tools_edge_is_hidden_where_the_kinematics_put_th
     carried = simi_observe(ref, _frame_of(_shaft_scene(thread_shift=60.0)), seg, tool=tool)
     assert not carried.undetermined and carried.simi < -0.9 and grasped(carried.simi)
     # the shaft over most of the patch and the thread carried away (5 000 021's true grasp at trial
-    # 13): the pixels near the tool are suspect, not hidden — the rest, all gone, still say grasped
+    # 15): the pixels near the tool are suspect, not hidden — the rest, all gone, still say grasped
     wide = simi_observe(ref, _frame_of(_shaft_scene(thread_shift=60.0, edge_u=205)), seg, tool=_shaft_mask(213))
     assert wide.judged < 0.3 * len(ref.pixels) and not wide.undetermined and grasped(wide.simi)
     # a tool silhouette of the wrong size is refused, not read
