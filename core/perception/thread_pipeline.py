@@ -24,7 +24,14 @@ import numpy as np
 
 from core.geometry.camera import StereoCameraModel, StereoFrame
 from core.perception.thread3d import SSPConfig, Thread3D, reconstruct
-from core.perception.thread_trace import ThreadTrace, TraceConfig, TraceCoverageError, trace_stereo, trace_thread
+from core.perception.thread_trace import (
+    ThreadTrace,
+    TraceConfig,
+    TraceCoverageError,
+    sequences_agree,
+    trace_stereo,
+    trace_thread,
+)
 from core.planning.thread_grasp import GraspConfig, GraspTrialPlan, ThreadGrasp, grasp_pose, plan_trials, simi
 
 
@@ -56,6 +63,10 @@ class ThreadDetection:
     plan: GraspTrialPlan
     pixels_tip_to_grasp: np.ndarray
     timings_ms: dict
+    #: when the traced thread leaves part of the segmented one out beyond the grasp point (the
+    #: coverage check's reason): the plan stands — the tip-to-grasp stretch it rests on is whole —
+    #: but ``thread.length`` is the traced part only and must not be read as the thread's length
+    untraced: str = ""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -129,8 +140,11 @@ def detect_thread(frame: StereoFrame, click_uv, segmenter, cfg: ThreadPipelineCo
         left = trace_thread(ml, click, cfg.trace)
         stage = "trace_right"
         left, right = trace_stereo(ml, mr, click, camera=cam, depth_range=cfg.depth_range, cfg=cfg.trace, left=left)
+        short = None
     except TraceCoverageError as e:
-        return refuse("trace_coverage", str(e))
+        if e.left is None or not sequences_agree(e.left.S, e.right.S):
+            return refuse("trace_coverage", str(e))
+        left, right, short = e.left, e.right, e            # judged below: beyond the grasp point or not
     except ValueError as e:
         return refuse(stage, f"{'left' if stage == 'trace_left' else 'right'} image: {e}")
     t2 = time.perf_counter()
@@ -150,9 +164,20 @@ def detect_thread(frame: StereoFrame, click_uv, segmenter, cfg: ThreadPipelineCo
     t["grasp"] = (t4 - t3) * 1e3
     t["total"] = (t4 - t0) * 1e3
     k = int(np.argmin(np.linalg.norm(thread.points - g.X_g, axis=1)))
-    tip_to_g = left.pixels[: int(thread.key_index[k]) + 1]
+    k_g = int(thread.key_index[k])
+    tip_to_g = left.pixels[: k_g + 1]
+    untraced = ""
+    if short is not None:
+        # the part the walk left out must lie beyond the grasp point (with a margin of the jaws'
+        # length) in both images: a piece attached nearer the tip (a loop skipped between tip and
+        # grasp point) would put the grasp point at the wrong arc length
+        from_l, from_r = short.untraced_from()
+        margin = cfg.grasp.l_jaw * cam.fx / max(float(g.X_g[2]), 1e-6)
+        if min(from_l, from_r * left.S / max(right.S, 1)) <= k_g + margin:
+            return refuse("trace_coverage", str(short))
+        untraced = f"beyond the grasp point: {short}"
     return ThreadDetection(click_uv=click, mask_left=ml, mask_right=mr, left=left, right=right, thread=thread,
-                           grasp=g, plan=plan, pixels_tip_to_grasp=tip_to_g, timings_ms=t)
+                           grasp=g, plan=plan, pixels_tip_to_grasp=tip_to_g, timings_ms=t, untraced=untraced)
 
 
 # ----------------------------------------------------------------------------- SIMI inputs (eq. 20)

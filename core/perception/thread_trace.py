@@ -973,7 +973,25 @@ def trace_coverage(mask: np.ndarray, trace: ThreadTrace, cfg: TraceConfig | None
 
 class TraceCoverageError(ValueError):
     """A traced sequence that leaves part of the segmented thread out (:func:`trace_coverage`) and
-    could not be completed: the reason says which image, how much and where."""
+    could not be completed: the reason says which image, how much and where. ``left``/``right``:
+    the pair as traced; ``coverage``: both images' :class:`TraceCoverage` (left, right)."""
+
+    def __init__(self, reason: str, left: ThreadTrace | None = None, right: ThreadTrace | None = None,
+                 coverage: tuple = ()) -> None:
+        super().__init__(reason)
+        self.left, self.right, self.coverage = left, right, tuple(coverage)
+
+    def untraced_from(self) -> tuple[int, int]:
+        """Per image, the first sequence index the untraced pieces attach to (nearest sequence
+        pixel to any of them); the sequence's length when an image missed nothing."""
+        out = []
+        for t, c in ((self.left, self.coverage[0]), (self.right, self.coverage[1])):
+            k = t.S
+            for piece in c.missed:
+                d = np.linalg.norm(t.pixels[:, None, :] - piece[None, ::4, :], axis=2).min(axis=1)
+                k = min(k, int(np.argmin(d)))
+            out.append(k)
+        return out[0], out[1]
 
 
 def _order_piece(piece_uv: np.ndarray) -> np.ndarray | None:
@@ -1077,7 +1095,7 @@ def _complete(left_mask, right_mask, left: ThreadTrace, right: ThreadTrace, cfg:
             if all(c.complete for c in again):
                 return fixed[0], fixed[1]
     bad = next(i for i, c in enumerate(cov) if not c.complete)
-    raise TraceCoverageError(cov[bad].reason(("left", "right")[bad]))
+    raise TraceCoverageError(cov[bad].reason(("left", "right")[bad]), left, right, cov)
 
 
 def find_right_tips(right_mask: np.ndarray, left_trace: ThreadTrace, *, max_row_px: float = 6.0,

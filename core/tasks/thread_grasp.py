@@ -990,9 +990,14 @@ class ThreadGraspGesture:
             truth0 = _truth(rig, plan.X_g, plan.grasp.grasp_distance)
             yield Record("detection", {"found": True, "click_px": list(click), "timings_ms": res.timings_ms,
                                        "thread_length_m": plan.thread_length, "trials": len(plan.trials),
+                                       "untraced": getattr(res.detection, "untraced", ""),
                                        "truth": truth0},
                          {"left": res.frame.left,
                           "thread_mask": np.asarray(res.detection.mask_left, np.uint8) * 255})
+            if getattr(res.detection, "untraced", ""):            # said, never silent
+                yield Record("message", {"message": f"the thread is not traced whole ({res.detection.untraced}); "
+                                                    "the plan uses the stretch from the tip to the grasp point, the "
+                                                    "thread length shown is the traced part's"})
             proposed = steps(plan)
             guard = hasattr(self.perception, "displacement")
             yield Propose(plan, proposed, data={"timings_ms": res.timings_ms},

@@ -192,6 +192,8 @@ def evaluate_sim(seg, seeds: list[int], cache: Path) -> tuple[dict, list[dict]]:
                "right_iou": right["iou"], "right_dice": right["dice"], "right_recall": right["recall"], **sc}
         if isinstance(d, ThreadRefusal):
             row["refusal"] = f"{d.stage}: {d.reason}"
+        elif getattr(d, "untraced", ""):            # planned, but its 3D length is the traced part's only
+            row["refusal"] = f"trace_coverage: {d.untraced}"
         else:
             row["length_error_mm"] = (d.thread.length - s.length) * 1e3
             row["detect_plan_ms"] = d.timings_ms["total"]

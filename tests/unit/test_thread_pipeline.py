@@ -192,3 +192,53 @@ def test_simi_inputs_refuse_what_they_cannot_use():
     ref = simi_reference(_frame_of(_scene()), _reference(), seg)
     with pytest.raises(ValueError, match="does not contain"):
         simi_observe(ref, _frame_of(_scene()[:200, :200]), seg)
+
+
+def _loop_cut_pair(gap_px: float):
+    """Synthetic one-crossing thread (tests/unit/_thread_curves) whose loop lost ``gap_px`` of its
+    first arm just after the crossing, in both images: (frame, fake segmenter, click, true length)."""
+    from tests.unit._thread_curves import CAMERA, draw_mask, synth_curve
+
+    P, thick, _ = synth_curve(0, "one_crossing", 0.11)
+    masks = []
+    for right in (False, True):
+        truth = CAMERA.project(P, right=right)
+        arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(truth, axis=0), axis=1))])
+        far = np.abs(np.arange(len(P))[:, None] - np.arange(len(P))[None]) > 100
+        d = np.where(far, np.linalg.norm(truth[:, None] - truth[None], axis=2), np.inf)
+        i = min(np.unravel_index(np.argmin(d), d.shape))
+        lost = (arc > arc[i] + 4.0) & (arc < arc[i] + 4.0 + gap_px)
+        masks.append(draw_mask(P, thick, right=right) & ~draw_mask(P[lost], thick + 0.0004, right=right))
+    left, right = np.zeros((480, 640, 3), np.uint8), np.full((480, 640, 3), 1, np.uint8)
+
+    class Masks:
+        def __call__(self, image):
+            return masks[int(image[0, 0, 0])]
+
+    length = float(np.linalg.norm(np.diff(P, axis=0), axis=1).sum())
+    return StereoFrame(left=left, right=right, camera=CAMERA), Masks(), CAMERA.project(P[:1])[0] + 5.0, length
+
+
+def test_a_thread_untraced_beyond_the_grasp_point_is_planned_and_says_so_nearer_it_is_refused():
+    """The coverage check in detect_thread: the loop both images skip lies beyond the grasp point
+    (25 mm from the tip; the crossing is about half-way): the plan stands on the whole tip-to-grasp
+    stretch, and the detection says the thread is not traced whole (its length is the traced part's).
+    With the grasp point beyond the skipped loop, the grasp point's arc length would be wrong:
+    refused, with the coverage reason."""
+    from dataclasses import replace
+
+    from core.perception.thread_pipeline import ThreadPipelineConfig
+
+    frame, seg, click, length = _loop_cut_pair(41.0)
+    d = detect_thread(frame, click, seg)
+    assert isinstance(d, ThreadDetection), d
+    assert d.untraced.startswith("beyond the grasp point: left image: the traced thread leaves")
+    assert d.thread.length < 0.8 * length
+    far = ThreadPipelineConfig(grasp=replace(ThreadPipelineConfig().grasp, grasp_distance=0.07))
+    r = detect_thread(frame, click, seg, far)
+    assert isinstance(r, ThreadRefusal) and r.stage == "trace_coverage"
+    assert "untraced" in r.reason and "left image" in r.reason
+    f2, s2, c2, _ = _loop_cut_pair(26.0)                       # a gap the loop splice bridges: whole
+    whole = detect_thread(f2, c2, s2)
+    assert isinstance(whole, ThreadDetection) and whole.untraced == ""
+    assert abs(whole.thread.length - length) < 0.03 * length
