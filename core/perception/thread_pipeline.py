@@ -24,7 +24,14 @@ import numpy as np
 
 from core.geometry.camera import StereoCameraModel, StereoFrame
 from core.perception.thread3d import SSPConfig, Thread3D, reconstruct
-from core.perception.thread_trace import ThreadTrace, TraceConfig, trace_stereo, trace_thread
+from core.perception.thread_trace import (
+    ThreadTrace,
+    TraceConfig,
+    TraceCoverageError,
+    sequences_agree,
+    trace_stereo,
+    trace_thread,
+)
 from core.planning.thread_grasp import GraspConfig, GraspTrialPlan, ThreadGrasp, grasp_pose, plan_trials, simi
 
 
@@ -56,12 +63,17 @@ class ThreadDetection:
     plan: GraspTrialPlan
     pixels_tip_to_grasp: np.ndarray
     timings_ms: dict
+    #: when the traced thread leaves part of the segmented one out beyond the grasp point (the
+    #: coverage check's reason): the plan stands — the tip-to-grasp stretch it rests on is whole —
+    #: but ``thread.length`` is the traced part only and must not be read as the thread's length
+    untraced: str = ""
 
 
 @dataclass(frozen=True, kw_only=True)
 class ThreadRefusal:
     """No thread plan from this frame and click: ``reason`` (for the surgeon) and the ``stage``
-    that refused ("input", "segmentation", "trace_left", "trace_right", "reconstruct", "grasp")."""
+    that refused ("input", "segmentation", "trace_left", "trace_right", "trace_coverage" — the traced
+    thread leaves part of the segmented one out —, "reconstruct", "grasp")."""
 
     reason: str
     stage: str
@@ -128,6 +140,11 @@ def detect_thread(frame: StereoFrame, click_uv, segmenter, cfg: ThreadPipelineCo
         left = trace_thread(ml, click, cfg.trace)
         stage = "trace_right"
         left, right = trace_stereo(ml, mr, click, camera=cam, depth_range=cfg.depth_range, cfg=cfg.trace, left=left)
+        short = None
+    except TraceCoverageError as e:
+        if e.left is None or not sequences_agree(e.left.S, e.right.S):
+            return refuse("trace_coverage", str(e))
+        left, right, short = e.left, e.right, e            # judged below: beyond the grasp point or not
     except ValueError as e:
         return refuse(stage, f"{'left' if stage == 'trace_left' else 'right'} image: {e}")
     t2 = time.perf_counter()
@@ -147,9 +164,20 @@ def detect_thread(frame: StereoFrame, click_uv, segmenter, cfg: ThreadPipelineCo
     t["grasp"] = (t4 - t3) * 1e3
     t["total"] = (t4 - t0) * 1e3
     k = int(np.argmin(np.linalg.norm(thread.points - g.X_g, axis=1)))
-    tip_to_g = left.pixels[: int(thread.key_index[k]) + 1]
+    k_g = int(thread.key_index[k])
+    tip_to_g = left.pixels[: k_g + 1]
+    untraced = ""
+    if short is not None:
+        # the part the walk left out must lie beyond the grasp point (with a margin of the jaws'
+        # length) in both images: a piece attached nearer the tip (a loop skipped between tip and
+        # grasp point) would put the grasp point at the wrong arc length
+        from_l, from_r = short.untraced_from()
+        margin = cfg.grasp.l_jaw * cam.fx / max(float(g.X_g[2]), 1e-6)
+        if min(from_l, from_r * left.S / max(right.S, 1)) <= k_g + margin:
+            return refuse("trace_coverage", str(short))
+        untraced = f"beyond the grasp point: {short}"
     return ThreadDetection(click_uv=click, mask_left=ml, mask_right=mr, left=left, right=right, thread=thread,
-                           grasp=g, plan=plan, pixels_tip_to_grasp=tip_to_g, timings_ms=t)
+                           grasp=g, plan=plan, pixels_tip_to_grasp=tip_to_g, timings_ms=t, untraced=untraced)
 
 
 # ----------------------------------------------------------------------------- SIMI inputs (eq. 20)
@@ -179,6 +207,26 @@ class SimiObservation:
     judged: int
     simi: float
     undetermined: bool
+
+
+#: how near the instrument's predicted silhouette (px) a reference pixel that lost its thread is
+#: left out of eq. 20 as hidden: the network loses the thread up to ~10 px from the shaft's edge,
+#: and the hand-eye registration moves the predicted silhouette by 6–22 px against the rendered
+#: one on the bench's scenes (its error model, core.sim.calibration)
+TOOL_MARGIN_PX = 25.0
+
+
+def _near(mask: np.ndarray, pixels: np.ndarray, margin_px: float, shape: tuple[int, int]) -> np.ndarray:
+    """Per pixel (K×2 u, v): whether it lies within ``margin_px`` of ``mask`` (H×W bool)."""
+    m = np.asarray(mask, dtype=bool)
+    if m.shape != tuple(shape):
+        raise ValueError(f"the tool mask is {m.shape[1]}×{m.shape[0]}, the image {shape[1]}×{shape[0]}")
+    if not m.any():
+        return np.zeros(len(pixels), dtype=bool)
+    d = cv2.distanceTransform((~m).astype(np.uint8), cv2.DIST_L2, 3)
+    iu = np.clip(np.round(pixels[:, 0]).astype(int), 0, m.shape[1] - 1)
+    iv = np.clip(np.round(pixels[:, 1]).astype(int), 0, m.shape[0] - 1)
+    return d[iv, iu] <= margin_px
 
 
 def _box(pixels: np.ndarray, shape: tuple[int, int], margin: int) -> tuple[int, int, int, int]:
@@ -257,7 +305,8 @@ def thread_displacement(ref: SimiReference, frame: StereoFrame, segmenter, *, ri
 
 def simi_observe(ref: SimiReference, frame: StereoFrame, segmenter, *, reach_px: float = 3.0,
                  ring_px: tuple[int, int] = (4, 10), change: float = 25.0,
-                 min_judged: float = 0.3) -> SimiObservation:
+                 min_judged: float = 0.3, tool: np.ndarray | None = None,
+                 tool_margin_px: float = TOOL_MARGIN_PX, min_away: float = 0.1) -> SimiObservation:
     """Eq. 20's inputs at t_{i+1} (after TRANSVERSE) against ``ref`` (t_i).
 
     ``current``: per reference pixel, the thread mask of the new left image (segmented in the same
@@ -269,14 +318,32 @@ def simi_observe(ref: SimiReference, frame: StereoFrame, segmenter, *, reach_px:
     than ``change`` levels (of 255, the largest channel's change, averaged over the ring), and
     where no thread is seen now, is hidden and left
     out of both vectors. With fewer than ``min_judged`` of the pixels left, the check is
-    ``undetermined`` and SIMI is 1 (not grasped)."""
+    ``undetermined`` and SIMI is 1 (not grasped).
+
+    ``tool``: where the instrument is in the left image (H×W bool), predicted from the robot's
+    measured joints through its hand-eye registration and the camera model (the gesture's
+    :func:`~core.tasks.thread_grasp.tool_in_view`). Reference pixels within ``tool_margin_px`` of
+    it where no thread is seen now are left out too: beside the tool's edge the ring reaches only
+    partly onto it, its change averages under ``change``, and the network loses the thread there
+    (bench seed 5 000 021: five pixels lost along the shaft's edge read a closed-beside-the-thread
+    trial as SIMI 0.72, a grasp). The margin covers that and the registration's error (see
+    :data:`TOOL_MARGIN_PX`). Those pixels are *suspect*, not hidden: whether enough of the thread
+    can be judged is still the ring's (``min_judged``); SIMI is then taken over the pixels away
+    from the tool, of which at least ``min_away`` must be left. A grasped thread is carried away
+    from all its pixels, those away from the tool too (5 000 021's true grasp at trial 15: 30 % of
+    the pixels away from the tool, all gone — with the margin counted as hidden it read
+    undetermined, and the thread was let go)."""
     dist, local = _distance_and_change(ref, frame, segmenter, ring_px)
     cur = np.clip(1.0 - dist / reach_px, 0.0, 1.0)
     hidden = (local > change) & (cur < 0.5)
+    ring_judged = int((~hidden).sum())
+    if tool is not None:
+        near_tool = _near(tool, ref.pixels, tool_margin_px, np.asarray(frame.left).shape[:2])
+        hidden |= near_tool & (cur < 0.5)
     keep = ~hidden
     a, b = np.ones(int(keep.sum())), cur[keep]
     judged = int(keep.sum())
-    undetermined = judged < max(min_judged * len(cur), 2)
+    undetermined = ring_judged < max(min_judged * len(cur), 2) or judged < max(min_away * len(cur), 2)
     s = 1.0 if undetermined else simi(a, b)
     return SimiObservation(reference=a, current=b, occluded=float(hidden.mean()), judged=judged, simi=float(s),
                            undetermined=bool(undetermined))

@@ -139,6 +139,52 @@ def test_a_tool_entering_the_patch_does_not_read_as_a_grasp():
     assert grasped(both.simi)
 
 
+def _shaft_scene(thread_shift: float = 0.0, lost_px: int = 0, edge_u: int = 230) -> np.ndarray:
+    """:func:`_scene` with a grey shaft over u ≥ ``edge_u`` and the thread's ``lost_px`` just
+    beside the shaft's edge painted over with the tissue — the network losing the thread along
+    the tool's edge, as on the bench's seed 5 000 021."""
+    img = _scene(thread_shift=thread_shift)
+    if lost_px:
+        clean = _scene(thread_shift=1e3)                      # the same tissue with the thread out of view
+        img[:, edge_u - lost_px:edge_u] = clean[:, edge_u - lost_px:edge_u]
+    img[150:400, edge_u:] = (150, 150, 155)
+    return img
+
+
+def _shaft_mask(edge_u: int) -> np.ndarray:
+    m = np.zeros((480, 640), bool)
+    m[150:400, edge_u:] = True
+    return m
+
+
+def test_thread_lost_beside_the_tools_edge_is_hidden_where_the_kinematics_put_the_tool():
+    """Bench seed 5 000 021's false grasp: the jaws closed beside the thread, the shaft ended over
+    the patch and the thread was lost for a few pixels along its edge, where the ring of tissue
+    around them reaches only partly onto the tool (its change averages under the threshold): those
+    few pixels read as 'gone' and eq. 20 fell under 0.8. With the instrument's silhouette from the
+    robot's kinematics (8 px off the rendered shaft, as the hand-eye error moves it), the pixels
+    near the tool are hidden: not a grasp. A thread carried away still reads as a grasp."""
+    seg = BlueThread()
+    ref = simi_reference(_frame_of(_scene()), _reference(), seg)
+    after = _frame_of(_shaft_scene(lost_px=10))
+    blind = simi_observe(ref, after, seg)                        # without the kinematics: a false grasp
+    assert blind.occluded > 0.3 and not blind.undetermined and grasped(blind.simi)
+    tool = _shaft_mask(238)                                      # predicted 8 px into the shaft
+    seen = simi_observe(ref, after, seg, tool=tool)
+    assert not seen.undetermined and seen.simi > 0.95 and not grasped(seen.simi)
+    assert seen.occluded > blind.occluded
+    # the thread carried away with the shaft still over the patch: a grasp, with the tool known
+    carried = simi_observe(ref, _frame_of(_shaft_scene(thread_shift=60.0)), seg, tool=tool)
+    assert not carried.undetermined and carried.simi < -0.9 and grasped(carried.simi)
+    # the shaft over most of the patch and the thread carried away (5 000 021's true grasp at trial
+    # 15): the pixels near the tool are suspect, not hidden — the rest, all gone, still say grasped
+    wide = simi_observe(ref, _frame_of(_shaft_scene(thread_shift=60.0, edge_u=205)), seg, tool=_shaft_mask(213))
+    assert wide.judged < 0.3 * len(ref.pixels) and not wide.undetermined and grasped(wide.simi)
+    # a tool silhouette of the wrong size is refused, not read
+    with pytest.raises(ValueError, match="tool mask"):
+        simi_observe(ref, after, seg, tool=tool[:200])
+
+
 def test_simi_inputs_refuse_what_they_cannot_use():
     seg = BlueThread()
     with pytest.raises(ValueError, match="two finite"):
@@ -146,3 +192,53 @@ def test_simi_inputs_refuse_what_they_cannot_use():
     ref = simi_reference(_frame_of(_scene()), _reference(), seg)
     with pytest.raises(ValueError, match="does not contain"):
         simi_observe(ref, _frame_of(_scene()[:200, :200]), seg)
+
+
+def _loop_cut_pair(gap_px: float):
+    """Synthetic one-crossing thread (tests/unit/_thread_curves) whose loop lost ``gap_px`` of its
+    first arm just after the crossing, in both images: (frame, fake segmenter, click, true length)."""
+    from tests.unit._thread_curves import CAMERA, draw_mask, synth_curve
+
+    P, thick, _ = synth_curve(0, "one_crossing", 0.11)
+    masks = []
+    for right in (False, True):
+        truth = CAMERA.project(P, right=right)
+        arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(truth, axis=0), axis=1))])
+        far = np.abs(np.arange(len(P))[:, None] - np.arange(len(P))[None]) > 100
+        d = np.where(far, np.linalg.norm(truth[:, None] - truth[None], axis=2), np.inf)
+        i = min(np.unravel_index(np.argmin(d), d.shape))
+        lost = (arc > arc[i] + 4.0) & (arc < arc[i] + 4.0 + gap_px)
+        masks.append(draw_mask(P, thick, right=right) & ~draw_mask(P[lost], thick + 0.0004, right=right))
+    left, right = np.zeros((480, 640, 3), np.uint8), np.full((480, 640, 3), 1, np.uint8)
+
+    class Masks:
+        def __call__(self, image):
+            return masks[int(image[0, 0, 0])]
+
+    length = float(np.linalg.norm(np.diff(P, axis=0), axis=1).sum())
+    return StereoFrame(left=left, right=right, camera=CAMERA), Masks(), CAMERA.project(P[:1])[0] + 5.0, length
+
+
+def test_a_thread_untraced_beyond_the_grasp_point_is_planned_and_says_so_nearer_it_is_refused():
+    """The coverage check in detect_thread: the loop both images skip lies beyond the grasp point
+    (25 mm from the tip; the crossing is about half-way): the plan stands on the whole tip-to-grasp
+    stretch, and the detection says the thread is not traced whole (its length is the traced part's).
+    With the grasp point beyond the skipped loop, the grasp point's arc length would be wrong:
+    refused, with the coverage reason."""
+    from dataclasses import replace
+
+    from core.perception.thread_pipeline import ThreadPipelineConfig
+
+    frame, seg, click, length = _loop_cut_pair(41.0)
+    d = detect_thread(frame, click, seg)
+    assert isinstance(d, ThreadDetection), d
+    assert d.untraced.startswith("beyond the grasp point: left image: the traced thread leaves")
+    assert d.thread.length < 0.8 * length
+    far = ThreadPipelineConfig(grasp=replace(ThreadPipelineConfig().grasp, grasp_distance=0.07))
+    r = detect_thread(frame, click, seg, far)
+    assert isinstance(r, ThreadRefusal) and r.stage == "trace_coverage"
+    assert "untraced" in r.reason and "left image" in r.reason
+    f2, s2, c2, _ = _loop_cut_pair(26.0)                       # a gap the loop splice bridges: whole
+    whole = detect_thread(f2, c2, s2)
+    assert isinstance(whole, ThreadDetection) and whole.untraced == ""
+    assert abs(whole.thread.length - length) < 0.03 * length
