@@ -50,8 +50,8 @@ def hold() -> None:
         _holders += 1
         if _holders > 1:
             return
-        gc.collect()                 # before anything moves: the session's set-up garbage goes now
-        gc.freeze()
+        gc.freeze()                  # no collection first (it would stop every thread ~150 ms): the
+        #                              garbage frozen with the rest goes at the end's collection
         _saved = gc.get_threshold()
         gc.set_threshold(_saved[0], _saved[1], HELD_THRESHOLD2)
         _longest_ms[:] = [0.0, 0.0, 0.0]

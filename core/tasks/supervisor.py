@@ -122,8 +122,11 @@ class SupervisorConfig:
         awaits its acknowledgement (``None``: only once, after the acknowledgement, before it moves).
     heartbeat_margin: how much earlier than the timeout a tick already counts the heartbeat as
         lost (s): the last heartbeat's delivery through the socket and a late control tick, which
-        the server cannot see, come out of it. 20 ms: ``assent bench stop --ws`` measured 5.5 ms of
-        delivery and a tick 3.3 ms late with 100 watching clients (2026-12-18, 2-core machine).
+        the server cannot see, come out of it. 40 ms: ``assent bench stop --ws`` (100 watching
+        clients, 2-core machine) measured the last heartbeat's delivery at 5.5 ms typically but up to
+        25 ms on an idle machine and 30–50 ms once per run under load, and ticks up to 3.3 ms late
+        (2026-12-18). At the console's default 1 s timeout the tool halts 955 ms after the last
+        heartbeat received, still nine heartbeats (every 100 ms) later.
     """
 
     heartbeat_timeout: float | None = 0.5
@@ -132,7 +135,7 @@ class SupervisorConfig:
     state_period: float = 1.0 / 30.0
     render_process: bool | None = None
     recheck_period: float | None = 1.0
-    heartbeat_margin: float = 0.02
+    heartbeat_margin: float = 0.04
 
     def __post_init__(self) -> None:
         if self.recheck_period is not None and self.recheck_period <= 0:
