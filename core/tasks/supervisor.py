@@ -111,7 +111,8 @@ class SupervisorConfig:
 
     heartbeat_timeout: a hold-to-run step halts when the last heartbeat is older than this
         (``None``: heartbeats are not required — only for scripted use without a console).
-    trace_period: period of ``trace`` events (tool pose) while a step executes (20 Hz).
+    trace_period: period of ``trace`` events (tool pose, every robot's ``setpoint_jp``) while a step
+        executes (20 Hz).
     live_frame_period: period of live renders for :meth:`latest_frame` (``None``: only the
         frames the gesture's perception jobs render — tests).
     state_period: period of the rig snapshots returned by :meth:`world_state`.
@@ -1283,7 +1284,19 @@ class Supervisor:
         self._emit("trace", t, step.id, {"T_world_tool": self._tool["T_world_tool"],
                                          "T_cam_tool_estimate": self._tool["T_cam_tool_estimate"],
                                          "jaw": self._tool["jaw"], "moving": self._moving,
-                                         "pedal_held": self._pedal_held})
+                                         "pedal_held": self._pedal_held, "setpoints_jp": self._setpoints()})
+
+    def _setpoints(self) -> dict:
+        """Every robot's commanded joints (``setpoint_jp``, CRTK), or None where it has none: what the
+        ``trace`` shows of arms other than the main one (a two-arm gesture halts both)."""
+        out = {}
+        for name, robot in self._robots.items():
+            sp = getattr(robot, "setpoint_jp", None)
+            try:
+                out[name] = None if sp is None else np.round(np.asarray(sp(), dtype=float).reshape(-1), 9).tolist()
+            except Exception:  # noqa: BLE001 - a robot that cannot say (faulted) is shown as unknown
+                out[name] = None
+        return out
 
     def _live_render(self, t: float) -> None:
         period = self.config.live_frame_period
