@@ -10,8 +10,12 @@ In S:
     I_a  the first crossing of the tip into the entry-side surface (signed height n_i·(P − I_d)
          goes from > 0 to ≤ 0), interpolated by the quadratic through three samples (on the surface);
     O_a  the first crossing out of the exit-side surface after that;
-    M    the deepest tip point between them (brute-force search over the samples, as the paper,
-         refined by a parabola through the lowest sample and its neighbours);
+    M    the deepest tip point between them (brute-force search over the samples, as the paper),
+         refined by the lowest point of a circle fitted to the tip samples within ±``DEEPEST_WINDOW``
+         of the lowest (least squares; of the needle's radius when the plan is given, else free):
+         exact for a fixed-centre rotation, and with marker noise σ on the samples (4° apart) its x,
+         s_n, scatters ≈ 2σ where a parabola through three samples scattered ≈ 8σ (the bottom of
+         the arc is flat);
     d_h  = y_E − y_M (eq. 16: depth of M below the wound-edge midpoint (E_i + E_o)/2; signed so that
          a needle passing under the wound has d_h > 0);
     s_n  = x_M (eq. 17);
@@ -102,13 +106,53 @@ def _crossing(g: np.ndarray, down: bool, start: float = 0.0) -> float | None:
     return None
 
 
-def _deepest(P: np.ndarray, t0: float, t1: float, entry: np.ndarray, exit_: np.ndarray) -> np.ndarray:
-    """Lowest tip point (min y_S) on [t0, t1]: sample search, parabolic refinement."""
+#: samples on either side of the lowest one that the deepest point's circle is fitted to
+DEEPEST_WINDOW = 4
+
+
+def _lowest_on_circle(W: np.ndarray, radius: float | None) -> np.ndarray | None:
+    """The lowest point (min y) of the circle fitted to the points ``W`` (n × 3 in S, their x and y):
+    of ``radius`` (nonlinear least squares from the algebraic fit), or of any radius (Kåsa's fit);
+    z is their mean. None where the fit is degenerate."""
+    from scipy.optimize import least_squares
+
+    xy = W[:, :2]
+    A = np.column_stack([2 * xy, np.ones(len(xy))])
+    try:
+        (cx, cy, c), *_ = np.linalg.lstsq(A, (xy ** 2).sum(axis=1), rcond=None)
+    except np.linalg.LinAlgError:
+        return None
+    R2 = c + cx * cx + cy * cy
+    if not np.isfinite(R2) or R2 <= 0:
+        return None
+    R = float(np.sqrt(R2))
+    centre = np.array([cx, cy])
+    if radius is not None:
+        fit = least_squares(lambda q: np.linalg.norm(xy - q, axis=1) - radius, centre, xtol=1e-15, ftol=1e-15,
+                            gtol=1e-15)
+        centre, R = fit.x, float(radius)
+    if not np.all(np.isfinite(centre)):
+        return None
+    return np.array([centre[0], centre[1] - R, float(np.mean(W[:, 2]))])
+
+
+def _deepest(P: np.ndarray, t0: float, t1: float, entry: np.ndarray, exit_: np.ndarray,
+             radius: float | None = None) -> np.ndarray:
+    """Lowest tip point (min y_S) on [t0, t1]: sample search, then the lowest point of a circle
+    fitted to the samples within ±:data:`DEEPEST_WINDOW` of it (where there are five or more
+    inside [t0, t1] and the fit lands within one window of the sample), else a parabola through
+    the lowest sample and its neighbours."""
     ks = np.arange(int(np.ceil(t0)), int(np.floor(t1)) + 1)
     cands = [entry, exit_]
     if ks.size:
         k = int(ks[np.argmin(P[ks, 1])])
         M = P[k]
+        win = ks[(ks >= k - DEEPEST_WINDOW) & (ks <= k + DEEPEST_WINDOW)]
+        lowest = _lowest_on_circle(P[win], radius) if win.size >= 5 else None
+        reach = np.linalg.norm(P[win[-1]] - P[win[0]]) if win.size >= 2 else 0.0
+        if lowest is not None and np.linalg.norm(lowest[:2] - M[:2]) <= reach:
+            cands.append(lowest)
+            return min(cands, key=lambda p: p[1])
         if ks[0] < k < ks[-1]:
             ym, y0, yp = P[k - 1, 1], P[k, 1], P[k + 1, 1]
             den = ym - 2 * y0 + yp
@@ -156,7 +200,8 @@ def measure_suture(centre_traj, tip_traj, tissue: TissueGeometry, T_ref_S=None,
     alpha2 = np.arctan2(-(n_i[:2] @ u), -(t_i[:2] @ u))          # from outward entry surface −t_i
     u = (O_a - C_out)[:2]
     alpha1 = np.arctan2(-(n_o[:2] @ u), -(t_o[:2] @ u))          # from outward exit surface −t_o
-    M = _deepest(P, t_entry, t_exit, I_a, O_a)
+    radius = plan.path.radius if isinstance(plan, NeedlePlan) else None
+    M = _deepest(P, t_entry, t_exit, I_a, O_a, radius)
     r_s = SutureParameters(beta_in=float(np.pi / 2 + alpha2), e_in=float(t_i @ (I_a - I_d)),
                            d_h=float(tissue.y_E - M[1]), s_n=float(M[0]),
                            beta_out=float(np.pi / 2 + alpha1), e_out=float(t_o @ (O_a - O_d)))

@@ -105,3 +105,24 @@ def test_refuses_trajectories_that_do_not_stitch():
         measure_suture(C[:, :2], P[:, :2], tissue)
     with pytest.raises(ValueError, match="non-finite"):
         measure_suture(C, np.where(np.arange(len(P))[:, None] == 3, np.nan, P), tissue)
+
+
+def test_deepest_point_from_noisy_samples_four_degrees_apart():
+    """The gesture's tip samples are 4° apart and carry the markers' noise (σ 0.1 mm here): the
+    bottom of the arc is flat, so a parabola through the three lowest samples put s_n (x of the
+    deepest point) ≈ 0.8 mm RMS off; the circle of the needle's radius fitted to the samples near
+    the bottom keeps it within 0.35 mm, and d_h within 0.06 mm."""
+    tissue = TissueGeometry(gamma=np.radians(160), l_io=12e-3, w_w=4e-3)
+    plan = plan_fixed(tissue, Needle(d_c=30.6e-3, a_n=0.5), XI_DEEP)
+    rng = np.random.default_rng(SEED)
+    s_n, d_h = [], []
+    for _ in range(100):
+        p = plan.path
+        phis = np.arange(p.phi_entry + 0.3, p.phi_exit - 0.3, -np.radians(4.0)) - rng.uniform(0, np.radians(4.0))
+        P = p.centre + p.radius * np.stack([np.cos(phis), np.sin(phis), np.zeros_like(phis)], axis=1)
+        C = np.repeat(p.centre[None], len(phis), axis=0)
+        m = measure_suture(C, P + rng.normal(0, 1e-4, P.shape), tissue, plan=plan)
+        s_n.append(m.errors.s_n)
+        d_h.append(m.errors.d_h)
+    assert np.sqrt(np.mean(np.square(s_n))) < 0.35e-3
+    assert np.sqrt(np.mean(np.square(d_h))) < 0.06e-3
