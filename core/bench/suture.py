@@ -5,25 +5,29 @@ one session of the real gesture on the real Supervisor (inline perception) on th
 (``suture-hard`` / ``suture-soft``, cable error on, placements drawn from the seed; seeds start at
 7 000 000 and were never tuned on), a scripted surgeon choosing the preset and one throw,
 acknowledging each step and holding the pedal through the stitch. The same scene and seed is then
-run again with ``controller="kinematic"`` (no vision in the loop, the robots' nominal
-registration) for the kinematic baseline.
+run again with the kinematic controller for the stitch (below).
 
-Per tick of the stitch and extraction steps the simulator's truth (``rig.truth``, read here only,
-never by the gesture) gives the needle centre and plane normal; their RMSE against the planned
-fixed centre and the stitch-frame normal are ``needle_centre_rmse_mm`` / ``…_deg`` (Table III's
-definition) and, for the kinematic runs, ``kinematic_rmse_mm`` / ``…_deg``. The suture parameters
-are the gesture's own measurement (eq. 16–17, from the marker-measured trajectory): their
-absolute errors against the plan are averaged (``e_in_mm_mean`` …). ``success_count``: sessions
-ending ``done`` with the needle back in the inserting arm (the rig's grasp state).
-``vision_iterations_median``: eq. 13 steps per waypoint; ``plan_ms_median``: the planner.
+Per tick of the fixed-centre motion — the stitch and the extraction's turn along the needle's circle,
+the steps' waypoints on the needle path (``SutureState.recording``), not the inserting arm's back-off
+nor the 10 mm lift after the extraction — the simulator's truth (``rig.truth``, read here only, never
+by the gesture) gives the needle centre and plane normal; their RMSE against the planned fixed centre
+and the stitch-frame normal are ``needle_centre_rmse_mm`` / ``…_deg`` (Table III's definition: the
+fixed-centre motion). ``needle_centre_rmse_all_mm`` / ``…_deg``: every tick of both steps, the lift
+too (this bench's figure before 2026-12-18). ``needle_centre_rmse_stitch_mm`` / ``…_deg``: the stitch
+alone. The suture parameters are the gesture's own measurement (eq. 16–17, from the marker-measured
+trajectory): their absolute errors against the plan are averaged (``e_in_mm_mean`` …).
+``success_count``: sessions ending ``done`` with the needle back in the inserting arm (the rig's grasp
+state). ``vision_iterations_median``: eq. 13 steps per waypoint; ``plan_ms_median``: the planner.
 
-The kinematic controller's runs fault before the stitch on the rig (26 mm off, the needle meets the
-tissue or the tray in the approach and slips), so ``kinematic_rmse_*`` stays empty; the error a
-kinematic-only controller would make along the *same* trajectories is measured on the vision runs:
-per tick of the stitch and extraction, the needle centre as the encoders and the robot's nominal
-registration put it (ᶜT_B,nominal·FK(q̂)·ᴱT_Gr·ᴳʳT_NC, the gesture's registered needle grasp) against
-the truth, ``kinematic_estimate_rmse_mm`` / ``…_deg`` (a kinematic controller commands joints that put
-this estimate on the plan, so this is its error there).
+The kinematic baseline runs the same scene and seed again with the same vision-based approach and
+entry, and the stitch by the kinematic controller alone (``kinematic_steps=("stitch",)``: inverse
+kinematics through the robot's nominal registration, no vision in the loop); the session is cut when
+that stitch ends. ``kinematic_rmse_mm`` / ``…_deg``: its needle centre against the planned fixed centre
+over the stitch (compare ``needle_centre_rmse_stitch_*``). A kinematic controller from the start
+faulted before the stitch on the rig (26 mm off, the needle met the tissue or the tray in the approach
+and slipped). ``kinematic_estimate_rmse_mm`` / ``…_deg``: on the vision runs, per tick of the stitch and
+extraction, the needle centre as the encoders and the robot's nominal registration put it
+(ᶜT_B,nominal·FK(q̂)·ᴱT_Gr·ᴳʳT_NC, the gesture's registered needle grasp) against the truth.
 """
 
 from __future__ import annotations
@@ -66,23 +70,30 @@ def kinematic_needle_estimate(robot, T_E_Gr: np.ndarray, T_Gr_NC: np.ndarray) ->
     return np.asarray(robot.T_cam_base_estimate, dtype=float) @ robot.arm.fk(_q6(robot)) @ T_E_Gr @ T_Gr_NC
 
 
-def run_session(scene: str, preset: str, seed: int, *, controller: str = "vision", max_time: float = 120.0) -> dict:
-    """One scripted session; returns its outcome, truth errors and the gesture's measurements."""
+def run_session(scene: str, preset: str, seed: int, *, controller: str = "vision", max_time: float = 120.0,
+                kinematic_steps: tuple[str, ...] = ()) -> dict:
+    """One scripted session; returns its outcome, truth errors and the gesture's measurements.
+    ``kinematic_steps``: throw steps run by the kinematic controller (the rest by ``controller``); the
+    session is then cut at the end of the first such step (the comparison ends there)."""
     from core.sim.world import World
     from core.tasks.supervisor import Supervisor, SupervisorConfig
     from core.tasks.suturing import SuturingGesture
 
     t0 = time.perf_counter()
     rig = World.from_scene(scene, seed)
-    gesture = SuturingGesture(controller=controller, seed=seed)
+    gesture = SuturingGesture(controller=controller, seed=seed, kinematic_steps=tuple(kinematic_steps))
+    cut = kinematic_steps[0] if kinematic_steps else None
     sup = Supervisor(gesture=gesture, rig=rig, config=SupervisorConfig(heartbeat_timeout=None, live_frame_period=None))
     events: list = []
     sup.add_listener(events.append)
-    truth, kin_est = [], []
+    truth, kin_est, steps, on_path = [], [], [], []
     try:
         for _ in range(int(max_time / rig.control_period)):
             s = sup.snapshot()
             if s.finished:
+                break
+            if cut is not None and any(st["id"].split("-")[0] == cut and st["state"] in ("done", "failed")
+                                       for st in s.steps):
                 break
             if s.input and not s.input["pending"]:
                 sup.submit_input("choice", preset if preset in s.input["options"] else "1", "bench")
@@ -94,6 +105,8 @@ def run_session(scene: str, preset: str, seed: int, *, controller: str = "vision
                     sup.pedal(True, "bench")
             if cur and cur["state"] == "executing" and cur["id"].split("-")[0] in ("stitch", "extract"):
                 truth.append(rig.truth.T_cam_needle())
+                steps.append(cur["id"].split("-")[0])
+                on_path.append(bool(gesture.state is not None and gesture.state.recording))
                 S = gesture.state
                 h = rig.needle_holder()
                 if controller == "vision" and S is not None and h is not None and S.T_Gr_NC.get(h) is not None:
@@ -107,14 +120,23 @@ def run_session(scene: str, preset: str, seed: int, *, controller: str = "vision
         row: dict = {"scene": scene, "preset": preset, "seed": seed, "controller": controller, "outcome": s.outcome,
                      "message": s.message, "wall_s": time.perf_counter() - t0, "sim_s": float(rig.time),
                      "handed_back": s.outcome == "done" and rig.needle_holder() == gesture.state.arms[0],
+                     "kinematic_steps": list(kinematic_steps),
                      "iterations": list(gesture.state.iterations) if gesture.state else []}
         if truth and hasattr(plan, "needle_plan"):
             c = plan.cam(plan.needle_plan.path.centre)
             z = plan.T_C_S[:3, 2]
             e = np.array([np.linalg.norm(T[:3, 3] - c) for T in truth])
             a = np.array([np.arccos(np.clip(abs(T[:3, 2] @ z), 0, 1)) for T in truth])
-            row.update(centre_rmse_mm=float(np.sqrt(np.mean(e ** 2)) * 1e3),
-                       normal_rmse_deg=float(np.degrees(np.sqrt(np.mean(a ** 2)))), plan_ms=plan.plan_ms)
+            row.update(centre_rmse_all_mm=float(np.sqrt(np.mean(e ** 2)) * 1e3),
+                       normal_rmse_all_deg=float(np.degrees(np.sqrt(np.mean(a ** 2)))), plan_ms=plan.plan_ms)
+            fc = np.array(on_path)          # the fixed-centre motion: not the back-off, not the lift after it
+            if fc.any():
+                row.update(centre_rmse_mm=float(np.sqrt(np.mean(e[fc] ** 2)) * 1e3),
+                           normal_rmse_deg=float(np.degrees(np.sqrt(np.mean(a[fc] ** 2)))))
+            st = (np.array(steps) == "stitch") & fc
+            if st.any():            # the stitch alone: what the kinematic-stitch comparison covers
+                row.update(centre_rmse_stitch_mm=float(np.sqrt(np.mean(e[st] ** 2)) * 1e3),
+                           normal_rmse_stitch_deg=float(np.degrees(np.sqrt(np.mean(a[st] ** 2)))))
         if kin_est:
             e = np.array(kin_est)
             row.update(kinematic_estimate_rmse_mm=float(np.sqrt(np.mean(e[:, 0] ** 2)) * 1e3),
@@ -136,7 +158,7 @@ def run(args) -> int:
     for scene, preset, seed in progress(design, "sessions"):
         row = {"vision": run_session(scene, preset, seed, max_time=args.max_time)}
         if not args.no_kinematic:
-            row["kinematic"] = run_session(scene, preset, seed, controller="kinematic", max_time=args.max_time)
+            row["kinematic"] = run_session(scene, preset, seed, max_time=args.max_time, kinematic_steps=("stitch",))
         rows.append(row)
         if args.json:
             with open(Path(args.json).with_suffix(".rows.jsonl"), "a") as fh:
@@ -157,8 +179,12 @@ def run(args) -> int:
     summary = {
         "needle_centre_rmse_mm": rms([r.get("centre_rmse_mm") for r in v]),
         "needle_centre_rmse_deg": rms([r.get("normal_rmse_deg") for r in v]),
-        "kinematic_rmse_mm": rms([r.get("centre_rmse_mm") for r in k]),
-        "kinematic_rmse_deg": rms([r.get("normal_rmse_deg") for r in k]),
+        "kinematic_rmse_mm": rms([r.get("centre_rmse_stitch_mm") for r in k]),
+        "kinematic_rmse_deg": rms([r.get("normal_rmse_stitch_deg") for r in k]),
+        "needle_centre_rmse_all_mm": rms([r.get("centre_rmse_all_mm") for r in v]),
+        "needle_centre_rmse_all_deg": rms([r.get("normal_rmse_all_deg") for r in v]),
+        "needle_centre_rmse_stitch_mm": rms([r.get("centre_rmse_stitch_mm") for r in v]),
+        "needle_centre_rmse_stitch_deg": rms([r.get("normal_rmse_stitch_deg") for r in v]),
         "kinematic_estimate_rmse_mm": rms([r.get("kinematic_estimate_rmse_mm") for r in v]),
         "kinematic_estimate_rmse_deg": rms([r.get("kinematic_estimate_rmse_deg") for r in v]),
         "e_in_mm_mean": mean_err("e_in"), "e_out_mm_mean": mean_err("e_out"),

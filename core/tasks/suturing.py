@@ -101,6 +101,8 @@ R_FLIP = np.diag([1.0, -1.0, -1.0])
 #: turns the needle about its centre
 T_E_GR_DEFAULT = make_T(np.array([[0.0, 0.0, -1.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0]]), [0.006, 0.0, 0.0])
 CONTROLLERS = ("vision", "kinematic")
+#: a throw's steps, in order (Fig. 7: II approach and enter, III stitch, IV regrasp, V extract, VII hand-off)
+THROW_STEPS = ("enter", "stitch", "regrasp", "extract", "handoff")
 #: the Raven large needle driver's shaft radius (8.4 mm shaft): it can hide its own grasper's markers
 SHAFT_RADIUS = 0.0042
 WRIST_LENGTH, WRIST_RADIUS = 0.013, 0.0025       # the rig's wrist clevis (core.sim.suture_bodies.arm_visuals)
@@ -148,7 +150,8 @@ class SuturingConfig:
     when the encoders are within ``reach_tolerance`` of the command (or ``reach_timeout`` after
     it), then ``settle`` s pass before the frame is taken. Vision servo: converged within
     ``position_tolerance`` and ``angle_tolerance``; at most ``max_iterations`` eq. 13 steps per
-    waypoint (then accepted within 3× the tolerance, else a fault); an error growing by
+    waypoint (then accepted within 3× the tolerance, else a fault) — a carried needle whose holder's
+    markers are seen also within ``centre_tolerance`` at its centre (0: not checked); an error growing by
     ``diverge_factor`` twice in a row (and above 3× the tolerance) is divergence. Path: tip
     waypoints every ``step_angle``; the approach ends ``approach_angle`` before the entry, raised to one of
     ``approach_heights`` above the tissue model, carried there in the joints keeping the needle
@@ -165,6 +168,10 @@ class SuturingConfig:
     since (``refit``: the base and joint offsets refitted on every settled frame when the markers are
     lost). ``servo_gain``: eq. 13's gain after a waypoint's first step. ``grasp_wait``: how long a
     grasp may take to show in the grasp sensor. ``handoff_clearance``: both graspers above the tissue.
+    ``controller``: "vision" (eq. 11–13) or "kinematic" (inverse kinematics through the robots' nominal
+    registration, no vision in the loop); ``kinematic_steps``: throw steps (of :data:`THROW_STEPS`) run
+    by the kinematic controller in a vision session — the benchmark's kinematic baseline along the
+    vision run's own approach (``("stitch",)``).
     """
 
     registration_samples: int = 10
@@ -183,6 +190,7 @@ class SuturingConfig:
     jaw_time: float = 0.3
     position_tolerance: float = 0.0006
     angle_tolerance: float = np.radians(2.0)
+    centre_tolerance: float = 0.0
     max_iterations: int = 20
     diverge_factor: float = 1.5
     step_angle: float = np.radians(4.0)
@@ -210,7 +218,9 @@ class SuturingConfig:
     blind_translation: float = 0.015
     tip_frames: int = 3
     tip_gate: float = 0.005
+    blind_tip: bool = True
     controller: str = "vision"
+    kinematic_steps: tuple[str, ...] = ()
     needle: Needle = CTX
     h_ti: float = 2e-3
     l_ins: float = 4e-3
@@ -220,6 +230,8 @@ class SuturingConfig:
     def __post_init__(self) -> None:
         if self.controller not in CONTROLLERS:
             raise ValueError(f"controller must be one of {CONTROLLERS}, got {self.controller!r}")
+        if not set(self.kinematic_steps) <= set(THROW_STEPS):
+            raise ValueError(f"kinematic_steps must be among {THROW_STEPS}, got {self.kinematic_steps!r}")
         if self.registration_samples < 3:
             raise ValueError(f"the registration needs at least 3 samples, got {self.registration_samples}")
         if len(self.joint_speed) != 6 or min(self.joint_speed) <= 0:
@@ -466,9 +478,10 @@ class SutureState:
         self.trajectory: list[dict] = []
         self.iterations: list[int] = []
         self.first_iterations: list[int] = []
-        self.recording = False
+        self.recording = False               # the running step goes to a waypoint on the needle's path
         self.phase = ""
         self.tip_fix: tuple[np.ndarray, str, np.ndarray] | None = None     # (Δp, holder, its encoders then)
+        self.blind_fix: dict[str, np.ndarray] = {}     # holder → the seen tip's offset while its markers are unseen
 
     def predicted_T_C_Gr(self, robot: Any, arm: str) -> np.ndarray:
         """ᶜT_Gr by the encoders and the current registration."""
@@ -479,7 +492,15 @@ class SutureState:
         present reading by the registered kinematics, ᶜT_E,seen·FK(q_seen)⁻¹·FK(q̂) — a look-then-move
         step's motion is known from the encoders, whereas the filter's constant-velocity prediction
         through an unseen frame extrapolates the velocity between two settled poses (tens of mm).
-        None before the markers were ever seen."""
+        None before the markers were ever seen. Carried blind while holding the needle, moved by the
+        offset of the needle tip seen last (:meth:`fix_blind`) until the markers are seen again."""
+        T = self._carried(arm)
+        d = self.blind_fix.get(arm)
+        if T is None or d is None:
+            return T
+        return make_T(T[:3, :3], T[:3, 3] + d)
+
+    def _carried(self, arm: str) -> np.ndarray | None:
         tr = self.tracks[arm]
         if tr.T_C_Gr_seen is None or tr.q_seen is None:
             return None
@@ -512,7 +533,7 @@ class SutureState:
         """Whether the arm moved so little since its markers were last seen (``blind_rotation``,
         ``blind_translation`` by the registered kinematics) that :meth:`current_T_C_Gr` still holds:
         the end of the stitch carries the inserting grasper's markers under the tissue surface."""
-        T = self.current_T_C_Gr(arm)
+        T = self._carried(arm)
         tr = self.tracks[arm]
         if T is None:
             return False
@@ -572,6 +593,31 @@ class SutureState:
         self.tip_fix = (d[k].copy(), self.holder, _q6(self.robots[self.holder]).copy())
         return True
 
+    def fix_blind(self, seen: bool, points: np.ndarray | None, gate: float) -> bool:
+        """The end of the stitch takes the holder's markers under the tissue while the needle's tip has
+        come out of it: from a frame that does not see the holder's markers (``seen`` False) the tip
+        seen in stereo (``points``, camera frame; the one nearest the tip the encoders' carry predicts,
+        within ``gate``) moves the carried pose by its offset (:meth:`current_T_C_Gr`) until the markers
+        are seen again. The carry from the last frame that saw them was 2 mm off after a few waypoints
+        on dev seed 7 000 000 (a translation at the tip; the needle's plane comes from the carry).
+        A frame that sees the markers, or the tip not seen, keeps or clears nothing but that."""
+        a = self.holder
+        if a is None:
+            return False
+        if seen:
+            self.blind_fix.pop(a, None)
+            return False
+        T, P = self._carried(a), np.asarray([] if points is None else points, dtype=float).reshape(-1, 3)
+        if T is None or self.T_Gr_NC.get(a) is None or not len(P):
+            return False
+        tip = transform_points(T @ self.T_Gr_NC[a], np.array([[self.cfg.grasper.needle_radius, 0.0, 0.0]]))[0]
+        d = P - tip
+        k = int(np.argmin(np.linalg.norm(d, axis=1)))
+        if float(np.linalg.norm(d[k])) > gate:
+            return False
+        self.blind_fix[a] = d[k].copy()
+        return True
+
     def update(self, arm: str, meas: Any, t: float) -> None:
         """Eq. 15 for one arm with this frame's measurement (None: predicted through the gap)."""
         tr = self.tracks[arm]
@@ -584,12 +630,14 @@ class SutureState:
         tr.tracker, pose = track(tr.tracker, meas, T_Gr_NC, cfg)
         tr.T_C_Gr, tr.t_measured = pose.T_C_Gr, t
         if meas is not None:
+            self.blind_fix.pop(arm, None)
             tr.t_seen = t
             tr.tip = None if meas.p_C_NT is None else np.asarray(meas.p_C_NT, dtype=float)
             tr.T_C_Gr_seen, tr.q_seen = pose.T_C_Gr, _q6(self.robots[arm])
 
     def reset_filter(self, arm: str) -> None:
         self.tracks[arm] = ArmTrack()
+        self.blind_fix.pop(arm, None)
 
     def log(self, t: float) -> None:
         """A sample of the needle's measured trajectory (centre and tip, camera frame)."""
@@ -648,8 +696,11 @@ class ServoExecutor:
     """
 
     def __init__(self, state: SutureState, waypoints: list[Waypoint], *, label: str, hold_to_run: bool = False,
-                 record_phase: str = "") -> None:
+                 record_phase: str = "", controller: str | None = None) -> None:
         self.S, self.cfg = state, state.cfg
+        self.controller = controller or self.cfg.controller
+        if self.controller not in CONTROLLERS:
+            raise ValueError(f"controller must be one of {CONTROLLERS}, got {self.controller!r}")
         self.waypoints, self.label, self.hold_to_run, self.record_phase = list(waypoints), label, hold_to_run, record_phase
         self.moving = False
         self.fault: SutureFault | None = None
@@ -722,6 +773,7 @@ class ServoExecutor:
         if self.phase != "jaw":
             self._check_holder(ctx)
         wp = self.waypoints[self.i]
+        self.S.recording = wp.record           # on the fixed-centre path (the benchmark's RMSE counts these)
         if self.phase == "command":
             self._command(ctx, wp, first=True)
         if self.phase == "move":
@@ -742,7 +794,7 @@ class ServoExecutor:
         if self.phase == "settle":
             if _motion_t(ctx) - self.t_phase + 1e-12 < self.cfg.settle:
                 return "running", ""
-            if self.cfg.controller == "kinematic":
+            if self.controller == "kinematic":
                 self.phase = "jaw_start"
             else:
                 self._submit(ctx, wp)
@@ -752,7 +804,9 @@ class ServoExecutor:
                 return "running", ""
             meas, t_frame, tips = self.future.result()
             self.future = None
-            if tips is not None:
+            if self.controller == "vision" and self.cfg.blind_tip and self.S.holder is not None:
+                self.S.fix_blind(meas.get(self.S.holder) is not None, tips, self.cfg.tip_gate)
+            if tips is not None and any(g.on_needle is not None for g in wp.goals):
                 self.S.fix_tip(tips, self.cfg.tip_gate)
             self._measured(ctx, wp, meas, t_frame)
             if self.phase == "measure":         # converged: on to the jaws
@@ -788,6 +842,7 @@ class ServoExecutor:
             self.i += 1
             self.phase, self.iter, self.errors, self.grows = "command", 0, [], 0
             if self.i >= len(self.waypoints):
+                self.S.recording = False
                 return "done", f"{self.label}: {len(self.waypoints)} waypoints"
         return "running", ""
 
@@ -806,7 +861,7 @@ class ServoExecutor:
             still = tr.q_seen is not None and float(np.max(np.abs(q_hat - tr.q_seen))) < 1e-4
             fresh = tr.T_C_Gr_seen is not None and tr.t_seen is not None and (
                 ctx.t - tr.t_seen <= self.cfg.bridge or still or self.S.within_blind_budget(g.arm))
-            vision = self.cfg.controller == "vision" and fresh
+            vision = self.controller == "vision" and fresh
             if vision:
                 T_B_C = inv_T(self.S.T_C_B[g.arm])
                 T_des, T_hat = T_B_C @ T @ inv_T(T_E), T_B_C @ self.S.current_T_C_Gr(g.arm) @ inv_T(T_E)
@@ -821,7 +876,7 @@ class ServoExecutor:
                 if scale < 1.0:
                     q = robot.arm.clamp(q_hat + scale * dq)
             else:
-                kin = self.cfg.controller == "kinematic"
+                kin = self.controller == "kinematic"
                 T_B_C = inv_T(self.S.T_C_B_nominal[g.arm] if kin else self.S.T_C_B[g.arm])
                 try:
                     q = (robot.arm if kin else self.S.kin[g.arm]).ik(T_B_C @ T @ inv_T(T_E), q_ref=q_hat)
@@ -848,7 +903,8 @@ class ServoExecutor:
     def _submit(self, ctx: ExecContext, wp: Waypoint) -> None:
         predicted = {a: self.S.estimate_T_C_Gr(a) for a in self.S.arms}
         geometry, holder, t = self.cfg.grasper, self.S.holder, ctx.t
-        want_tip = any(g.on_needle is not None for g in wp.goals)       # a grasp of the needle: its tip too
+        # a grasp of the needle: its tip too; and the needle carried, for the end of the stitch (fix_blind)
+        want_tip = any(g.on_needle is not None or (g.carry and self.cfg.blind_tip) for g in wp.goals)
 
         def job(pctx: PerceiveContext):
             frame = pctx.render()
@@ -866,7 +922,7 @@ class ServoExecutor:
     def _measured(self, ctx: ExecContext, wp: Waypoint, meas: dict, t_frame: float) -> None:
         for a in self.S.arms:
             self.S.update(a, meas.get(a), t_frame)
-            if meas.get(a) is not None and self.cfg.controller == "vision":
+            if meas.get(a) is not None and self.controller == "vision":
                 self.S.add_sample(a, _q6(ctx.robots[a]), meas[a].T_C_Gr)
         # the arms the vision loop needs now: those servoed at this waypoint and the needle's holder (a
         # transit move of the other arm is commanded from its last pose and need not be in view)
@@ -883,15 +939,22 @@ class ServoExecutor:
         servoed = [g for g in wp.goals if g.T is not None and g.servo]
         if not servoed:
             return                                            # stays in "measure": converged
-        err_p, err_r = 0.0, 0.0
+        err_p, err_r, err_c = 0.0, 0.0, 0.0
         for g in servoed:
             T = self._goal_T(g)
-            e = pose_error(T, self.S.current_T_C_Gr(g.arm))
+            T_hat = self.S.current_T_C_Gr(g.arm)
+            e = pose_error(T, T_hat)
             err_p, err_r = max(err_p, float(np.linalg.norm(e[:3]))), max(err_r, float(np.linalg.norm(e[3:])))
-        if err_p <= self.cfg.position_tolerance and err_r <= self.cfg.angle_tolerance:
+            # the needle carried, its holder's markers seen in this frame (a measurement to trust): its centre
+            # too — 2° at the grasper is 0.5 mm at the centre, and the suture is measured from the centre
+            T_Gr_NC = self.S.T_Gr_NC.get(g.arm)
+            if g.carry and T_Gr_NC is not None and meas.get(g.arm) is not None and self.cfg.centre_tolerance:
+                err_c = max(err_c, float(np.linalg.norm((T @ T_Gr_NC)[:3, 3] - (T_hat @ T_Gr_NC)[:3, 3])))
+        score = max(err_p / self.cfg.position_tolerance, err_r / self.cfg.angle_tolerance,
+                    err_c / self.cfg.centre_tolerance if self.cfg.centre_tolerance else 0.0)
+        if score <= 1.0:
             self.S.iterations.append(self.iter)
             return
-        score = max(err_p / self.cfg.position_tolerance, err_r / self.cfg.angle_tolerance)
         if self.errors and score > self.cfg.diverge_factor * self.errors[-1] and score > 3:
             self.grows += 1
         else:
@@ -2320,8 +2383,9 @@ class SuturingGesture:
                     ("handoff", False, "", (ins, ext, "the hand-off", "hand-off")))
         for step, hold, phase, then in sequence:
             label = f"{'hand-off' if step == 'handoff' else step} {k}"
+            ctl = "kinematic" if step in self.config.kinematic_steps else None
             r = yield from self._run(f"{step}-{k}", ServoExecutor(S, wp[step], label=label, hold_to_run=hold,
-                                                                   record_phase=phase))
+                                                                   record_phase=phase, controller=ctl))
             if not r.done:
                 return Outcome("failed", f"step '{step}-{k}' failed: {r.reason}")
             if step == "extract":
@@ -2398,4 +2462,4 @@ __all__ = ["SuturingGesture", "SuturingConfig", "SetupPlan", "ThrowPlan", "Servo
            "JointMoveExecutor", "SutureState", "SutureFault", "Goal", "Waypoint", "PRESETS", "preset_xi", "parse_throws",
            "make_throw_plan", "choose_extract_grasp",
            "ThrowReplanConfig", "THROW_EDIT_FIELDS", "throw_edit_form", "edit_needle_plan", "surface_offset_from_pixel",
-           "throw_plan_moved", "T_Gr_NC_at", "R_FLIP", "T_E_GR_DEFAULT", "CONTROLLERS"]
+           "throw_plan_moved", "T_Gr_NC_at", "R_FLIP", "T_E_GR_DEFAULT", "CONTROLLERS", "THROW_STEPS"]

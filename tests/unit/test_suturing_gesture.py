@@ -393,3 +393,67 @@ def test_a_grasper_on_the_needle_is_not_taken_for_the_hidden_holder():
             assert out["raven_left"] is None
         else:
             assert np.linalg.norm(out["raven_left"].T_C_Gr[:3, 3] - T["raven_left"][:3, 3]) < 1e-3
+
+
+def test_the_tip_seen_moves_the_blind_carried_holder_onto_the_needle():
+    """End of the stitch: the holder's markers unseen, its pose carried by the encoders from the last
+    frame that saw them (here 2 mm off the truth). The needle tip seen in stereo moves the carried
+    pose by its offset: the estimated tip is then the true one. A yellow point beyond the gate is
+    not the tip (nothing changes); a frame that sees the markers again clears the correction."""
+    from core.geometry.se3 import make_T, transform_points
+    from core.tasks.suturing import SutureState, SuturingConfig
+
+    rig = FakeSutureRig(seed=3)
+    cfg = SuturingConfig()
+    S = SutureState(rig, ("raven_left", "raven_right"), cfg)
+    a = "raven_left"
+    r = rig.robots[a]
+    S.T_Gr_NC[a] = rig._T_Gr_NC[a]
+    T_true = r.T_C_Gr_true()
+    off = np.array([0.0015, -0.0012, 0.0006])                       # m: the carry's error (≈ 2 mm)
+    S.tracks[a].T_C_Gr_seen, S.tracks[a].q_seen = make_T(T_true[:3, :3], T_true[:3, 3] + off), r.measured_jp()
+    tip = rig.truth.needle_tip_cam()
+    est_tip = lambda: transform_points(S.current_T_C_Gr(a) @ S.T_Gr_NC[a],  # noqa: E731
+                                       np.array([[cfg.grasper.needle_radius, 0, 0]]))[0]
+    assert np.linalg.norm(est_tip() - tip) == pytest.approx(np.linalg.norm(off), abs=1e-9)
+    far = tip + np.array([0.0, 0.0, 0.008])                          # 8 mm: past the 5 mm gate
+    assert not S.fix_blind(False, far[None], cfg.tip_gate)
+    assert np.linalg.norm(est_tip() - tip) == pytest.approx(np.linalg.norm(off), abs=1e-9)
+    assert S.fix_blind(False, np.vstack([far, tip]), cfg.tip_gate)  # the nearest within the gate
+    assert np.linalg.norm(est_tip() - tip) < 1e-9
+    assert S.within_blind_budget(a)                                 # the budget counts the carry, not the fix
+    S.fix_blind(True, None, cfg.tip_gate)                           # the markers seen again: no correction
+    assert np.linalg.norm(est_tip() - tip) == pytest.approx(np.linalg.norm(off), abs=1e-9)
+
+
+def test_kinematic_steps_name_throw_steps():
+    from core.tasks.suturing import THROW_STEPS, SuturingConfig
+
+    assert SuturingConfig(kinematic_steps=("stitch",)).kinematic_steps == ("stitch",)
+    with pytest.raises(ValueError, match="kinematic_steps must be among"):
+        SuturingConfig(kinematic_steps=("stich",))
+    assert THROW_STEPS == ("enter", "stitch", "regrasp", "extract", "handoff")
+
+
+@pytest.mark.slow
+def test_a_kinematic_stitch_after_the_vision_approach_misses_the_fixed_centre():
+    """The bench's kinematic baseline along the vision run's trajectory: the approach and entry under
+    vision, the stitch by inverse kinematics through the nominal registration (no vision). On the
+    cable-driven fake pair the needle centre stays within 1.5 mm of the planned fixed centre under
+    vision and is more than 15 mm off it through the kinematic stitch."""
+    rig, g, sup = _session(kinematic_steps=("stitch",))
+    surgeon = Surgeon(sup, rig)
+
+    def stop(sv, cur):
+        if cur["id"] == "regrasp-1":
+            sv.sup.emergency_stop("test")
+
+    surgeon.hook = stop
+    surgeon.run()
+    plan = sup.plan
+    c = plan.cam(plan.needle_plan.path.centre)
+    err = {k: [np.linalg.norm(T[:3, 3] - c) for _, sid, T in surgeon.truth if sid == k] for k in ("enter-1", "stitch-1")}
+    assert len(err["stitch-1"]) > 50
+    assert err["enter-1"][-1] < 1.5e-3                              # vision: the entry on the plan
+    assert np.sqrt(np.mean(np.square(err["stitch-1"][len(err["stitch-1"]) // 4:]))) > 0.015
+    sup.close()
