@@ -49,6 +49,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--seed", type=int, default=SEED_START, help=f"first seed (default {SEED_START})")
     parser.add_argument("--max-time", type=float, default=120.0, help="simulated seconds per session at most")
     parser.add_argument("--no-kinematic", action="store_true", help="skip the kinematic-controller baseline runs")
+    parser.add_argument("--no-blind-tip", action="store_true",
+                        help="carry the holder blind at the end of the stitch without the seen tip (fix_blind off): "
+                             "the comparison for that correction")
     add_json_argument(parser)
 
 
@@ -71,7 +74,7 @@ def kinematic_needle_estimate(robot, T_E_Gr: np.ndarray, T_Gr_NC: np.ndarray) ->
 
 
 def run_session(scene: str, preset: str, seed: int, *, controller: str = "vision", max_time: float = 120.0,
-                kinematic_steps: tuple[str, ...] = ()) -> dict:
+                kinematic_steps: tuple[str, ...] = (), blind_tip: bool = True) -> dict:
     """One scripted session; returns its outcome, truth errors and the gesture's measurements.
     ``kinematic_steps``: throw steps run by the kinematic controller (the rest by ``controller``); the
     session is then cut at the end of the first such step (the comparison ends there)."""
@@ -81,7 +84,8 @@ def run_session(scene: str, preset: str, seed: int, *, controller: str = "vision
 
     t0 = time.perf_counter()
     rig = World.from_scene(scene, seed)
-    gesture = SuturingGesture(controller=controller, seed=seed, kinematic_steps=tuple(kinematic_steps))
+    gesture = SuturingGesture(controller=controller, seed=seed, kinematic_steps=tuple(kinematic_steps),
+                              blind_tip=blind_tip)
     cut = kinematic_steps[0] if kinematic_steps else None
     sup = Supervisor(gesture=gesture, rig=rig, config=SupervisorConfig(heartbeat_timeout=None, live_frame_period=None))
     events: list = []
@@ -156,9 +160,11 @@ def run(args) -> int:
     rows = []
     design = trial_design(args.trials, args.seed)
     for scene, preset, seed in progress(design, "sessions"):
-        row = {"vision": run_session(scene, preset, seed, max_time=args.max_time)}
+        blind_tip = not getattr(args, "no_blind_tip", False)
+        row = {"vision": run_session(scene, preset, seed, max_time=args.max_time, blind_tip=blind_tip)}
         if not args.no_kinematic:
-            row["kinematic"] = run_session(scene, preset, seed, max_time=args.max_time, kinematic_steps=("stitch",))
+            row["kinematic"] = run_session(scene, preset, seed, max_time=args.max_time, kinematic_steps=("stitch",),
+                                           blind_tip=blind_tip)
         rows.append(row)
         if args.json:
             with open(Path(args.json).with_suffix(".rows.jsonl"), "a") as fh:
@@ -197,7 +203,8 @@ def run(args) -> int:
     outcomes: dict = {}
     for r in v:
         outcomes[r["message"][:120]] = outcomes.get(r["message"][:120], 0) + 1
-    details = {"trials": len(rows), "seed": args.seed, "rows": rows, "vision_outcomes": outcomes,
+    details = {"trials": len(rows), "seed": args.seed, "blind_tip": not getattr(args, "no_blind_tip", False),
+               "rows": rows, "vision_outcomes": outcomes,
                "paper": {"needle_centre_rmse_mm": 2.07, "needle_centre_rmse_deg": 4.29, "e_in_mm": 0.71,
                          "e_out_mm": 1.09, "beta_in_deg": 3.75, "beta_out_deg": 3.51, "d_h_mm": 0.59, "s_n_mm": 0.48},
                "units": "mm and degrees in this report; SI inside; suture parameter errors are |measured − planned|"}
