@@ -1070,6 +1070,7 @@ def _complete(left_mask, right_mask, left: ThreadTrace, right: ThreadTrace, cfg:
     cov = [trace_coverage(m, t, cfg) for m, t in ((left_mask, left), (right_mask, right))]
     if all(c.complete for c in cov):
         return left, right
+    why_not = ""  # why the guided re-read could not complete the short image, said with the refusal
     if cov[0].complete or cov[1].complete:
         try:
             if cov[0].complete:
@@ -1079,8 +1080,8 @@ def _complete(left_mask, right_mask, left: ThreadTrace, right: ThreadTrace, cfg:
             again = [trace_coverage(m, t, cfg) for m, t in ((left_mask, pair[0]), (right_mask, pair[1]))]
             if all(c.complete for c in again):
                 return pair
-        except ValueError:
-            pass
+        except ValueError as err:
+            why_not = f"; reading it along the other image failed: {err}"
     else:
         fixed = []
         for t, c in ((left, cov[0]), (right, cov[1])):
@@ -1095,7 +1096,7 @@ def _complete(left_mask, right_mask, left: ThreadTrace, right: ThreadTrace, cfg:
             if all(c.complete for c in again):
                 return fixed[0], fixed[1]
     bad = next(i for i, c in enumerate(cov) if not c.complete)
-    raise TraceCoverageError(cov[bad].reason(("left", "right")[bad]), left, right, cov)
+    raise TraceCoverageError(cov[bad].reason(("left", "right")[bad]) + why_not, left, right, cov)
 
 
 def find_right_tips(right_mask: np.ndarray, left_trace: ThreadTrace, *, max_row_px: float = 6.0,
