@@ -71,7 +71,39 @@ def new_page(browser, server, w=1280, h=800):
 
 
 def js(pg, expr: str, timeout: float = 20_000) -> None:
-    pg.wait_for_function(expr, timeout=timeout, polling=50)
+    """Wait until ``expr`` holds on the page; on timeout, fail with what the page shows instead."""
+    from playwright.sync_api import TimeoutError as PlaywrightTimeout
+
+    try:
+        pg.wait_for_function(expr, timeout=timeout, polling=50)
+    except PlaywrightTimeout:
+        seen = pg.evaluate("""() => ({banner: document.querySelector('#banner-title').textContent,
+            detail: document.querySelector('#banner-detail').textContent,
+            tool: document.querySelector('[data-testid=tool-state]').textContent,
+            message: document.querySelector('#message').textContent,
+            halt: S.state && S.state.snapshot && S.state.snapshot.halt, control: S.control})""")
+        raise AssertionError(f"not {expr!r} after {timeout / 1e3:.0f} s; the page shows {seen}") from None
+
+
+def hold_until_moving(pg, key: str = "Space", tries: int = 3) -> None:
+    """Press the hold key and wait until the page shows the tool moving. A hold the page itself
+    let go of because the machine starved it (its main thread silent for 0.8 s: "page-unresponsive",
+    or its heartbeats late) is pressed again, up to ``tries`` times — that figure is ``bench page``'s,
+    not this test's; any other halt, or none, fails with what the page shows."""
+    moving = "document.querySelector('[data-testid=tool-state]').textContent === 'moving'"
+    for k in range(tries):
+        pg.keyboard.down(key)
+        try:
+            js(pg, moving, 30_000)
+            return
+        except AssertionError:
+            halt = pg.evaluate("S.state && S.state.snapshot && S.state.snapshot.halt")
+            source = str((halt or {}).get("source", ""))
+            starved = halt and (halt.get("cause") == "heartbeat_lost" or source.startswith("page-unresponsive"))
+            if not starved or k == tries - 1:
+                raise
+            pg.keyboard.up(key)
+            pg.wait_for_timeout(500)
 
 
 def text(pg, sel: str) -> str:
@@ -165,9 +197,8 @@ def test_control_hand_over_halts_orphans_and_abort(browser, server):
     b.keyboard.down("Space")
     js(b, "document.querySelector('[data-step=approach] .state').textContent !== 'awaiting ack'")
     b.keyboard.up("Space")
-    wait_banner(b, "hold", 120_000)
-    b.keyboard.down("Space")
-    js(b, "document.querySelector('[data-testid=tool-state]').textContent === 'moving'", 10_000)
+    wait_banner(b, "hold space to run", 120_000)
+    hold_until_moving(b)
     b.evaluate("""Object.defineProperty(document, 'hidden', {get: () => true, configurable: true});
                   document.dispatchEvent(new Event('visibilitychange'))""")
     js(a, "S.state.snapshot.halt && S.state.snapshot.halt.source.startsWith('page-hidden') && !S.control.holder")
@@ -182,8 +213,7 @@ def test_control_hand_over_halts_orphans_and_abort(browser, server):
     # A takes over (nobody held control: no question), holds and releases: the halt names its cause
     a.click("#banner-actions [data-act=take]")
     js(a, "S.control.you")
-    a.keyboard.down("Space")
-    js(a, "document.querySelector('[data-testid=tool-state]').textContent === 'moving'", 10_000)
+    hold_until_moving(a)
     a.wait_for_timeout(300)
     a.keyboard.up("Space")
     wait_banner(a, "key released", 5000)

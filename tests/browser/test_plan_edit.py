@@ -117,7 +117,7 @@ def _edit_and_run(pg, server, sid, first, st, errors):
     pg.wait_for_function("document.querySelector('[data-step=approach] .state').textContent !== 'awaiting ack'",
                          timeout=30_000)
     pg.keyboard.up("Space")
-    wait_banner(pg, "hold", 120_000)                               # approach done: retract awaits
+    wait_banner(pg, "hold space to run", 120_000)                               # approach done: retract awaits
     pg.keyboard.press("Escape")
     wait_banner(pg, "emergency", 30_000)
     for _ in range(200):

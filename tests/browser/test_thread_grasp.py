@@ -171,7 +171,7 @@ def test_thread_grasp_click_plan_acknowledge_trials_and_pull_up(console, server)
     pg.evaluate("document.getElementById('viser').style.display = 'none'")
     # acknowledge the approach with the key; the trials run by themselves until the grasp is confirmed
     pg.keyboard.press("Space")
-    wait_banner(pg, "hold", 420_000)                      # the pull-up awaits a fresh press
+    wait_banner(pg, "hold space to run", 420_000)                      # the pull-up awaits a fresh press
     sid = status["session"]["id"]
     for _ in range(100):                                  # the store writes on its own thread
         trials = [e["data"] for e in get_json(f"{server}/api/v1/sessions/{sid}/events?kind=trial")["data"]]
