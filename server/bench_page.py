@@ -296,6 +296,8 @@ def run(args) -> int:
         "control_period_ms_p99": round(float(periods[-1].get("p99_ms", float("nan"))), 2),
         "control_period_ms_mean": round(float(periods[-1].get("mean_ms", float("nan"))), 2),
         "control_period_target_ms": periods[-1].get("target_ms"),
+        "control_tick_cpu_ms_mean": periods[-1].get("tick_cpu_mean_ms"),
+        "control_tick_cpu_ms_p99": periods[-1].get("tick_cpu_p99_ms"),
         "sessions": len(sessions), "load_processes": args.load, "page_errors": len(errors),
     }
     report("page", summary, {"holds": holds, "periods": periods, "diagnostics": diag, "errors": errors[:20],

@@ -297,18 +297,23 @@ class Console:
                 "snapshot": snap, "overlay": overlay, "camera": camera,
                 "period": jsonable(live.period_stats().__dict__)}
 
-    def live_jpeg(self, last_id: int | None) -> tuple[int, bytes] | None:
+    def live_frame(self):
+        """The running (or last) session's latest live frame, or None: cheap, for the frame loop."""
         live = self.live
         if live is None or live.supervisor is None:
             return None
-        frame = live.supervisor.latest_frame()
-        if frame is None or id(frame) == last_id:
-            return None
+        return live.supervisor.latest_frame()
+
+    @staticmethod
+    def encode_jpeg(frame) -> bytes:
+        """``frame``'s left image as JPEG (quality 80), what the pages show."""
         import cv2
 
         ok, buf = cv2.imencode(".jpg", cv2.cvtColor(np.asarray(frame.left), cv2.COLOR_RGB2BGR),
                                [cv2.IMWRITE_JPEG_QUALITY, 80])
-        return (id(frame), buf.tobytes()) if ok else None
+        if not ok:
+            raise RuntimeError("the live image could not be JPEG-encoded")
+        return buf.tobytes()
 
 
 def check_uv(uv: Any) -> tuple[float, float]:

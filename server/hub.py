@@ -45,7 +45,7 @@ Server → client: ``welcome`` (client id, role; then the last camera frame, als
 ended), ``state`` (~10 Hz: session, snapshot, plan overlay,
 control holder, measured control period, audit-log health), ``event`` (every supervisor event but
 traces), ``control``, ``audit``, ``refused``, and binary messages: the live left camera image as
-JPEG (~10 Hz, only when a new frame exists).
+JPEG, each new frame as soon as it is rendered (:meth:`Hub._frame_loop`).
 
 Fairness: every client has its own bounded send queue (:class:`Client`: urgent messages first,
 then only the latest state and the latest frame) drained by its own sender task, so the broadcast
@@ -96,11 +96,14 @@ SEND_QUEUE = 256
 #: stopped reading (a busy browser tab that merely reads slowly loses states and frames instead)
 MAX_STALL_S = 10.0
 #: with more live clients than this, the pages that do not hold control get every
-#: CROWD_STATE_EVERY-th state and every CROWD_FRAME_EVERY-th camera frame (5 Hz and 2 Hz at the
-#: 10 Hz broadcast): on a small CPU a crowd of watchers must not starve the controller's stream
+#: CROWD_STATE_EVERY-th state (5 Hz at the 10 Hz broadcast) and every CROWD_FRAME_EVERY-th camera
+#: frame: on a small CPU a crowd of watchers must not starve the controller's stream
 CROWD = 8
 CROWD_STATE_EVERY = 2
 CROWD_FRAME_EVERY = 5
+#: how often the frame loop looks for a new camera frame (s): a frame goes out when it is rendered,
+#: not at the next state tick (at the 10 Hz tick a 15 frame/s render reached the pages at ≤ 10/s)
+FRAME_POLL_S = 0.02
 #: the broadcast offers an event, a state or a frame to this many pages, then lets the event loop
 #: poll its sockets before the next ones: 100 pages woken at once were a 15–45 ms burst of sends
 #: that the controller's release and heartbeats waited behind
@@ -241,9 +244,11 @@ class Hub:
         self._loop: asyncio.AbstractEventLoop | None = None
         self._queue: asyncio.Queue | None = None
         self._task: asyncio.Task | None = None
+        self._frame_task: asyncio.Task | None = None
+        self._frames_sent = 0
         self._stopping = False
         self._tick = 0
-        self._last_frame_id: int | None = None
+        self._last_frame: Any = None          # the live frame sent last (the supervisor's object)
         self._last_heartbeat: float | None = None
         self._interlocked_sup: Any = None
         #: gaps (s) between the controller's heartbeats as they reached the server
@@ -261,15 +266,18 @@ class Hub:
         self._stopping = False
         self._queue = asyncio.Queue()
         self._task = asyncio.create_task(self._broadcast_loop())
+        self._frame_task = asyncio.create_task(self._frame_loop())
 
     async def stop(self) -> None:
         # Python 3.11's asyncio.wait_for can swallow a cancellation that arrives as its queue get
         # completes (gh-86296): the loop would run on and shutdown would wait for ever. So the loop
         # also checks a flag, and shutdown waits for it a bounded time.
         self._stopping = True
-        if self._task:
-            self._task.cancel()
-            await asyncio.wait({self._task}, timeout=5.0)
+        tasks = {t for t in (self._task, self._frame_task) if t is not None}
+        for t in tasks:
+            t.cancel()
+        if tasks:
+            await asyncio.wait(tasks, timeout=5.0)
         for c in list(self.clients.values()):
             c.kicked.set()
 
@@ -398,18 +406,36 @@ class Hub:
                 await self._offer_sliced([(c, mine if c.id == self.controller else theirs)
                                           for c in self._by_priority() if c.id == self.controller
                                           or not crowd or self._tick % CROWD_STATE_EVERY == 0], "state")
-                # JPEG-encoded once per new frame, on a worker thread (cv2 releases the GIL)
-                jpeg = await asyncio.to_thread(self.console.live_jpeg, self._last_frame_id)
-                if jpeg is not None:
-                    self._last_frame_id, data = jpeg
-                    self._last_jpeg = data
-                    await self._offer_sliced([(c, data) for c in self._by_priority() if not crowd
-                                              or c.id == self.controller or self._tick % CROWD_FRAME_EVERY == 0], "frame")
             except asyncio.CancelledError:
                 raise
             except Exception:
                 log.exception("broadcast loop")
                 await asyncio.sleep(period)
+
+    async def _frame_loop(self) -> None:
+        """Each new camera frame to the pages as soon as the supervisor has rendered it: looked for
+        every :data:`FRAME_POLL_S` (a comparison on the loop), JPEG-encoded once, on a worker
+        thread (cv2 releases the GIL)."""
+        while not self._stopping:
+            try:
+                await asyncio.sleep(FRAME_POLL_S)
+                if not self.clients:
+                    continue
+                frame = self.console.live_frame()
+                if frame is None or frame is self._last_frame:   # (the object, not its id: ids are reused)
+                    continue
+                data = await asyncio.to_thread(self.console.encode_jpeg, frame)
+                self._last_frame, self._last_jpeg = frame, data
+                self._frames_sent += 1
+                crowd = len(self.clients) > CROWD
+                await self._offer_sliced([(c, data) for c in self._by_priority() if not crowd
+                                          or c.id == self.controller or self._frames_sent % CROWD_FRAME_EVERY == 0],
+                                         "frame")
+            except asyncio.CancelledError:
+                raise
+            except Exception:
+                log.exception("frame loop")
+                await asyncio.sleep(1.0)
 
     async def _offer_sliced(self, items: list[tuple[Client, str | bytes]], kind: str) -> None:
         """Offer each page its item, :data:`SEND_SLICE` pages per event-loop turn (the holder, first

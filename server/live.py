@@ -54,6 +54,10 @@ class PeriodStats:
     max_ms: float
     ticks: int
     overruns: int
+    #: the control thread's own CPU time per tick (ms, mean and p99): what a tick costs; the rest
+    #: of a longer period is waiting (for a core, or for the GIL)
+    tick_cpu_mean_ms: float = float("nan")
+    tick_cpu_p99_ms: float = float("nan")
 
 
 def snapshot_dict(snap: Any) -> dict:
@@ -100,6 +104,7 @@ class LiveSession:
         self._periods: collections.deque[float] = collections.deque(maxlen=4000)
         self._ticks = 0
         self._overruns = 0
+        self._tick_cpu: collections.deque[float] = collections.deque(maxlen=4000)
         self.nice: int | None = None  # the control thread's nice value
         self._lock = threading.Lock()
         self.supervisor: Any = None
@@ -153,7 +158,10 @@ class LiveSession:
                     with self._lock:
                         self._periods.append(now - last)
                 last = now
+                c0 = time.thread_time()
                 sup.tick()
+                with self._lock:
+                    self._tick_cpu.append(time.thread_time() - c0)
                 self._ticks += 1
                 if self._ticks % check_every == 0 and getattr(sup.snapshot(), "finished", False):
                     self._finish(outcome=None)
@@ -251,12 +259,15 @@ class LiveSession:
     def period_stats(self) -> PeriodStats:
         with self._lock:
             p = np.array(self._periods, dtype=float) * 1e3
+            c = np.array(self._tick_cpu, dtype=float) * 1e3
         target = float(getattr(self.supervisor, "control_period", float("nan"))) * 1e3
         if p.size == 0:
             return PeriodStats(target_ms=target, mean_ms=float("nan"), p99_ms=float("nan"),
                                max_ms=float("nan"), ticks=self._ticks, overruns=self._overruns)
         return PeriodStats(target_ms=target, mean_ms=float(p.mean()), p99_ms=float(np.percentile(p, 99)),
-                           max_ms=float(p.max()), ticks=self._ticks, overruns=self._overruns)
+                           max_ms=float(p.max()), ticks=self._ticks, overruns=self._overruns,
+                           tick_cpu_mean_ms=float(c.mean()) if c.size else float("nan"),
+                           tick_cpu_p99_ms=float(np.percentile(c, 99)) if c.size else float("nan"))
 
     @property
     def running(self) -> bool:

@@ -57,6 +57,24 @@ def R_from_quat_wxyz(q_wxyz) -> np.ndarray:
     return Rotation.from_quat(quat_wxyz_to_xyzw(q_wxyz)).as_matrix()
 
 
+def T_from_pq_xyzw(p, q_xyzw) -> np.ndarray:
+    """4×4 transform(s) from position(s) (m) and unit quaternion(s) ``xyzw`` as pybullet gives
+    them: (3,), (4,) → 4×4, or N×3, N×4 → N×4×4 — one vectorised formula, for the per-tick poses
+    of every link (scipy's ``Rotation`` per link cost ~40 µs each, 1.7 ms a rig snapshot)."""
+    P, Q = np.asarray(p, dtype=float), np.asarray(q_xyzw, dtype=float)
+    single = Q.ndim == 1
+    P, Q = P.reshape(-1, 3), Q.reshape(-1, 4)
+    Q = Q / np.linalg.norm(Q, axis=1, keepdims=True)
+    x, y, z, w = Q.T
+    T = np.zeros((len(Q), 4, 4))
+    T[:, 0, 0], T[:, 0, 1], T[:, 0, 2] = 1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)
+    T[:, 1, 0], T[:, 1, 1], T[:, 1, 2] = 2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)
+    T[:, 2, 0], T[:, 2, 1], T[:, 2, 2] = 2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)
+    T[:, :3, 3] = P
+    T[:, 3, 3] = 1.0
+    return T[0] if single else T
+
+
 def rotation_angle(R_a: np.ndarray, R_b: np.ndarray) -> float:
     """Geodesic angle between two rotations (rad), in [0, π]."""
     c = (np.trace(np.asarray(R_a).T @ np.asarray(R_b)) - 1.0) / 2.0

@@ -34,7 +34,7 @@ import numpy as np
 import pybullet as pb
 from scipy.spatial.transform import Rotation
 
-from core.geometry.se3 import inv_T, make_T
+from core.geometry.se3 import T_from_pq_xyzw, inv_T, make_T
 from core.robots.base import FAULT_KINDS, CartesianCommand, JointCommand, JointState, OperatingState, RobotFault
 from core.robots.dh import PRISMATIC, mdh_transform
 from core.robots.ecm import ECMKinematics
@@ -488,11 +488,9 @@ class SimArm:
 
     def link_frames_world(self) -> list[np.ndarray]:
         """World poses of every pybullet link frame (DH frames 1…n, then extra links)."""
-        out = []
-        for j in range(pb.getNumJoints(self.uid, physicsClientId=self._c)):
-            ls = pb.getLinkState(self.uid, j, computeForwardKinematics=True, physicsClientId=self._c)
-            out.append(make_T(Rotation.from_quat(ls[5]).as_matrix(), ls[4]))
-        return out
+        n = pb.getNumJoints(self.uid, physicsClientId=self._c)
+        states = pb.getLinkStates(self.uid, list(range(n)), computeForwardKinematics=True, physicsClientId=self._c)
+        return list(T_from_pq_xyzw([ls[4] for ls in states], [ls[5] for ls in states]))
 
 
 class SimJaw:

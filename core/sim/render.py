@@ -55,6 +55,8 @@ from core.sim.scenes import SceneSpec
 
 _GL_FROM_CV = np.diag([1.0, -1.0, -1.0, 1.0])
 _HIDDEN = np.array([[1.0, 0, 0, 0], [0, 1.0, 0, 0], [0, 0, 1.0, -10.0], [0, 0, 0, 1.0]])   # far below the scene
+#: the display noise field is this many pixels larger than the image each way (random windows)
+DISPLAY_NOISE_PAD = 64
 
 
 def camera_model(spec: SceneSpec) -> StereoCameraModel:
@@ -125,6 +127,7 @@ class StereoRenderer:
         self._uids: dict[str, int] = {}
         self._label_of_uid: dict[int, int] = {}
         self._exposure: np.ndarray | None = None
+        self._display_noise: np.ndarray | None = None
         self._lut: np.ndarray | None = None
         self._tmp = tempfile.mkdtemp(prefix="assent-render-")
         self._finalizer = weakref.finalize(self, StereoRenderer._cleanup, [None], self._tmp)
@@ -153,6 +156,7 @@ class StereoRenderer:
         self.perceived_camera = perceived_camera_model(spec)
         self._visuals = list(visuals) if visuals is not None else all_visuals(spec)
         self._exposure = None
+        self._display_noise = None
         self._lut = None
         self._client = None
         self._uids.clear()
@@ -229,7 +233,7 @@ class StereoRenderer:
         one = lambda: self._render_one(T_wc, with_depth=False)[0]  # noqa: E731
         left = one() if self._rendered else _silenced(one)  # the EGL plugin prints its GL vendor on first use
         self._rendered = True
-        left = self._expose(left, state.t, 0)
+        left = self._expose(left, state.t, 0, display=True)
         return StereoFrame(left=left, right=None, camera=self.perceived_camera, T_world_cam=T_wc.copy(),
                            t=float(state.t))
 
@@ -316,7 +320,11 @@ class StereoRenderer:
         depth = np.where(segm > 0, depth, np.inf)
         return rgb, depth, segm, seg_uid
 
-    def _expose(self, rgb: np.ndarray, t: float, eye: int) -> np.ndarray:
+    def _expose(self, rgb: np.ndarray, t: float, eye: int, display: bool = False) -> np.ndarray:
+        """The endoscope's exposure: vignette, tint and gain, blur, then sensor noise — fresh for
+        every image perception may see; for a ``display`` image (the live view while a step moves,
+        which nothing perceives) a window at a random offset of a fixed field of the same noise,
+        a tenth of the cost (the noise was 14 of the live frame's 67 ms)."""
         if self._exposure is None:
             L = self.spec.lighting
             h, w = rgb.shape[:2]
@@ -330,7 +338,16 @@ class StereoRenderer:
         out *= self._exposure
         if L.blur > 0:
             out = cv2.GaussianBlur(out, (0, 0), L.blur)
-        out += noise_rng.standard_normal(rgb.shape, dtype=np.float32) * np.float32(L.noise)
+        if display:
+            h, w = rgb.shape[:2]
+            if self._display_noise is None:
+                field = np.random.default_rng([self.spec.seed & 0x7FFFFFFF, 0x11FE])
+                self._display_noise = field.standard_normal((h + DISPLAY_NOISE_PAD, w + DISPLAY_NOISE_PAD, 3),
+                                                            dtype=np.float32) * np.float32(L.noise)
+            dy, dx = noise_rng.integers(0, DISPLAY_NOISE_PAD + 1, size=2)
+            out += self._display_noise[dy:dy + h, dx:dx + w]
+        else:
+            out += noise_rng.standard_normal(rgb.shape, dtype=np.float32) * np.float32(L.noise)
         np.rint(out, out=out)
         np.clip(out, 0, 255, out=out)
         return out.astype(np.uint8)

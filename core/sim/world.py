@@ -69,7 +69,7 @@ import pybullet as pb
 from scipy.spatial.transform import Rotation
 
 from core.geometry.camera import StereoCameraModel, StereoFrame
-from core.geometry.se3 import inv_T, make_T, transform_points
+from core.geometry.se3 import T_from_pq_xyzw, inv_T, make_T, transform_points
 from core.robots.ecm import T_tip_cam_left
 from core.sim.arms import SimECM, SimPSM
 from core.sim.bodies import PSM_BODIES, BodyVisual, T_world_flap, WorldState, all_visuals, ecm_placement, flap_segments
@@ -136,7 +136,7 @@ def _thread_trial_spec(spec: SceneSpec, seed: int, rng: np.random.Generator) -> 
 
 
 def _T_from_pq(p, q) -> np.ndarray:
-    return make_T(Rotation.from_quat(q).as_matrix(), p)
+    return T_from_pq_xyzw(p, q)
 
 
 #: soft-tissue contact: a compliant contact (N/m, N·s/m) instead of Bullet's rigid contact with
@@ -484,9 +484,10 @@ class World(SimRig):
         c = self._c
         p, q = pb.getBasePositionAndOrientation(self.flap_uid, physicsClientId=c)
         out = {"flap/seg0": _T_from_pq(p, q) @ make_T(p=-self._flap_com0)}
-        for j in range(len(self.flap_segments) - 1):
-            ls = pb.getLinkState(self.flap_uid, j, computeForwardKinematics=True, physicsClientId=c)
-            out[f"flap/seg{j + 1}"] = _T_from_pq(ls[4], ls[5])
+        n = len(self.flap_segments) - 1
+        states = pb.getLinkStates(self.flap_uid, list(range(n)), computeForwardKinematics=True, physicsClientId=c)
+        for j, T in enumerate(T_from_pq_xyzw([ls[4] for ls in states], [ls[5] for ls in states])):
+            out[f"flap/seg{j + 1}"] = T
         return out
 
     def snapshot(self) -> WorldState:

@@ -19,6 +19,12 @@ import sys
 import threading
 from multiprocessing.connection import Connection
 
+#: Mesa llvmpipe's rasteriser threads in the render process (``LP_NUM_THREADS``, unless the
+#: environment sets it): one. Two took the same wall time for a 640×480 image at rest but 45 % more
+#: CPU (77 against 54 ms a live frame), which a loaded 2-core machine takes from the control loop and
+#: the surgeon's page.
+RASTER_THREADS = "1"
+
 
 def _payload(state) -> dict:
     """A ``WorldState`` as picklable keyword arguments of ``WorldState.make``."""
@@ -65,7 +71,8 @@ class RenderProcess:
         self._lock = threading.Lock()
         mine, theirs = socket.socketpair()
         self._proc = subprocess.Popen([sys.executable, "-m", "core.tasks.render_process", str(theirs.fileno())],
-                                      pass_fds=[theirs.fileno()], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL)
+                                      pass_fds=[theirs.fileno()], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                                      env={"LP_NUM_THREADS": RASTER_THREADS, **os.environ})
         theirs.close()
         self._conn = Connection(mine.detach())
         self._conn.send((spec, visuals, backend))

@@ -113,7 +113,8 @@ class SupervisorConfig:
         (``None``: heartbeats are not required — only for scripted use without a console).
     trace_period: period of ``trace`` events (tool pose, every robot's ``setpoint_jp``) while a step
         executes (20 Hz).
-    live_frame_period: period of live renders for :meth:`latest_frame` (``None``: only the
+    live_frame_period: period of live renders for :meth:`latest_frame` (15 Hz: the pages must get ≥ 10
+        frames/s while the tool moves, issue 15; ``None``: only the
         frames the gesture's perception jobs render — tests).
     state_period: period of the rig snapshots returned by :meth:`world_state`.
     render_process: render in a child process (:mod:`core.tasks.render_process`) — pybullet holds
@@ -132,7 +133,7 @@ class SupervisorConfig:
 
     heartbeat_timeout: float | None = 0.5
     trace_period: float = 0.05
-    live_frame_period: float | None = 0.1
+    live_frame_period: float | None = 1 / 15
     state_period: float = 1.0 / 30.0
     render_process: bool | None = None
     recheck_period: float | None = 1.0

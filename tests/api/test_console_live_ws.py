@@ -109,3 +109,39 @@ def test_malformed_ws_message_refused(client):
         assert "malformed" in recv_until(a, lambda m: m["type"] == "refused")["reason"]
         a.send_text(json.dumps({"type": "fly"}))
         assert "unknown message type" in recv_until(a, lambda m: m["type"] == "refused")["reason"]
+
+
+def test_camera_frames_go_out_as_they_are_rendered_not_at_the_state_ticks(tmp_path):
+    """A frame reaches the pages when the supervisor has rendered it (the hub's frame loop), not
+    at the next state tick: with states every 4 s, frames still arrive at the render rate, each
+    a JPEG of the live left image, none sent twice."""
+    import cv2
+    import numpy as np
+    from fastapi.testclient import TestClient
+
+    from server.app import create_app
+    from tests.api.conftest import OPERATOR, fake_settings
+
+    app = create_app(fake_settings(tmp_path))
+    app.state.console.hub.rate_hz = 0.25
+    with TestClient(app, headers=OPERATOR) as client:
+        client.post("/api/v1/sessions", json=BODY).raise_for_status()
+        sup = client.app.state.console.live.supervisor
+        wait_for(lambda: sup.latest_frame() is not None)
+        renders = lambda: sum(r.renders for r in sup.rig.renderers)  # noqa: E731
+        with client.websocket_connect("/api/v1/live") as ws:
+            r0, frames, states, end = renders(), [], 0, time.monotonic() + 2.0
+            while time.monotonic() < end:
+                m = ws.receive()
+                if m.get("bytes") is not None:
+                    frames.append(m["bytes"])
+                elif json.loads(m["text"])["type"] == "state":
+                    states += 1
+            r1 = renders()
+        assert states <= 2, states
+        assert len(frames) >= 5, f"{len(frames)} frames in 2 s with a state every 4 s"
+        shape = sup.latest_frame().left.shape
+        for data in frames:
+            img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+            assert img is not None and img.shape == shape
+        assert len(frames) <= r1 - r0 + 1, (len(frames), r1 - r0)    # the welcome's frame, then only new ones

@@ -226,7 +226,12 @@ def test_snapshot_rendered_on_another_thread_equals_render_in_thread():
         th.join()
         there = out["frame"]
         assert np.array_equal(here.left, there.left) and np.array_equal(here.segmentation, there.segmentation)
-        assert np.array_equal(out["left"].left, out["again"].left) and out["left"].right is None
+        # the live view's left image is the same picture under the display noise (a window of a fixed
+        # field, not a fresh draw): the two differ by two independent noises of σ each, nothing else
+        diff = out["left"].left.astype(float) - out["again"].left.astype(float)
+        sigma = w.spec.lighting.noise
+        assert abs(diff.mean()) < 0.1 and 0.8 * np.sqrt(2) * sigma < diff.std() < 1.2 * np.sqrt(2) * sigma, diff.std()
+        assert out["left"].right is None
         assert np.array_equal(out["left"].T_world_cam, here.T_world_cam)
         assert here.mask("tool").any()
         with pytest.raises(RuntimeError):
