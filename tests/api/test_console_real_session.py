@@ -67,9 +67,12 @@ def test_real_session_through_the_api(real):
         ws.send_text(json.dumps({"type": "heartbeat"}))
         ws.send_text(json.dumps({"type": "pedal", "pressed": True, "source": "pedal", "session_id": sid}))
         start = tool(c)
-        for _ in range(20):  # hold for ~2 s with heartbeats
+        # held (with heartbeats) until the tool has moved 2 mm — a fixed 2 s, on a loaded machine
+        # where this loop ran slower, let the 30 mm retraction reach its end and the session finish
+        end = time.monotonic() + 10.0
+        while np.linalg.norm(tool(c) - start) < 2e-3 and time.monotonic() < end:
             ws.send_text(json.dumps({"type": "heartbeat"}))
-            time.sleep(0.1)
+            time.sleep(0.05)
         assert steps(c)["retract"]["state"] == "executing"
         held = tool(c)
         assert np.linalg.norm(held - start) > 5e-4, "the tool did not move while the pedal was held"

@@ -123,3 +123,39 @@ def wait_banner(pg, word: str, timeout: float) -> None:
         raise AssertionError(f"no {word!r} in the banner after {timeout / 1e3:.0f} s: "
                              f"{pg.inner_text('#banner-title')!r} — {pg.inner_text('#banner-detail')!r}; "
                              f"steps: {pg.inner_text('#steps')!r}") from None
+
+
+def js(pg, expr: str, timeout: float = 20_000) -> None:
+    """Wait until ``expr`` holds on the page; on timeout, fail with what the page shows instead."""
+    from playwright.sync_api import TimeoutError as PlaywrightTimeout
+
+    try:
+        pg.wait_for_function(expr, timeout=timeout, polling=50)
+    except PlaywrightTimeout:
+        seen = pg.evaluate("""() => ({banner: document.querySelector('#banner-title').textContent,
+            detail: document.querySelector('#banner-detail').textContent,
+            tool: document.querySelector('[data-testid=tool-state]').textContent,
+            message: document.querySelector('#message').textContent,
+            halt: S.state && S.state.snapshot && S.state.snapshot.halt, control: S.control})""")
+        raise AssertionError(f"not {expr!r} after {timeout / 1e3:.0f} s; the page shows {seen}") from None
+
+
+def hold_until_moving(pg, key: str = "Space", tries: int = 3) -> None:
+    """Press the hold key and wait until the page shows the tool moving. A hold the page itself
+    let go of because the machine starved it (its main thread silent for 0.8 s: "page-unresponsive",
+    or its heartbeats late) is pressed again, up to ``tries`` times — that figure is ``bench page``'s,
+    not this test's; any other halt, or none, fails with what the page shows."""
+    moving = "document.querySelector('[data-testid=tool-state]').textContent === 'moving'"
+    for k in range(tries):
+        pg.keyboard.down(key)
+        try:
+            js(pg, moving, 30_000)
+            return
+        except AssertionError:
+            halt = pg.evaluate("S.state && S.state.snapshot && S.state.snapshot.halt")
+            source = str((halt or {}).get("source", ""))
+            starved = halt and (halt.get("cause") == "heartbeat_lost" or source.startswith("page-unresponsive"))
+            if not starved or k == tries - 1:
+                raise
+            pg.keyboard.up(key)
+            pg.wait_for_timeout(500)

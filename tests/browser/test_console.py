@@ -14,7 +14,17 @@ import time
 
 import pytest
 
-from tests.browser.conftest import REPO, TOKEN, close_viser_notice, console_server, get_json, open_browser, sign_in
+from tests.browser.conftest import (
+    REPO,
+    TOKEN,
+    close_viser_notice,
+    console_server,
+    get_json,
+    hold_until_moving,
+    open_browser,
+    sign_in,
+    wait_banner,
+)
 
 pytestmark = pytest.mark.browser
 
@@ -84,8 +94,7 @@ def test_console_retraction_by_keys(page, server, tmp_path):
     pg.keyboard.down("Space")
     pg.wait_for_function("document.querySelector('[data-step=approach] .state').textContent !== 'awaiting ack'")
     pg.keyboard.up("Space")
-    pg.wait_for_function("document.querySelector('#banner-title').textContent.toLowerCase().includes('hold')",
-                         timeout=120_000)  # approach done: retract awaits a fresh press
+    wait_banner(pg, "hold space to run", 120_000)  # approach done: retract awaits a fresh press
     pg.wait_for_timeout(800)  # let a live frame with the tool above the flap arrive
     close_viser_notice(pg)
     shot = SCREENSHOT or tmp_path / "console.png"
@@ -97,8 +106,7 @@ def test_console_retraction_by_keys(page, server, tmp_path):
     pg.mouse.click(box["x"] + box["width"] * 0.3, box["y"] + box["height"] * 0.5)
     assert pg.evaluate("document.activeElement.id") == "viser"  # focus is inside the 3D view
     before = tool_pos(pg)
-    pg.keyboard.down("Space")
-    pg.wait_for_function("document.querySelector('[data-testid=tool-state]').textContent === 'moving'", timeout=5000)
+    hold_until_moving(pg)
     pg.wait_for_timeout(1500)
     moved = tool_pos(pg)
     assert moved != before, "the tool did not move while the key was held"

@@ -19,7 +19,17 @@ import urllib.request
 
 import pytest
 
-from tests.browser.conftest import TOKEN, close_viser_notice, console_server, get_json, open_browser, sign_in, wait_banner
+from tests.browser.conftest import (
+    TOKEN,
+    close_viser_notice,
+    console_server,
+    get_json,
+    hold_until_moving,
+    js,
+    open_browser,
+    sign_in,
+    wait_banner,
+)
 
 pytestmark = pytest.mark.browser
 SCENE, SEED = "flap-left", 7
@@ -68,42 +78,6 @@ def new_page(browser, server, w=1280, h=800):
     sign_in(pg, server)
     pg.wait_for_function("S.conn && S.clientId", timeout=30_000)
     return pg
-
-
-def js(pg, expr: str, timeout: float = 20_000) -> None:
-    """Wait until ``expr`` holds on the page; on timeout, fail with what the page shows instead."""
-    from playwright.sync_api import TimeoutError as PlaywrightTimeout
-
-    try:
-        pg.wait_for_function(expr, timeout=timeout, polling=50)
-    except PlaywrightTimeout:
-        seen = pg.evaluate("""() => ({banner: document.querySelector('#banner-title').textContent,
-            detail: document.querySelector('#banner-detail').textContent,
-            tool: document.querySelector('[data-testid=tool-state]').textContent,
-            message: document.querySelector('#message').textContent,
-            halt: S.state && S.state.snapshot && S.state.snapshot.halt, control: S.control})""")
-        raise AssertionError(f"not {expr!r} after {timeout / 1e3:.0f} s; the page shows {seen}") from None
-
-
-def hold_until_moving(pg, key: str = "Space", tries: int = 3) -> None:
-    """Press the hold key and wait until the page shows the tool moving. A hold the page itself
-    let go of because the machine starved it (its main thread silent for 0.8 s: "page-unresponsive",
-    or its heartbeats late) is pressed again, up to ``tries`` times — that figure is ``bench page``'s,
-    not this test's; any other halt, or none, fails with what the page shows."""
-    moving = "document.querySelector('[data-testid=tool-state]').textContent === 'moving'"
-    for k in range(tries):
-        pg.keyboard.down(key)
-        try:
-            js(pg, moving, 30_000)
-            return
-        except AssertionError:
-            halt = pg.evaluate("S.state && S.state.snapshot && S.state.snapshot.halt")
-            source = str((halt or {}).get("source", ""))
-            starved = halt and (halt.get("cause") == "heartbeat_lost" or source.startswith("page-unresponsive"))
-            if not starved or k == tries - 1:
-                raise
-            pg.keyboard.up(key)
-            pg.wait_for_timeout(500)
 
 
 def text(pg, sel: str) -> str:
