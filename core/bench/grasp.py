@@ -20,9 +20,11 @@ perception in real time would take on this machine); ``e3_mm_mean`` and ``e3_mm_
 ``trials_per_grasp_mean``; ``simi_grasped_mean`` (E4; see the note in the details); and
 ``detect_plan_ms_median`` (segment both images, trace, reconstruct, grasp pose, trials: wall ms).
 
-``--max-wall S`` starts no session after S wall seconds (``trials`` then says how many ran, beside
-``trials_requested``); each session's row is appended to ``OUT.rows.jsonl`` as it ends, so a run
-stopped early keeps them; ``--resume ROWS`` continues from such a file (its seeds are not rerun).
+``--seeds A,B,…`` runs those scene seeds instead of ``--seed``…``--seed + --trials − 1`` (to rerun
+chosen sessions, e.g. the failures of a full run). ``--max-wall S`` starts no session after S wall
+seconds (``trials`` then says how many ran, beside ``trials_requested``); each session's row is
+appended to ``OUT.rows.jsonl`` as it ends, so a run stopped early keeps them; ``--resume ROWS``
+continues from such a file (its seeds are not rerun).
 """
 
 from __future__ import annotations
@@ -42,6 +44,8 @@ SEED_START = 5_000_000
 def add_arguments(parser) -> None:
     parser.add_argument("--trials", type=int, default=50, help="sessions (scenes), default 50")
     parser.add_argument("--seed", type=int, default=SEED_START, help=f"first scene seed (default {SEED_START})")
+    parser.add_argument("--seeds", default=None, metavar="A,B,…",
+                        help="comma-separated scene seeds to run instead of --seed … --seed + --trials − 1")
     parser.add_argument("--click-px", type=float, default=10.0, help="the click lands within this of the tip (px)")
     parser.add_argument("--clicks", type=int, default=3, help="clicks the surgeon makes before giving up")
     parser.add_argument("--model", default=None, help="thread U-Net weights (default: the gesture's)")
@@ -52,6 +56,19 @@ def add_arguments(parser) -> None:
     parser.add_argument("--resume", metavar="ROWS", default=None,
                         help="an earlier run's OUT.rows.jsonl (same settings): its sessions count, their seeds are not rerun")
     add_json_argument(parser)
+
+
+def parse_seeds(text: str) -> list[int]:
+    """``"5000032,5000043"`` → [5000032, 5000043]; ValueError naming what is not a seed."""
+    out = []
+    for part in str(text).split(","):
+        part = part.strip().replace("_", "")
+        if not part.isdigit():
+            raise ValueError(f"--seeds: {part!r} is not a non-negative integer seed (give e.g. 5000032,5000043)")
+        out.append(int(part))
+    if len(set(out)) != len(out):
+        raise ValueError(f"--seeds: a seed is repeated in {text!r}")
+    return out
 
 
 def click_offset(seed: int, radius_px: float) -> np.ndarray:
@@ -135,14 +152,15 @@ def run(args) -> int:
     if rows_path is not None:
         rows_path.parent.mkdir(parents=True, exist_ok=True)
         rows_path.write_text("".join(json.dumps(r, default=float) + "\n" for r in rows))
+    seeds = parse_seeds(args.seeds) if args.seeds else [args.seed + i for i in range(args.trials)]
     t0 = time.perf_counter()
     try:
-        for i in progress(range(args.trials), desc="grasp bench"):
-            if args.seed + i in done:
+        for seed in progress(seeds, desc="grasp bench"):
+            if seed in done:
                 continue
             if args.max_wall is not None and time.perf_counter() - t0 > args.max_wall:
                 break
-            rows.append(run_trial(gesture, args.seed + i, click_px=args.click_px, clicks=args.clicks,
+            rows.append(run_trial(gesture, seed, click_px=args.click_px, clicks=args.clicks,
                                   max_time=args.max_time))
             if rows_path is not None:                      # a stopped run keeps the sessions it ran
                 with rows_path.open("a") as f:
@@ -157,7 +175,7 @@ def run(args) -> int:
     times = [r["grasp_time_s"] for r in confirmed]
     summary = {
         "trials": len(rows),
-        "trials_requested": args.trials,
+        "trials_requested": len(seeds),
         "success_count": len(ok),
         "confirmed_count": len(confirmed),
         "false_grasp_count": sum(1 for r in confirmed if not r["held_at_confirmation"]),

@@ -32,6 +32,19 @@ axis; a lateral motion is across the tool, so Assent moves 30 mm along −r_e,1 
 (eq. 20) compares the left image between the tip and the grasp point before and after
 TRANSVERSE: SIMI > 0.8 means the thread did not move, i.e. it was not grasped.
 
+Alg. 2 extended (``GraspConfig.depth_axis``, ``docs/thread_grasp.md``): the depth increments step
+along a unit axis a instead of r_e,2 — "tool" (r_e,2, the paper), "optical" (the camera's optical
+axis ʳR_c·[0, 0, 1]) or "ray" (the viewing ray through X_g, ʳR_c·ᶜX_g/‖ᶜX_g‖), the last two
+through the estimated ʳT_c and signed into the tissue (a·r_e,2 > 0):
+
+    P_pre = P_e − l_res·a,   P_{n,i} = P_e − (l_res − 5 mm·n_inc)·a + l_i·r_e,1
+
+and each trial descends along a from its entry point P_pre + l_i·r_e,1 (``GraspTrial.T_entry``),
+so a descent the tissue stops ends displaced along a, not across the jaws. The calibration error
+lies along the camera's depth direction while eY (the surface normal) is tilted from it; the part
+of the error across the jaws, which the ±2 mm offsets must absorb, shrinks when the sweep follows
+that direction. With "tool" the poses are the paper's. The number of trials is unchanged.
+
 Deployment (eq. 21): the exit frame at the thread's far end X_end, ᵉY along the thread's
 tangent there, ᵉZ along the surface normal (here out of the tissue, towards the camera),
 ᵉX = ᵉY × ᵉZ; targets ᵉX_{p_i} = [(−1)^i r_ex cos ρ, 0, r_ex sin ρ], i ∈ {1, 2}, ρ = 75°, r_ex the
@@ -51,6 +64,7 @@ from core.geometry.se3 import make_T
 
 JAW_CLOSING, PULL_UP, TRANSVERSE, RETURN = "jaw_closing", "pull_up", "transverse", "return"
 ACTIONS = (JAW_CLOSING, PULL_UP, TRANSVERSE, RETURN)
+DEPTH_AXES = ("tool", "optical", "ray")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -67,6 +81,7 @@ class GraspConfig:
     depth_step: float = 0.005                     #: increment along eY (paper 5 mm)
     n_depths: int = 5                             #: depths tried: l_res − 5 mm·n_inc, n_inc = 1…
     lateral_offsets: tuple[float, ...] = (0.0, 0.001, 0.002, -0.001, -0.002)   #: l_i (m)
+    depth_axis: str = "tool"                      #: the depth increments' axis (DEPTH_AXES; "tool": r_e,2, the paper)
     pull_up: float = 0.020                        #: ACTION 2 (m along −eY)
     transverse: float = 0.030                     #: ACTION 3 (m along −eX)
     simi_threshold: float = 0.8                   #: eq. 20: SIMI > threshold → not grasped
@@ -77,6 +92,8 @@ class GraspConfig:
             raise ValueError(f"grasp_distance must be positive (m), got {self.grasp_distance}")
         if self.tangent_step <= 0 or self.n_t < 1:
             raise ValueError("tangent_step must be > 0 and n_t ≥ 1")
+        if self.depth_axis not in DEPTH_AXES:
+            raise ValueError(f"depth_axis must be one of {DEPTH_AXES}, got {self.depth_axis!r}")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -141,6 +158,7 @@ class GraspTrial:
     n_inc: int                   #: depth increment number (1…)
     lateral: float               #: l_i (m)
     waypoints: tuple[Waypoint, ...]
+    T_entry: np.ndarray          #: where the descent along the depth axis starts: P_pre + l_i·r_e,1 (jaws open)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -155,6 +173,7 @@ class GraspTrialPlan:
     r_ex: float                  #: arc length X_g → X_end (m)
     rho: float
     deploy_r: np.ndarray         #: 2×3 targets ʳX_{p_1}, ʳX_{p_2} (robot base frame)
+    depth_axis_r: np.ndarray     #: unit axis a of the depth increments (robot base frame, into the tissue)
     config: GraspConfig = field(default_factory=GraspConfig)
 
     def deployment_target(self, X_e_r: np.ndarray) -> np.ndarray:
@@ -268,21 +287,37 @@ def _with_position(T: np.ndarray, p: np.ndarray) -> np.ndarray:
     return out
 
 
+def depth_axis(grasp: ThreadGrasp, axis: str = "tool") -> np.ndarray:
+    """The unit axis a of the depth increments (robot base frame), signed into the tissue (a·r_e,2 > 0):
+    "tool" r_e,2 (Alg. 2); "optical" the camera's optical axis, "ray" the viewing ray through ᶜX_g,
+    both through the hand-eye estimate ʳT_c the grasp was planned with."""
+    if axis not in DEPTH_AXES:
+        raise ValueError(f"depth_axis must be one of {DEPTH_AXES}, got {axis!r}")
+    r2 = grasp.T_r_e[:3, 1]
+    R_r_c = np.asarray(grasp.T_r_c, dtype=float)[:3, :3]
+    a = r2 if axis == "tool" else R_r_c @ (np.array([0.0, 0.0, 1.0]) if axis == "optical" else grasp.X_g)
+    a = np.asarray(a, dtype=float) / np.linalg.norm(a)
+    return a if a @ r2 >= 0 else -a
+
+
 def plan_trials(grasp: ThreadGrasp, cfg: GraspConfig | None = None) -> GraspTrialPlan:
-    """Eq. 20–21 and Alg. 2 as data (robot base frame)."""
+    """Eq. 20–21 and Alg. 2 as data (robot base frame); the depth increments along
+    :func:`depth_axis` (``cfg.depth_axis``; "tool": the paper's r_e,2)."""
     cfg = cfg or GraspConfig()
     T = grasp.T_r_e
     r1, r2, P_e = T[:3, 0], T[:3, 1], T[:3, 3]
-    P_pre = P_e - cfg.l_res * r2
+    a = depth_axis(grasp, cfg.depth_axis)
+    P_pre = P_e - cfg.l_res * a
     T_pre = _with_position(T, P_pre)
     trials = []
     for n_inc in range(1, cfg.n_depths + 1):
-        depth_p = P_e - (cfg.l_res - cfg.depth_step * n_inc) * r2
+        depth_p = P_e - (cfg.l_res - cfg.depth_step * n_inc) * a
         for l_i in cfg.lateral_offsets:
             p1 = depth_p + l_i * r1
             p2 = p1 - cfg.pull_up * r2
             p3 = p2 - cfg.transverse * r1
-            trials.append(GraspTrial(n_inc=n_inc, lateral=float(l_i), waypoints=(
+            trials.append(GraspTrial(n_inc=n_inc, lateral=float(l_i), T_entry=_with_position(T, P_pre + l_i * r1),
+                                     waypoints=(
                 Waypoint(action=JAW_CLOSING, T_r_e=_with_position(T, p1), jaw_closed=True),
                 Waypoint(action=PULL_UP, T_r_e=_with_position(T, p2), jaw_closed=True),
                 Waypoint(action=TRANSVERSE, T_r_e=_with_position(T, p3), jaw_closed=True),
@@ -301,7 +336,7 @@ def plan_trials(grasp: ThreadGrasp, cfg: GraspConfig | None = None) -> GraspTria
     Xp_ex = np.array([[(-1) ** i * r_ex * np.cos(cfg.rho), 0.0, r_ex * np.sin(cfg.rho), 1.0] for i in (1, 2)])
     deploy = (grasp.T_r_c @ T_c_ex @ Xp_ex.T).T[:, :3]
     return GraspTrialPlan(grasp=grasp, T_r_pre=T_pre, trials=tuple(trials), simi_threshold=cfg.simi_threshold,
-                          T_c_ex=T_c_ex, r_ex=r_ex, rho=cfg.rho, deploy_r=deploy, config=cfg)
+                          T_c_ex=T_c_ex, r_ex=r_ex, rho=cfg.rho, deploy_r=deploy, depth_axis_r=a, config=cfg)
 
 
 # ----------------------------------------------------------------------------- SIMI (eq. 20)

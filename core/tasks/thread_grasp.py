@@ -6,7 +6,7 @@
                                                           images, trace from the click, 3D (SSP), grasp
                                                           pose through the *estimated* hand-eye, trials
                                                           (eq. 20's plan), deployment (eq. 21) → Propose
-4-5 move to (ʳR_e, ʳP̄_e): l_res back along −eY           Run "approach" (acknowledge)
+4-5 move to (ʳR_e, ʳP̄_e): l_res back (depth axis)     Run "approach" (acknowledge)
 6-10 per trial: jaw open → position (depth, l_i)          Run "trial-k" (automatic): ACTION 1 close,
      ACTION 1 → 2 → 3                                     2 pull up, 3 transverse
 10 SIMI (eq. 20) on a re-rendered left image              Perceive(simi) → Record("trial")
@@ -28,12 +28,18 @@ is recorded beside each trial for review and metrics only, never used to decide.
 
 Choices (``docs/thread_grasp.md``): the trials are Alg. 2's set — depths in 5 mm increments
 from the pre-grasp pose ``l_res`` back, lateral offsets l_i of 0, ±1, ±2 mm, each trial ACTIONS
-1–4 and the SIMI test — ordered *lateral-major* (at l_i = 0 every depth from the top, then
-l_i = +1 mm, …): the calibration error is mostly in depth (the short stereo baseline) and small
-across the jaws, so a sweep in depth at the nominal lateral position finds most threads in a few
-trials where Alg. 2's literal nesting (five lateral trials at each wrong depth) needs up to five
-times as many. Each lateral sweep still descends from the top, so no trial goes deeper than one
-that could have found the thread above it. ``trial_order="depth-major"`` gives the literal order.
+1–4 and the SIMI test — with one change: the depth increments step along the camera's optical
+axis (through the estimated hand-eye) instead of the tool's eY, and each trial descends along that
+axis from above its lateral offset (``GraspConfig.depth_axis="optical"``; "tool" is the paper's).
+The hand-eye error lies mostly along the optical axis and eY, the resting surface's normal, is
+tilted from it by up to ~12°: a sweep along eY leaves up to ~2 mm of a 12 mm error across the
+jaws, on top of the lateral error, beyond the ±2 mm offsets (bench seed 5 000 032). The trials
+are ordered *lateral-major* (at l_i = 0 every depth from the top, then l_i = +1 mm, …): the
+calibration error is mostly in depth (the short stereo baseline) and small across the jaws, so a
+sweep in depth at the nominal lateral position finds most threads in a few trials where Alg. 2's
+literal nesting (five lateral trials at each wrong depth) needs up to five times as many. Each
+lateral sweep still descends from the top, so no trial goes deeper than one that could have found
+the thread above it. ``trial_order="depth-major"`` gives the literal order.
 """
 
 from __future__ import annotations
@@ -47,7 +53,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from core.geometry.se3 import inv_T, make_T, rotation_angle, transform_points
-from core.planning.thread_grasp import GraspConfig, GraspTrialPlan, grasped
+from core.planning.thread_grasp import JAW_CLOSING, PULL_UP, TRANSVERSE, GraspConfig, GraspTrialPlan, grasped
 from core.robots.psm import SHAFT_RADIUS
 from core.tasks.gesture import (
     AskInput,
@@ -74,8 +80,10 @@ R_E_TIP = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])
 
 #: the plan's settings: Alg. 2's trial set (5 mm depth increments, l_i = 0, ±1, ±2 mm) with
 #: l_res = 17 mm and six depths (−12 … +13 mm about the computed point: the rig's depth error is
-#: up to ±12 mm, a 9.5 mm jaw catches the thread over about 4.5 mm of depth)
-DEFAULT_GRASP = GraspConfig(l_res=0.017, n_depths=6, lateral_offsets=(0.0, 0.001, -0.001, 0.002, -0.002))
+#: up to ±12 mm, a 9.5 mm jaw catches the thread over about 4.5 mm of depth), the depths along the
+#: camera's optical axis (the direction of that error) instead of eY
+DEFAULT_GRASP = GraspConfig(l_res=0.017, n_depths=6, lateral_offsets=(0.0, 0.001, -0.001, 0.002, -0.002),
+                            depth_axis="optical")
 TRIAL_ORDERS = ("lateral-major", "depth-major")
 
 
@@ -251,13 +259,15 @@ class ThreadPerception:
 @dataclass(frozen=True, kw_only=True)
 class Trial:
     """One grasp trial of Alg. 2: depth increment ``n_inc`` (1 = the first below the pre-grasp
-    pose), lateral offset ``lateral`` (m, along eX), and its three end-effector poses (robot base
-    frame): ``T_close`` (ACTION 1), ``T_pulled`` (ACTION 2), ``T_transverse`` (ACTION 3)."""
+    pose), lateral offset ``lateral`` (m, along eX), and its end-effector poses (robot base
+    frame): ``T_entry`` (above the trial point, where the descent along the depth axis starts),
+    ``T_close`` (ACTION 1), ``T_pulled`` (ACTION 2), ``T_transverse`` (ACTION 3)."""
 
     index: int
     n_inc: int
     lateral: float
-    depth: float                      #: along eY from the computed grasp pose (m; < 0: above)
+    depth: float                      #: along the depth axis from the computed grasp pose (m; < 0: above)
+    T_entry: np.ndarray
     T_close: np.ndarray
     T_pulled: np.ndarray
     T_transverse: np.ndarray
@@ -280,10 +290,12 @@ def order_trials(plan: GraspTrialPlan, order: str, transverse_sign: int = -1) ->
     r1 = np.asarray(plan.grasp.T_r_e, dtype=float)[:3, 0]
     out = []
     for k, t in enumerate(trials):
-        T1, T2, T3 = (np.array(w.T_r_e, dtype=float) for w in t.waypoints[:3])
+        wp = {w.action: np.array(w.T_r_e, dtype=float) for w in t.waypoints}
+        T1, T2, T3 = wp[JAW_CLOSING], wp[PULL_UP], wp[TRANSVERSE]
         T3[:3, 3] = T2[:3, 3] + transverse_sign * cfg.transverse * r1
         out.append(Trial(index=k + 1, n_inc=int(t.n_inc), lateral=float(t.lateral),
-                         depth=float(cfg.depth_step * t.n_inc - cfg.l_res), T_close=T1, T_pulled=T2, T_transverse=T3))
+                         depth=float(cfg.depth_step * t.n_inc - cfg.l_res), T_entry=np.array(t.T_entry, dtype=float),
+                         T_close=T1, T_pulled=T2, T_transverse=T3))
     return tuple(out)
 
 
@@ -337,7 +349,7 @@ def transverse_side(tp: GraspTrialPlan, pixels: np.ndarray, camera: Any) -> int:
     T = tp.grasp.T_r_e
     r1, r2 = T[:3, 0], T[:3, 1]
     rcm = transform_points(T_c_r, np.zeros((1, 3)))[0]
-    p2 = T[:3, 3] - (tp.config.l_res - tp.config.depth_step) * r2 - tp.config.pull_up * r2
+    p2 = next(w.T_r_e for w in tp.trials[0].waypoints if w.action == PULL_UP)[:3, 3]
     l_half = 0.5 * tp.config.l_jaw * r2
     cover = {s: tool_cover(transform_points(T_c_r, (p2 + s * tp.config.transverse * r1 + l_half)[None])[0], rcm,
                            camera, pixels) for s in (-1, 1)}
@@ -421,7 +433,7 @@ class ThreadGraspPlan:
         h.update(np.round(np.array([self.theta, self.r_ex, self.rho, self.thread_length]), 9).tobytes())
         for t in self.trials:
             h.update(repr((t.index, t.n_inc, round(t.lateral, 9), round(t.depth, 9))).encode())
-            for T in (t.T_close, t.T_pulled, t.T_transverse):
+            for T in (t.T_entry, t.T_close, t.T_pulled, t.T_transverse):
                 h.update(np.round(np.asarray(T, dtype=np.float64), 9).tobytes())
         h.update(repr(sorted((k, repr(v)) for k, v in vars(self.grasp).items())).encode())
         h.update(self.trial_order.encode() + (b"flip" if self.jaw_flip else b"-")
@@ -445,6 +457,19 @@ class ThreadGraspPlan:
         """The tip pose the robot is commanded for an end-effector pose of the plan."""
         return tip_pose(T_r_e, self.jaw_flip)
 
+    def depth_axis_tilt_deg(self) -> float:
+        """The angle between the trials' depth axis (``grasp.depth_axis``) and the grasp pose's eY (°)."""
+        first = {}
+        for t in self.trials:
+            first.setdefault(t.lateral, {})[t.n_inc] = t.T_close[:3, 3]
+        for by_n in first.values():
+            if len(by_n) >= 2:
+                n0, n1 = sorted(by_n)[:2]
+                d = by_n[n1] - by_n[n0]
+                c = float(d @ self.T_r_e[:3, 1] / np.linalg.norm(d))
+                return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+        return 0.0
+
     @property
     def simi_threshold(self) -> float:
         return float(self.grasp.simi_threshold)
@@ -462,7 +487,7 @@ class ThreadGraspPlan:
             "T_base_cam_estimate": lst(self.T_r_c), "T_base_e_grasp": lst(self.T_r_e),
             "T_base_e_pre": lst(self.T_r_pre),
             "trials": [{"index": t.index, "n_inc": t.n_inc, "lateral_m": round(t.lateral, 6),
-                        "depth_m": round(t.depth, 6), "T_base_e_close": lst(t.T_close),
+                        "depth_m": round(t.depth, 6), "T_base_e_entry": lst(t.T_entry), "T_base_e_close": lst(t.T_close),
                         "T_base_e_pulled": lst(t.T_pulled), "T_base_e_transverse": lst(t.T_transverse)}
                        for t in self.trials],
             "trial_order": self.trial_order, "simi_threshold": self.simi_threshold, "jaw_flip": bool(self.jaw_flip),
@@ -489,6 +514,8 @@ class ThreadGraspPlan:
             {"key": "depth_first_mm", "label": "first trial depth", "value": depths[0], "unit": "mm"},
             {"key": "depth_last_mm", "label": "last trial depth", "value": depths[-1], "unit": "mm"},
             {"key": "depth_step_mm", "label": "depth increment", "value": self.grasp.depth_step * 1e3, "unit": "mm"},
+            {"key": "depth_axis_tilt_deg", "label": f"depth axis ({self.grasp.depth_axis}) from eY",
+             "value": self.depth_axis_tilt_deg(), "unit": "°"},
             {"key": "lateral_max_mm", "label": "lateral offsets ±", "value": max(abs(v) for v in laterals),
              "unit": "mm"},
             {"key": "trials", "label": "grasp trials planned", "value": float(len(self.trials)), "unit": "",
@@ -712,11 +739,21 @@ def approach_executor(plan: ThreadGraspPlan, cfg: ExecutionConfig) -> Motions:
 
 
 def trial_executor(plan: ThreadGraspPlan, trial: Trial, cfg: ExecutionConfig) -> Motions:
-    """Alg. 2 lines 9–10: jaws open → the trial's position → ACTION 1 (close) → 2 (pull up) →
-    3 (transverse)."""
-    return Motions([("jaw", cfg.jaw_open), ("move", plan.tip(trial.T_close)), ("jaw", 0.0),
-                    ("move", plan.tip(trial.T_pulled)), ("move", plan.tip(trial.T_transverse))], cfg,
+    """Alg. 2 lines 9–10: jaws open (on the way to the trial's entry point above its position) →
+    descend along the depth axis to the trial's position → ACTION 1 (close) → 2 (pull up) →
+    3 (transverse). ``reached[DESCENT]`` is how far the descent ended from its target."""
+    return Motions([("jaw_and_move", cfg.jaw_open, plan.tip(trial.T_entry)), ("move", plan.tip(trial.T_close)),
+                    ("jaw", 0.0), ("move", plan.tip(trial.T_pulled)), ("move", plan.tip(trial.T_transverse))], cfg,
                    f"trial {trial.index}")
+
+
+#: the index in a trial executor's ``reached`` of its descent (after the entry move)
+DESCENT = 1
+
+
+def descent_residual(motions: Motions) -> float | None:
+    """How far (m) a trial's descent ended from its target (None: it did not get that far)."""
+    return motions.reached[DESCENT] if len(motions.reached) > DESCENT else None
 
 
 def return_executor(plan: ThreadGraspPlan, trial: Trial, cfg: ExecutionConfig) -> Motions:
@@ -1040,10 +1077,12 @@ class ThreadGraspGesture:
             if not r.done:
                 return Outcome("failed", f"step 'trial {trial.index}' failed: {r.reason}")
             m["trials"] += 1
+            short = descent_residual(motions)
+            stopped = short is not None and short > ex.blocked_tolerance
             data = {"index": trial.index, "n_inc": trial.n_inc, "depth_mm": trial.depth * 1e3,
                     "lateral_mm": trial.lateral * 1e3, "simi_threshold": plan.simi_threshold,
                     "residual_mm": [round(e * 1e3, 3) for e in motions.reached],
-                    "blocked": bool(motions.reached and motions.reached[0] > ex.blocked_tolerance)}
+                    "blocked": bool(stopped)}
             if motions.unreachable:                            # no grasp was tried: nothing to check
                 yield Record("trial", {**data, "grasped": False, "skipped": motions.unreachable,
                                        "truth": _truth(rig, e3_mm=m["e3_mm"])})
@@ -1062,10 +1101,10 @@ class ThreadGraspGesture:
                              grasp_time_s=float(getattr(rig, "time", 0.0)) - t_click,
                              held_at_confirmation=truth.get("held"))
                     break
-            if motions.reached and motions.reached[0] > ex.blocked_tolerance:
+            if stopped:
                 blocked[trial.lateral] = trial.n_inc
                 yield Record("message", {"message": f"trial {trial.index}: the tissue stopped the descent "
-                                                    f"{motions.reached[0] * 1e3:.1f} mm short; the deeper trials at "
+                                                    f"{short * 1e3:.1f} mm short; the deeper trials at "
                                                     f"{trial.lateral * 1e3:+.0f} mm are skipped"})
             r = yield Run(f"return-{trial.index}", return_executor(plan, trial, ex))
             if not r.done:

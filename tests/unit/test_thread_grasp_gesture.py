@@ -271,7 +271,7 @@ def test_the_trial_executor_runs_actions_1_to_3_at_the_planned_poses(late):
         seen.append((ex.i, rig.psm.jaw.angle))
         if status != "running":
             break
-    assert status == "done" and len(ex.reached) == 3 and max(ex.reached) < 1e-3
+    assert status == "done" and len(ex.reached) == 4 and max(ex.reached) < 1e-3   # entry, close, pulled, transverse
     jaw_at = {i: a for i, a in seen}
     jaw_when = {i: a for i, a in reversed(seen)}                             # as each phase begins
     assert jaw_at[1] > np.radians(25) and jaw_at[3] < np.radians(3)         # open while descending, closed after
@@ -325,3 +325,13 @@ def test_a_thread_scene_needs_the_thread_grasp_gesture_and_it_refuses_a_flap_sce
     gesture = ThreadGraspGesture(perception=FakeThreadPerception(DEFAULT_GRASP))
     with pytest.raises(ValueError, match="'retraction' scene"):
         Supervisor.for_scene(gesture, "flap-left", 0, config=CFG)
+
+
+def test_bench_grasp_seeds_are_parsed_and_bad_ones_refused_with_the_reason():
+    from core.bench.grasp import parse_seeds
+
+    assert parse_seeds("5000032,5_000_043") == [5_000_032, 5_000_043]
+    with pytest.raises(ValueError, match="'x5' is not"):
+        parse_seeds("5000032,x5")
+    with pytest.raises(ValueError, match="repeated"):
+        parse_seeds("7,7")
