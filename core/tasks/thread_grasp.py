@@ -32,8 +32,11 @@ from the pre-grasp pose ``l_res`` back, lateral offsets l_i of 0, ±1, ±2 mm, e
 axis (through the estimated hand-eye) instead of the tool's eY, and each trial descends along that
 axis from above its lateral offset (``GraspConfig.depth_axis="optical"``; "tool" is the paper's).
 The hand-eye error lies mostly along the optical axis and eY, the resting surface's normal, is
-tilted from it by up to ~12°: a sweep along eY leaves up to ~2 mm of a 12 mm error across the
-jaws, on top of the lateral error, beyond the ±2 mm offsets (bench seed 5 000 032). The trials
+tilted from it by up to 12°: a sweep along eY leaves up to ~2.5 mm of a 12 mm error across the
+jaws, on top of the lateral error, beyond the ±2 mm offsets (bench seed 5 000 032); and a descent
+the tissue stops now ends displaced along the axis, not across the jaws. (The viewing ray through
+X_g, along which the stereo depth error lies, is up to 16° off the optical axis and swept worse
+than eY in the capture model of the docs.) The trials
 are ordered *lateral-major* (at l_i = 0 every depth from the top, then l_i = +1 mm, …): the
 calibration error is mostly in depth (the short stereo baseline) and small across the jaws, so a
 sweep in depth at the nominal lateral position finds most threads in a few trials where Alg. 2's
