@@ -28,6 +28,7 @@ from core.perception.thread_trace import (
     ThreadTrace,
     TraceConfig,
     TraceCoverageError,
+    prepare_mask,
     sequences_agree,
     trace_stereo,
     trace_thread,
@@ -137,9 +138,11 @@ def detect_thread(frame: StereoFrame, click_uv, segmenter, cfg: ThreadPipelineCo
         return refuse("segmentation", "no thread was found in the right image")
     stage = "trace_left"
     try:
-        left = trace_thread(ml, click, cfg.trace)
+        prep_left = prepare_mask(ml, cfg.trace)                # once: the walk and the coverage check share it
+        left = trace_thread(ml, click, cfg.trace, prepared=prep_left)
         stage = "trace_right"
-        left, right = trace_stereo(ml, mr, click, camera=cam, depth_range=cfg.depth_range, cfg=cfg.trace, left=left)
+        left, right = trace_stereo(ml, mr, click, camera=cam, depth_range=cfg.depth_range, cfg=cfg.trace, left=left,
+                                   prepared=(prep_left, None))
         short = None
     except TraceCoverageError as e:
         if e.left is None or not sequences_agree(e.left.S, e.right.S):

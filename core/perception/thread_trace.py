@@ -1061,13 +1061,19 @@ def _splice_loop(trace: ThreadTrace, piece_uv: np.ndarray, cfg: TraceConfig) -> 
 
 
 def _complete(left_mask, right_mask, left: ThreadTrace, right: ThreadTrace, cfg: TraceConfig,
-              lo: float, hi: float) -> tuple[ThreadTrace, ThreadTrace]:
+              lo: float, hi: float, prep: "_PairPrep | None" = None) -> tuple[ThreadTrace, ThreadTrace]:
     """The coverage check of a stereo pair of sequences (:func:`trace_coverage`, both images) and
     what completes it: one image's sequence whole and the other's short — the short one read along
     the whole one (:func:`guided_right_trace`); both short by a loop — the loop put back in each
     (:func:`_splice_loop`). Raises :class:`TraceCoverageError` when neither makes both whole and
     still agreeing in length."""
-    cov = [trace_coverage(m, t, cfg) for m, t in ((left_mask, left), (right_mask, right))]
+    prep = prep if prep is not None else _PairPrep(left_mask, right_mask)
+
+    def coverage(pair):
+        return [trace_coverage(m, t, cfg, prepared=prep(i, cfg)) for i, (m, t) in
+                enumerate(((left_mask, pair[0]), (right_mask, pair[1])))]
+
+    cov = coverage((left, right))
     if all(c.complete for c in cov):
         return left, right
     why_not = ""  # why the guided re-read could not complete the short image, said with the refusal
@@ -1077,7 +1083,7 @@ def _complete(left_mask, right_mask, left: ThreadTrace, right: ThreadTrace, cfg:
                 pair = (left, guided_right_trace(right_mask, left, lo, hi))
             else:
                 pair = (guided_right_trace(left_mask, right, lo, hi, reverse=True), right)
-            again = [trace_coverage(m, t, cfg) for m, t in ((left_mask, pair[0]), (right_mask, pair[1]))]
+            again = coverage(pair)
             if all(c.complete for c in again):
                 return pair
         except ValueError as err:
@@ -1092,7 +1098,7 @@ def _complete(left_mask, right_mask, left: ThreadTrace, right: ThreadTrace, cfg:
                 t = t2
             fixed.append(t)
         if sequences_agree(fixed[0].S, fixed[1].S):
-            again = [trace_coverage(m, t, cfg) for m, t in ((left_mask, fixed[0]), (right_mask, fixed[1]))]
+            again = coverage(fixed)
             if all(c.complete for c in again):
                 return fixed[0], fixed[1]
     bad = next(i for i, c in enumerate(cov) if not c.complete)
@@ -1258,7 +1264,9 @@ def sequences_agree(S_l: int, S_r: int, max_mismatch: int = 20, max_mismatch_fra
 def trace_stereo(left_mask: np.ndarray, right_mask: np.ndarray, click_uv, *, camera=None,
                  depth_range: tuple[float, float] = (0.02, 0.5),
                  cfg: TraceConfig | None = None, n_candidates: int = 3,
-                 left: ThreadTrace | None = None, coverage: bool = True) -> tuple[ThreadTrace, ThreadTrace]:
+                 left: ThreadTrace | None = None, coverage: bool = True,
+                 prepared: tuple[PreparedMask | None, PreparedMask | None] = (None, None)
+                 ) -> tuple[ThreadTrace, ThreadTrace]:
     """Both sequences of eq. (4), tip first, from a click near the tip in the left image.
 
     ``camera`` (a :class:`~core.geometry.camera.StereoCameraModel`) bounds the right tip's
@@ -1281,33 +1289,54 @@ def trace_stereo(left_mask: np.ndarray, right_mask: np.ndarray, click_uv, *, cam
     (:func:`trace_coverage`): when both images' walks skip the same loop they agree and are still
     short. A short pair is completed (:func:`_complete`) or refused with
     :class:`TraceCoverageError` — never returned short.
+
+    ``prepared``: :func:`prepare_mask` of the left and/or right mask with ``cfg``, when already made
+    (each mask is prepared once per configuration: every walk and coverage check shares it).
     """
     cfg = cfg or TraceConfig()
+    prep = _PairPrep(left_mask, right_mask, cfg, prepared)
     pair = _trace_stereo(left_mask, right_mask, click_uv, camera=camera, depth_range=depth_range, cfg=cfg,
-                         n_candidates=n_candidates, left=left)
+                         n_candidates=n_candidates, left=left, prep=prep)
     if not coverage:
         return pair
     lo, hi = 0.0, 200.0
     if camera is not None:
         lo, hi = (float(camera.disparity_from_depth(z)) for z in (depth_range[1], depth_range[0]))
     if sequences_agree(pair[0].S, pair[1].S):
-        return _complete(left_mask, right_mask, pair[0], pair[1], cfg, lo, hi)
+        return _complete(left_mask, right_mask, pair[0], pair[1], cfg, lo, hi, prep)
     try:                                 # disagreeing: completing the short one(s) may make them agree
-        return _complete(left_mask, right_mask, pair[0], pair[1], cfg, lo, hi)
+        return _complete(left_mask, right_mask, pair[0], pair[1], cfg, lo, hi, prep)
     except TraceCoverageError:
         return pair                      # Alg. 1 refuses it with its own reason
 
 
+class _PairPrep:
+    """:func:`prepare_mask` of a stereo pair's two masks (0: left, 1: right), made once per
+    :class:`TraceConfig` and shared by every walk and coverage check of one :func:`trace_stereo`."""
+
+    def __init__(self, left_mask, right_mask, cfg: TraceConfig | None = None,
+                 given: tuple[PreparedMask | None, PreparedMask | None] = (None, None)) -> None:
+        self.masks = (left_mask, right_mask)
+        self._made: dict = {(i, cfg): p for i, p in enumerate(given) if p is not None and cfg is not None}
+
+    def __call__(self, i: int, cfg: TraceConfig) -> PreparedMask:
+        key = (i, cfg)
+        if key not in self._made:
+            self._made[key] = prepare_mask(self.masks[i], cfg)
+        return self._made[key]
+
+
 def _trace_stereo(left_mask, right_mask, click_uv, *, camera, depth_range, cfg: TraceConfig, n_candidates: int,
-                  left: ThreadTrace | None) -> tuple[ThreadTrace, ThreadTrace]:
+                  left: ThreadTrace | None, prep: _PairPrep | None = None) -> tuple[ThreadTrace, ThreadTrace]:
     """:func:`trace_stereo` without the coverage check."""
+    prep = prep if prep is not None else _PairPrep(left_mask, right_mask)
     if left is None:
-        left = trace_thread(left_mask, click_uv, cfg)
+        left = trace_thread(left_mask, click_uv, cfg, prepared=prep(0, cfg))
     lo, hi = 0.0, 200.0
     if camera is not None:
         lo, hi = (float(camera.disparity_from_depth(z)) for z in (depth_range[1], depth_range[0]))
     try:
-        right = _right_trace(right_mask, left, cfg, lo, hi, n_candidates)
+        right = _right_trace(right_mask, left, cfg, lo, hi, n_candidates, prep(1, cfg))
         if sequences_agree(left.S, right.S):
             return left, right
         first_err = None
@@ -1316,13 +1345,13 @@ def _trace_stereo(left_mask, right_mask, click_uv, *, camera, depth_range, cfg: 
     lefts, rights = [left], [right] if right is not None else []
     for alt in _fallbacks(cfg):
         try:
-            lefts.append(trace_thread(left_mask, click_uv, alt))
+            lefts.append(trace_thread(left_mask, click_uv, alt, prepared=prep(0, alt)))
         except ValueError:
             pass
     for alt in (cfg, *_fallbacks(cfg)):
         for lt in lefts:
             try:
-                rights.append(_right_trace(right_mask, lt, alt, lo, hi, n_candidates))
+                rights.append(_right_trace(right_mask, lt, alt, lo, hi, n_candidates, prep(1, alt)))
             except ValueError:
                 pass
     if not rights:
