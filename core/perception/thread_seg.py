@@ -140,6 +140,7 @@ class ThreadSegmenter:
     dtype: torch.dtype = torch.float32
     metadata: dict = field(default_factory=dict)
     threads: int | None = None   #: torch intra-op threads for the forward pass (None: the process's setting)
+    parallel_pair: bool = True   #: :meth:`pair` runs the two images at once, one torch thread each (≥ 2 CPUs)
 
     def probabilities(self, image: np.ndarray) -> np.ndarray:
         """H×W float32 thread probability of an H×W×3 uint8 RGB image."""
@@ -168,11 +169,22 @@ class ThreadSegmenter:
         return self.mask(self.probabilities(image))
 
     def pair(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Bool thread masks of a stereo pair (one image at a time: on 2 CPU cores a batch of two
-        is slower than two single passes)."""
+        """Bool thread masks of a stereo pair. With ``parallel_pair`` and two CPUs or more the two
+        images run at the same time in two threads, each forward pass on one torch thread: the
+        convolutions then never wait for each other's intra-op threads (on 2 loaded AVX2 cores two
+        threads per image took 5× as long as this, `docs/thread_grasp.md`); the masks are the same
+        (float rounding of the same operations). Otherwise one image after the other (a batch of
+        two is slower than two single passes on 2 cores)."""
         if np.shape(left) != np.shape(right):
             raise ValueError(f"images differ in size: {np.shape(left)} and {np.shape(right)}")
-        return self(left), self(right)
+        if not self.parallel_pair or (os.cpu_count() or 1) < 2:
+            return self(left), self(right)
+        from concurrent.futures import ThreadPoolExecutor
+
+        one = replace(self, threads=1)          # torch's thread count is per calling thread
+        with ThreadPoolExecutor(max_workers=2, thread_name_prefix="thread-seg") as pool:
+            ml, mr = pool.submit(one, left), pool.submit(one, right)
+            return ml.result(), mr.result()
 
 
 def drop_small_components(mask: np.ndarray, min_px: int, link_px: int = 0) -> np.ndarray:

@@ -51,3 +51,27 @@ def test_transplant_keeps_the_plain_networks_lower_levels_and_renews_the_rest():
     assert torch.allclose(a, b)
     with pytest.raises(ValueError, match="factor-2"):
         transplant(plain, 4)
+
+
+def test_a_stereo_pair_segmented_in_two_threads_gives_the_masks_of_one_after_the_other():
+    """ThreadSegmenter.pair runs the two images at once, one torch thread each: the same masks as
+    two sequential passes, the caller's torch thread count untouched, and images of two sizes refused."""
+    from dataclasses import replace
+
+    import numpy as np
+
+    from core.perception.thread_seg import ThreadSegmenter
+
+    torch.manual_seed(2)
+    seg = ThreadSegmenter(model=UNet(3, 1, base=4, depth=2, dropout=0.0).eval(), threshold=0.5)
+    rng = np.random.default_rng(0)
+    left, right = (rng.integers(0, 256, (48, 64, 3), dtype=np.uint8) for _ in range(2))
+    seg = replace(seg, threshold=float(np.median(seg.probabilities(left))))   # a mask of about half the pixels
+    before = torch.get_num_threads()
+    ml, mr = seg.pair(left, right)
+    sl, sr = replace(seg, parallel_pair=False).pair(left, right)
+    assert np.array_equal(ml, sl) and np.array_equal(mr, sr) and ml.any() and not ml.all()
+    assert not np.array_equal(ml, mr)                                 # each image got its own mask
+    assert torch.get_num_threads() == before
+    with pytest.raises(ValueError, match="differ in size"):
+        seg.pair(left, right[:32])
