@@ -18,8 +18,11 @@ Table III) of each of curved / one-crossing / two-crossing × 110 / 190 mm:
   shipped U-Net in float32 (the plain path), timed in the same loop, sample by sample, so that
   ``fast_over_float32`` (the median of the per-sample ratios) compares the two under the same
   load; ``detect_plan_ms_median_float32_1thread``: the plain path with one torch thread (on two
-  cores that other processes load, one thread often beats two); ``cpu_load_1min`` is the load
-  average seen. Without a model its figure is ``null``;
+  cores that other processes load, one thread often beats two; the two images one after the
+  other); ``detect_plan_ms_median_float32_sequential``: the plain path with the two images one
+  after the other on two torch threads (before ``ThreadSegmenter.pair`` ran them at once, one
+  torch thread each) and ``pair_parallel_over_sequential`` the median per-sample ratio of the two,
+  timed in the same loop; ``cpu_load_1min`` is the load average seen. Without a model its figure is ``null``;
   ``trace_plan_ms_median`` (everything but segmentation) is given either way.
 * ``fast_iou`` / ``fast_dice`` / ``fast_recall`` and ``fast_seg_mask_length_error_mm_mean``: the
   fast path's network on the same images, beside the shipped one's.
@@ -205,9 +208,12 @@ def run(args) -> int:
 
     # latency: the whole detect → plan on a stereo pair, the fast path and the plain float32 one
     # interleaved sample by sample (the same load for both)
-    lat = {"fast": [], "float32": [], "float32_1thread": []}
-    ratios, lat_noseg, stages = [], [], {"fast": {}, "float32": {}, "float32_1thread": {}}
-    paths = [(k, seg) for k, seg in (("fast", fast), ("float32", plain), ("float32_1thread", plain)) if seg is not None]
+    lat = {"fast": [], "float32": [], "float32_1thread": [], "float32_sequential": []}
+    ratios, par_ratios, lat_noseg = [], [], []
+    stages = {k: {} for k in lat}
+    seq = replace(plain, parallel_pair=False) if plain is not None else None   # one image after the other
+    paths = [(k, seg) for k, seg in (("fast", fast), ("float32", plain), ("float32_1thread", seq),
+                                     ("float32_sequential", seq)) if seg is not None]
     for s in progress(timed, desc="timing"):
         click = s.tip_left + np.array([5.0, -5.0])
         frame = StereoFrame(left=s.left, right=s.right, camera=s.camera)
@@ -228,6 +234,8 @@ def run(args) -> int:
                         stages[name].setdefault(k, []).append(v)
             if "fast" in here and "float32" in here:
                 ratios.append(here["fast"] / here["float32"])
+            if "float32_sequential" in here:
+                par_ratios.append(here["float32"] / here["float32_sequential"])
         load.append(os.getloadavg()[0])
 
     dashed = _dashed_threads(args.dashed, segmenter, args.dashed_seed)
@@ -256,6 +264,9 @@ def run(args) -> int:
         "detect_plan_ms_median_float32": median(lat["float32"]) if lat["float32"] else None,
         "detect_plan_ms_median_float32_1thread": median(lat["float32_1thread"]) if lat["float32_1thread"] else None,
         "fast_over_float32": median(ratios) if ratios else None,
+        "detect_plan_ms_median_float32_sequential": median(lat["float32_sequential"]) if lat["float32_sequential"]
+        else None,
+        "pair_parallel_over_sequential": median(par_ratios) if par_ratios else None,
         "trace_plan_ms_median": median(lat_noseg) if lat_noseg else None,
         "cpu_load_1min": float(np.median(load)),
         "segment_gflop_per_image": _gflop(plain) if plain is not None else None,
